@@ -1,0 +1,22 @@
+import os
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "ci", deadline=None, max_examples=200, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("dev", deadline=None, max_examples=100)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+REPO = Path(__file__).resolve().parents[1]
+BROAD_DIR = REPO.parent / "shared" / "data" / "broad"
+
+
+@pytest.fixture
+def broad_dir() -> Path:
+    """The BROAD trials beside the repository; tests that need them skip when they are absent."""
+    if not (BROAD_DIR / "data_mat").is_dir():
+        pytest.skip(f"BROAD data not found at {BROAD_DIR}")
+    return BROAD_DIR
