@@ -71,7 +71,8 @@ class PulseSchedule:
 
     @property
     def pulse_samples(self) -> int:
-        """Number of sample instants at which the coil is on (the first at the switch-on instant)."""
+        """``end_index - start_index`` of a pulse: sample instants from the switch-on instant (where the
+        current is still rising from 0) to the last one before switch-off."""
         return math.ceil(self.pulse_s * self.rate_hz - 1e-9)
 
     def validate(self) -> None:
@@ -87,6 +88,40 @@ class PulseSchedule:
 
     def pulse_start(self, start_index: int, cycle: int, slot: int) -> int:
         return start_index + cycle * self.period_samples + slot * self.slot_samples
+
+    def currents_at(
+        self, start_index: int, t_s: np.ndarray, rise_tau_s: float = 0.5e-3, n_cycles: int | None = None
+    ) -> np.ndarray:
+        """Coil currents (A), shape (len(t_s), 3), at sample-clock times ``t_s`` (sample k is at k / rate).
+
+        The current rises and falls exponentially with time constant ``rise_tau_s`` (the coil's L/R);
+        ``n_cycles`` None fires forever from ``start_index``. Pure: the simulated board and the offline
+        simulation share it, so both see the same waveform.
+        """
+        t = np.asarray(t_s, dtype=float)
+        out = np.zeros(t.shape + (3,))
+        t0 = start_index / self.rate_hz
+        rel = t - t0
+        cycle = np.floor(rel / self.period_s)
+        # a pulse's decaying tail may reach into the next cycle: look at this cycle and the one before
+        for back in (0, 1):
+            c = cycle - back
+            ok = c >= 0
+            if n_cycles is not None:
+                ok &= c < n_cycles
+            for slot, coil in enumerate(self.order):
+                t_on = c * self.period_s + slot * self.slot_samples / self.rate_hz
+                dt_on = rel - t_on
+                on = ok & (dt_on >= 0)
+                rise = 1.0 - np.exp(-np.clip(dt_on, 0.0, None) / rise_tau_s) if rise_tau_s > 0 else 1.0
+                level = np.where(dt_on < self.pulse_s, rise, 0.0)
+                dt_off = dt_on - self.pulse_s
+                if rise_tau_s > 0:
+                    at_off = 1.0 - np.exp(-self.pulse_s / rise_tau_s)
+                    tail = at_off * np.exp(-np.clip(dt_off, 0.0, None) / rise_tau_s)
+                    level = np.where(dt_off >= 0, tail, level)
+                out[..., coil] += np.where(on, level, 0.0) * self.current_a[coil]
+        return out
 
 
 @dataclass(frozen=True, slots=True)
