@@ -1,0 +1,191 @@
+"""The configuration loader: every kind of mistake gives file, dotted key and problem, and exit 78."""
+
+from __future__ import annotations
+
+import enum
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import pytest
+
+from tracker import config as C
+from tracker.config import ConfigError, from_table, load_config, loads
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _err(text: str) -> str:
+    with pytest.raises(ConfigError) as info:
+        loads(text, file="config.toml")
+    assert info.value.exit_status == 78
+    return str(info.value)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('[devices]\nbaud = "fast"\n', 'config.toml: devices.baud: expected an integer, got "fast"'),
+        ("[devices]\nbaud = 1.5\n", "config.toml: devices.baud: expected an integer, got 1.5"),
+        ("[devices]\nrate_hz = true\n", "config.toml: devices.rate_hz: expected a number, got true"),
+        ("[devices]\nbaudrate = 115200\n", "config.toml: devices.baudrate: unknown key (known keys: baud,"),
+        ("[device]\nbaud = 115200\n", "config.toml: device: unknown section (known sections: devices,"),
+        ("[coil.schedule]\npulse = 0.06\n", "config.toml: coil.schedule.pulse: unknown key"),
+        ('[coil.schedule]\norder = ["X", "W"]\n', 'config.toml: coil.schedule.order[1]: expected one of "X"'),
+        ("[coil.schedule]\ncurrent_a = [1.0, 1.0]\n",
+         "config.toml: coil.schedule.current_a: expected an array of 3, got an array of 2"),
+        ('[coil.schedule]\ncurrent_a = [1.0, "a", 1.0]\n',
+         'config.toml: coil.schedule.current_a[1]: expected a number, got "a"'),
+        ("[coil.schedule]\ncurrent_a = [1.0, 2.0, 1.0]\n",
+         "config.toml: coil.schedule: current_a [1.0, 2.0, 1.0]"),
+        ("[coil]\nschedule = 3\n", "config.toml: coil.schedule: expected a table, got 3"),
+        ('[zenoh]\nmode = "server"\n', 'config.toml: zenoh.mode: expected one of "router", "peer", "client"'),
+        ('[zenoh]\nlisten = "tcp/127.0.0.1:7447"\n', "config.toml: zenoh.listen: expected an array"),
+        ('[zenoh]\nlisten = ["127.0.0.1:7447"]\n', "config.toml: zenoh: listen endpoint '127.0.0.1:7447'"),
+        ('[zenoh]\nsubject = "a/b"\n', "config.toml: zenoh: subject 'a/b' must be letters"),
+        ('[zenoh]\nprefix = "wear*"\n', "config.toml: zenoh: prefix 'wear*' must be"),
+        ('[zenoh]\nmode = "client"\nlisten = []\n',
+         "config.toml: zenoh: mode client needs at least one connect"),
+        ('[zenoh]\npayload = "xml"\n', 'config.toml: zenoh.payload: expected one of "json", "cdr", "both"'),
+        ('[logging]\nlevel = "verbose"\n', 'config.toml: logging.level: expected one of "debug"'),
+        ('[devices]\nsource_did = "xyz"\n', 'config.toml: devices.source_did: expected a device ID'),
+        ('[devices.segments]\n"00300101" = "arm"\n"0030010G" = "leg"\n',
+         "config.toml: devices.segments.0030010G: expected a device ID"),
+        ('[devices.segments]\n"00300101" = 5\n',
+         "config.toml: devices.segments.00300101: expected a string, got 5"),
+        ('[devices.segments]\n"00300101" = "arm"\n"0x00300101" = "leg"\n',
+         "config.toml: devices.segments.0x00300101: duplicate key"),
+        ('[devices.segments]\n"00300101" = "arm"\n"00300102" = "arm"\n',
+         "config.toml: devices: segment names ['arm'] appear twice"),
+        ('[devices.segments]\n"00300101" = "source"\n',
+         "config.toml: devices: segment name 'source' is reserved"),
+        ('[devices]\nsource_did = "00300101"\n', "config.toml: devices: source_did 00300101 is also listed"),
+        ("[devices]\nexpected_mtx = 2\n",
+         "config.toml: devices: expected_mtx 2 is less than the source plus 2"),
+        ("[devices]\nbaud = 12345\n", "config.toml: devices: baud 12345 is not one the Xbus Master supports"),
+        ('[devices]\ntransport = "/dev/ttyUSB0"\n',
+         "config.toml: devices: transport '/dev/ttyUSB0' is not a URL"),
+        ("[coil.schedule]\nperiod_s = 0.2\n",
+         "config.toml: coil.schedule: pulse schedule: 3 pulses of 12 samples"),
+        ("[coil.schedule]\npulse_s = 0.061\n",
+         "config.toml: coil.schedule: pulse + gap of 101 ms is not a whole"),
+        ('[coil]\ntransport = "usb://1209:c011"\n',
+         "config.toml: coil.transport: simulated and real devices"),
+        ('[coil]\ncalibration_file = "/nonexistent/cal.toml"\n',
+         "config.toml: coil.calibration_file: no such file: /nonexistent/cal.toml"),
+        ("[recording]\nrotate_mb = inf\n",
+         "config.toml: recording.rotate_mb: expected a finite number, got inf"),
+        ("[devices\nbaud = 1\n", "config.toml: invalid TOML: "),
+        ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
+    ],
+)
+def test_each_mistake_names_file_key_and_problem(text, message):
+    assert _err(text).startswith(message)
+
+
+def test_missing_and_unreadable_files(tmp_path):
+    with pytest.raises(ConfigError, match=r"nope\.toml: cannot read: No such file"):
+        load_config(tmp_path / "nope.toml")
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ConfigError, match=r"bin\.toml: not UTF-8 text"):
+        load_config(binary)
+
+
+def test_embedded_default_is_the_shipped_file_and_loads():
+    shipped = (REPO / "config" / "default.toml").read_text()
+    assert shipped == (REPO / "tracker" / "default_config.toml").read_text()
+    cfg = load_config()
+    assert cfg.simulated and cfg.source == C.EMBEDDED_DEFAULT
+    assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",) and not cfg.zenoh.multicast_scouting
+    assert (cfg.zenoh.mode, cfg.zenoh.prefix, cfg.zenoh.subject) == ("router", "wearable", "demo")
+    assert cfg.simulation.loop
+    assert cfg.schedule.period_samples == 72 and cfg.schedule.slot_samples == 12
+    # the shipped file spells out every default: the dataclass defaults agree with it
+    assert cfg == C.Config()
+
+
+def test_hardware_example_loads_and_paths_are_relative_to_the_file(tmp_path):
+    cfg = load_config(REPO / "config" / "hardware-example.toml")
+    assert not cfg.simulated and cfg.devices.transport.startswith("serial://")
+    assert cfg.devices.source_did == 0x00300156 and len(cfg.segment_names) == 3
+    (tmp_path / "cal.toml").write_text("")
+    f = tmp_path / "c.toml"
+    f.write_text('[coil]\ncalibration_file = "cal.toml"\n[recording]\ndirectory = "rec"\n')
+    cfg = load_config(f)
+    assert cfg.coil.calibration_file == str(tmp_path / "cal.toml")
+    assert cfg.recording.directory == str(tmp_path / "rec")
+
+
+@pytest.mark.parametrize("path", [None, REPO / "config" / "hardware-example.toml"])
+def test_dump_reads_back_to_the_same_configuration(path):
+    cfg = load_config(path)
+    again = loads(C.dumps(cfg), file="dump.toml")
+    assert again == cfg
+
+
+def test_dids_accept_label_hex_and_toml_integers():
+    cfg = loads(
+        '[devices]\nsource_did = 0x00300100\n[devices.segments]\n"0x00300101" = "a"\n"300102" = "b"\n'
+    )
+    assert cfg.devices.source_did == 0x00300100
+    assert dict(cfg.devices.segments) == {0x00300101: "a", 0x00300102: "b"}
+
+
+class Color(enum.Enum):
+    RED = 1
+    GREEN = 2
+
+
+@dataclass(frozen=True)
+class Inner:
+    gain: float
+    names: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Outer:
+    inner: Inner
+    color: Color = Color.RED
+    limit: int | None = None
+    pair: tuple[int, str] = (0, "")
+    kind: Literal["a", "b"] = "a"
+
+
+def test_generic_loader_on_a_foreign_dataclass():
+    got = from_table(
+        Outer,
+        {"inner": {"gain": 2, "names": ["x"]}, "color": "green", "limit": 3, "pair": [1, "q"], "kind": "b"},
+        file="f.toml", key_prefix="filter",
+    )
+    assert got == Outer(Inner(2.0, ["x"]), Color.GREEN, 3, (1, "q"), "b")
+    assert isinstance(got.inner.gain, float)
+    with pytest.raises(ConfigError, match=r"^f\.toml: filter\.inner\.gain: missing \(this key is required"):
+        from_table(Outer, {"inner": {}}, file="f.toml", key_prefix="filter")
+    with pytest.raises(ConfigError, match=r'^f\.toml: filter\.color: expected one of "red", "green", got'):
+        from_table(Outer, {"inner": {"gain": 1}, "color": "blue"}, file="f.toml", key_prefix="filter")
+    with pytest.raises(ConfigError, match=r"^f\.toml: filter\.limit: expected an integer, got \"many\"$"):
+        from_table(Outer, {"inner": {"gain": 1}, "limit": "many"}, file="f.toml", key_prefix="filter")
+    with pytest.raises(ConfigError, match=r"^f\.toml: filter\.inner\.names\[0\]: expected a string, got 1$"):
+        from_table(Outer, {"inner": {"gain": 1, "names": [1]}}, file="f.toml", key_prefix="filter")
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "tracker", "config", *args],
+        capture_output=True, text=True, timeout=60, cwd=REPO,
+    )
+
+
+def test_cli_exit_78_with_one_line(tmp_path):
+    bad = tmp_path / "config.toml"
+    bad.write_text('[devices]\nbaud = "fast"\n')
+    r = _cli("--check", str(bad))
+    assert r.returncode == 78
+    assert r.stderr.strip().splitlines() == [f'tracker: {bad}: devices.baud: expected an integer, got "fast"']
+    assert r.stdout == ""
+    ok = _cli("--dump")
+    assert ok.returncode == 0
+    assert loads(ok.stdout) == load_config()

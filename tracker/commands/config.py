@@ -1,0 +1,32 @@
+"""``tracker config``: validate a configuration file and print the effective configuration."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tracker.config import ConfigError, dumps, load_config
+
+NAME = "config"
+HELP = "validate a configuration file (exit 78 on errors) and print the effective configuration"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--check", metavar="FILE", default=None, help="the file to validate (default: the embedded default)"
+    )
+    parser.add_argument("--dump", action="store_true", help="print the effective configuration as TOML")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.check)
+    except ConfigError as exc:
+        print(f"tracker: {exc}", file=sys.stderr)
+        return exc.exit_status
+    if args.dump:
+        sys.stdout.write(dumps(cfg))
+    else:
+        print(f"{cfg.source}: OK ({len(cfg.segment_names)} segments: {', '.join(cfg.segment_names)}; "
+              f"{'simulated' if cfg.simulated else 'real'} devices)")
+    return 0
