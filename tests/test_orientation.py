@@ -1,0 +1,184 @@
+"""The per-IMU orientation estimator: frames, coil gating, batch = streaming, BROAD accuracy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tracker.orientation import (
+    ROT_GLOBAL_ENU,
+    OrientationEstimator,
+    OrientationOptions,
+    estimate,
+    quat_enu_from_global,
+    quat_global_from_enu,
+    usable_mag_mask,
+)
+
+RATE_HZ = 120.0
+G = 9.81
+DIP_DEG = 67.3  # Enschede
+B_EARTH_G = np.array([math.cos(math.radians(DIP_DEG)), 0.0, -math.sin(math.radians(DIP_DEG))])  # |B| = 1
+
+
+def static_inputs(R_global_sensor: Rotation, n: int, b_global: np.ndarray = B_EARTH_G):
+    """Exact readings of a motionless IMU: specific force +g up, earth field, both in the sensor frame."""
+    R_sg = R_global_sensor.inv()
+    acc = np.tile(R_sg.apply([0.0, 0.0, G]), (n, 1))
+    mag = np.tile(R_sg.apply(b_global), (n, 1))
+    return np.zeros((n, 3)), acc, mag
+
+
+def angle_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
+    ra = Rotation.from_quat(q_a, scalar_first=True)
+    rb = Rotation.from_quat(q_b, scalar_first=True)
+    return math.degrees((ra * rb.inv()).magnitude())
+
+
+def heading_deg(q: np.ndarray) -> float:
+    """Heading of the sensor's x axis in G, degrees from north toward west."""
+    x_g = Rotation.from_quat(q, scalar_first=True).apply([1.0, 0.0, 0.0])
+    return math.degrees(math.atan2(x_g[1], x_g[0]))
+
+
+def test_frame_conversion_matches_scipy():
+    r = Rotation.random(20, random_state=3)
+    q_enu = r.as_quat(scalar_first=True)
+    expect = (ROT_GLOBAL_ENU * r).as_quat(scalar_first=True)
+    np.testing.assert_allclose(quat_global_from_enu(q_enu), expect, atol=1e-15)
+    np.testing.assert_allclose(quat_enu_from_global(quat_global_from_enu(q_enu)), q_enu, atol=1e-15)
+    # ENU's x axis (east) is our -Y (west is +Y), ENU's y (north) our +X
+    np.testing.assert_allclose(ROT_GLOBAL_ENU.apply([1.0, 0.0, 0.0]), [0.0, -1.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(ROT_GLOBAL_ENU.apply([0.0, 1.0, 0.0]), [1.0, 0.0, 0.0], atol=1e-15)
+
+
+def test_static_north_up_is_identity():
+    gyr, acc, mag = static_inputs(Rotation.identity(), 600)
+    q = estimate(gyr, acc, mag, RATE_HZ)
+    assert angle_deg(q[-1], np.array([1.0, 0.0, 0.0, 0.0])) < 0.01
+
+
+@pytest.mark.parametrize("yaw_deg", [90.0, -135.0])
+def test_static_tilted_and_turned(yaw_deg):
+    """x axis pointing west (yaw +90 about up) must give heading +90: the Y-west convention."""
+    R = Rotation.from_euler("ZYX", [yaw_deg, 20.0, -10.0], degrees=True)
+    gyr, acc, mag = static_inputs(R, 1200)
+    q = estimate(gyr, acc, mag, RATE_HZ)
+    assert angle_deg(q[-1], R.as_quat(scalar_first=True)) < 0.05
+    x_g = R.apply([1.0, 0.0, 0.0])
+    assert heading_deg(q[-1]) == pytest.approx(math.degrees(math.atan2(x_g[1], x_g[0])), abs=0.05)
+
+
+def test_usable_mask_holdoff():
+    valid = np.array([1, 1, 0, 0, 1, 1, 1, 1, 0, 1, 1, 1], dtype=bool)
+    np.testing.assert_array_equal(usable_mag_mask(valid, 0), valid)
+    expect = np.array([1, 1, 0, 0, 0, 0, 1, 1, 0, 0, 0, 1], dtype=bool)
+    np.testing.assert_array_equal(usable_mag_mask(valid, 2), expect)
+
+
+def coil_schedule_inputs(n: int, coil_earth_units: float = 3.0):
+    """A static IMU facing north; every 72 samples three 7-sample 'pulses' add a field (in units of the
+    earth field) pointing west: were it used, the heading would swing toward it."""
+    gyr, acc, mag = static_inputs(Rotation.identity(), n)
+    on = np.zeros(n, dtype=bool)
+    for start in range(30, n, 72):
+        for j in range(3):
+            on[start + 12 * j : start + 12 * j + 7] = True
+    coil = np.array([0.0, coil_earth_units, 0.0])
+    mag = mag + np.where(on[:, None], coil, 0.0)
+    return gyr, acc, mag, on
+
+
+def test_coil_field_gated_out():
+    n = 2400
+    gyr, acc, mag, on = coil_schedule_inputs(n)
+    q_gated = estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on)
+    assert max(abs(heading_deg(q)) for q in q_gated[::10]) < 0.01
+    # the same data without the gate: the coil field does pull the heading (the test can fail)
+    q_open = estimate(gyr, acc, mag, RATE_HZ)
+    assert max(abs(heading_deg(q)) for q in q_open[::10]) > 1.0
+
+
+def test_holdoff_covers_decaying_field():
+    """After switch-off the magnetometer's 10 Hz front end still shows the coil field, decaying with a
+    16 ms time constant: the default 80 ms hold-off keeps it out, no hold-off lets it in. Coil field as
+    strong as the earth's (a sensor about 12 cm from the source)."""
+    n = 2400
+    gyr, acc, mag, on = coil_schedule_inputs(n, 1.0)
+    tail = np.zeros(n)
+    k_off = np.flatnonzero(on[:-1] & ~on[1:]) + 1
+    for k in k_off:
+        j = np.arange(k, min(k + 30, n))
+        tail[j] = np.exp(-(j - k + 1) / RATE_HZ / 0.016)
+    mag = mag + tail[:, None] * np.array([0.0, 1.0, 0.0])
+    q = estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on)
+    assert max(abs(heading_deg(x)) for x in q[::10]) < 0.05
+    q0 = estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=OrientationOptions(mag_holdoff_s=0.0))
+    assert max(abs(heading_deg(x)) for x in q0[::10]) > 1.0
+
+
+def test_streaming_equals_batch_bit_for_bit():
+    rng = np.random.default_rng(7)
+    n = 1500
+    gyr = rng.normal(0.0, 0.5, (n, 3))
+    acc = np.array([0.0, 0.0, G]) + rng.normal(0.0, 0.3, (n, 3))
+    mag = B_EARTH_G + rng.normal(0.0, 0.02, (n, 3))
+    valid = (np.arange(n) % 72) > 25
+    opts = OrientationOptions(earth_field_norm=1.0, earth_field_dip_deg=DIP_DEG)
+    q_batch = estimate(gyr, acc, mag, RATE_HZ, mag_valid=valid, options=opts)
+    est = OrientationEstimator(RATE_HZ, opts)
+    q_stream = np.array([est.update(gyr[k], acc[k], mag[k], bool(valid[k])) for k in range(n)])
+    assert np.array_equal(q_batch, q_stream)
+
+
+def test_known_earth_field_flags_disturbance():
+    opts = OrientationOptions(earth_field_norm=1.0, earth_field_dip_deg=DIP_DEG)
+    est = OrientationEstimator(RATE_HZ, opts)
+    assert est.mag_reference == pytest.approx((1.0, DIP_DEG))
+    gyr, acc, mag = static_inputs(Rotation.identity(), 240)
+    for k in range(240):
+        est.update(gyr[k], acc[k], mag[k])
+    assert not est.mag_disturbed
+    for k in range(60):  # 1.5 x the earth field: a nearby magnet
+        est.update(gyr[k], acc[k], 1.5 * mag[k])
+    assert est.mag_disturbed
+
+
+def test_refuses_nan_and_bad_shapes():
+    est = OrientationEstimator(RATE_HZ)
+    before = est.quat_global_sensor.copy()
+    with pytest.raises(ValueError, match="not finite"):
+        est.update(np.array([np.nan, 0.0, 0.0]), np.array([0.0, 0.0, G]), None)
+    assert np.array_equal(est.quat_global_sensor, before)
+    # a NaN magnetometer row is only skipped
+    est.update(np.zeros(3), np.array([0.0, 0.0, G]), np.array([np.nan, 0.0, 0.0]))
+    assert not est.mag_used
+    gyr, acc, mag = static_inputs(Rotation.identity(), 10)
+    acc[4, 1] = np.inf
+    with pytest.raises(ValueError, match="acc row 4"):
+        estimate(gyr, acc, mag, RATE_HZ)
+    with pytest.raises(ValueError, match="shape"):
+        estimate(gyr, acc[:5], mag, RATE_HZ)
+    with pytest.raises(ValueError, match="earth_field"):
+        OrientationEstimator(RATE_HZ, OrientationOptions(earth_field_norm=1.0))
+
+
+def test_broad_matches_vqf(broad_dir, tmp_path):
+    """`tracker eval-orientation` on the six trials: ours equals plain VQF within 0.1 deg, and the
+    errors are those of a working estimator (the published VQF mean over the dataset is 2.3 deg)."""
+    import json
+
+    from tracker.cli import main
+
+    out = tmp_path / "broad.json"
+    assert main(["eval-orientation", "--data", str(broad_dir), "--json", str(out)]) == 0
+    payload = json.loads(out.read_text())
+    assert len(payload["trials"]) == 6
+    for trial in payload["trials"]:
+        assert trial["max_difference_deg"] < 0.1
+        assert trial["ours"]["total_deg"] < 5.0
+        assert trial["ours"]["inclination_deg"] < 1.5
+    assert payload["mean_total_deg"]["ours"] < 2.5

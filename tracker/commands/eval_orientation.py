@@ -1,0 +1,56 @@
+"""``tracker eval-orientation``: the orientation estimator on the BROAD trials, next to plain VQF."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+NAME = "eval-orientation"
+HELP = "RMSE of the per-IMU orientation estimator on the BROAD trials, next to plain VQF (deg)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from tracker.evaluation.broad import DEFAULT_BROAD_DIR
+
+    parser.add_argument("--data", type=Path, default=DEFAULT_BROAD_DIR, help="BROAD folder (holds data_mat/)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
+
+
+def main(args: argparse.Namespace) -> int:
+    from tracker.evaluation.broad import TOLERANCE_DEG, evaluate
+
+    try:
+        results = evaluate(args.data)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"eval-orientation: {exc}", file=sys.stderr)
+        return 2
+    cols = f"{'total':>7} {'heading':>8} {'incl':>6}"
+    head = f"{'trial (RMSE, deg)':<40} ours {cols} | vqf {cols}"
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        o, v = r.ours, r.vqf
+        print(
+            f"{r.trial:<40}      {o.total_deg:>7.3f} {o.heading_deg:>8.3f} {o.inclination_deg:>6.3f} | "
+            f"    {v.total_deg:>7.3f} {v.heading_deg:>8.3f} {v.inclination_deg:>6.3f}"
+        )
+    n = len(results)
+    mean_ours = sum(r.ours.total_deg for r in results) / n
+    mean_vqf = sum(r.vqf.total_deg for r in results) / n
+    worst = max(r.max_difference_deg for r in results)
+    ok = worst <= TOLERANCE_DEG
+    print(f"mean total RMSE: ours {mean_ours:.3f} deg, vqf {mean_vqf:.3f} deg over {n} trials (deg)")
+    verdict = "within" if ok else "OUTSIDE"
+    print(f"largest difference ours - vqf: {worst:.2e} deg ({verdict} {TOLERANCE_DEG} deg)")
+    if args.json is not None:
+        payload = {
+            "metric": "BROAD RMSE over movement samples, deg (total, heading, inclination)",
+            "tolerance_deg": TOLERANCE_DEG,
+            "trials": [r.as_dict() for r in results],
+            "mean_total_deg": {"ours": mean_ours, "vqf": mean_vqf},
+            "within_tolerance": ok,
+        }
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+    return 0 if ok else 1

@@ -1,0 +1,257 @@
+"""Per-IMU orientation (the paper's Xi for a remote MTx, Phi for the source MTx) from gyr, acc and mag.
+
+The estimator is VQF (Laidig & Seel 2023, PyPI ``vqf``, C++ core): the best published result on the
+BROAD benchmark, with rest/motion gyroscope bias estimation and magnetic disturbance rejection. This
+module only adds what the tracker needs around it:
+
+- Frames at the boundary. VQF's earth frame E is East-North-Up (x = magnetic east). Ours, G, is
+  X north, Y west, Z up. A vector's coordinates convert as v_G = R_GE v_E with
+  R_GE = Rz(-90 deg): E's x (east) is G's -Y, E's y (north) is G's +X, E's z is G's z. Hence
+  q_GS = q_GE * q_ES, quaternions (w, x, y, z), sensor-to-global.
+- Coil gating. While a coil of the body-worn source is on, the magnetometer measures the coil's field
+  as well as the earth's, and after switch-off its ~10 Hz front end (time constant ~16 ms) still
+  decays. Those samples must not reach the heading correction: the caller says per sample whether the
+  magnetometer is free of coil field (``mag_valid``), and the estimator also skips the
+  ``mag_holdoff_s`` after every invalid sample. Skipped samples go to VQF as [0, 0, 0], which VQF
+  itself defines as "no magnetometer sample" (it then runs gyr + acc only).
+- The expected earth field. If the configured norm and dip are given, VQF's disturbance detector starts
+  with them as its reference (instead of learning one after ``magNewFirstTime``), so a distorted field
+  (norm off by more than ``mag_norm_rel_threshold`` or dip by more than ``mag_dip_threshold_deg``) is
+  rejected from the first second on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from vqf import VQF
+
+# q_GE: rotation from VQF's ENU earth frame to our north-west-up frame, (w, x, y, z): -90 deg about z.
+QUAT_GLOBAL_ENU = np.array([math.sqrt(0.5), 0.0, 0.0, -math.sqrt(0.5)])
+ROT_GLOBAL_ENU = Rotation.from_quat(QUAT_GLOBAL_ENU, scalar_first=True)
+
+
+@dataclass(frozen=True, slots=True)
+class OrientationOptions:
+    """Settings of the per-IMU estimator. Defaults are VQF's own defaults plus the coil gating."""
+
+    mag_holdoff_s: float = 0.08  # magnetometer ignored this long after a coil-on sample (5 time constants)
+    earth_field_norm: float | None = None  # expected |B_earth| in the magnetometer's unit; None: learn it
+    earth_field_dip_deg: float | None = None  # expected inclination, positive downward (Enschede: 67.3)
+    mag_dist_rejection: bool = True  # VQF's magnetic disturbance detection and rejection
+    mag_norm_rel_threshold: float = 0.1  # disturbance if | |B| - norm_ref | > this * norm_ref
+    mag_dip_threshold_deg: float = 10.0  # disturbance if |dip - dip_ref| > this
+    tau_acc_s: float = 3.0  # VQF's inclination correction time constant
+    tau_mag_s: float = 9.0  # VQF's heading correction time constant
+    rest_bias_estimation: bool = True  # gyroscope bias estimated at rest
+    motion_bias_estimation: bool = True  # ... and during motion
+    vqf_params: dict[str, float | bool] = field(default_factory=dict)  # any further VQF parameter by name
+
+    def validate(self) -> None:
+        if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
+            raise ValueError(f"orientation options: mag_holdoff_s must be >= 0 s, got {self.mag_holdoff_s}")
+        if (self.earth_field_norm is None) != (self.earth_field_dip_deg is None):
+            raise ValueError(
+                "orientation options: give both earth_field_norm and earth_field_dip_deg, or neither"
+            )
+        if self.earth_field_norm is not None and not self.earth_field_norm > 0:
+            raise ValueError(
+                f"orientation options: earth_field_norm must be > 0, got {self.earth_field_norm}"
+            )
+        if self.earth_field_dip_deg is not None and not -90.0 <= self.earth_field_dip_deg <= 90.0:
+            raise ValueError(
+                "orientation options: earth_field_dip_deg must lie in [-90, 90], "
+                f"got {self.earth_field_dip_deg}"
+            )
+        for name, value in (("tau_acc_s", self.tau_acc_s), ("tau_mag_s", self.tau_mag_s)):
+            if not value > 0:
+                raise ValueError(f"orientation options: {name} must be > 0 s, got {value}")
+
+    def vqf_kwargs(self) -> dict[str, float | bool]:
+        kwargs: dict[str, float | bool] = {
+            "tauAcc": self.tau_acc_s,
+            "tauMag": self.tau_mag_s,
+            "magDistRejectionEnabled": self.mag_dist_rejection,
+            "magNormTh": self.mag_norm_rel_threshold,
+            "magDipTh": self.mag_dip_threshold_deg,
+            "restBiasEstEnabled": self.rest_bias_estimation,
+            "motionBiasEstEnabled": self.motion_bias_estimation,
+        }
+        kwargs.update(self.vqf_params)
+        return kwargs
+
+
+# Left multiplication by q_GE = c (1, 0, 0, -1), c = sqrt(1/2), written out (Hamilton product):
+#   q_GE * (w, x, y, z) = c * (w + z, x + y, y - x, z - w)
+# (the test checks it against scipy). Elementwise, so one row and a batch round identically, and the
+# per-sample cost stays at a few additions (the daemon runs one per MTx per sample).
+_C = math.sqrt(0.5)
+
+
+def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
+    """(N, 4) or (4,) sensor-to-ENU quaternions (w, x, y, z) -> sensor-to-G (north, west, up)."""
+    q = np.asarray(quat_enu_sensor, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return _C * np.stack((w + z, x + y, y - x, z - w), axis=-1)
+
+
+def quat_enu_from_global(quat_global_sensor: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`quat_global_from_enu`: q_EG * q = c * (w - z, x - y, x + y, w + z)."""
+    q = np.asarray(quat_global_sensor, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return _C * np.stack((w - z, x - y, x + y, w + z), axis=-1)
+
+
+def _make_vqf(rate_hz: float, options: OrientationOptions) -> VQF:
+    if not (math.isfinite(rate_hz) and rate_hz > 0):
+        raise ValueError(f"orientation: rate_hz must be a positive number, got {rate_hz}")
+    options.validate()
+    try:
+        vqf = VQF(1.0 / rate_hz, **options.vqf_kwargs())
+    except TypeError as exc:  # an unknown name in vqf_params
+        raise ValueError(f"orientation options: bad VQF parameter in vqf_params: {exc}") from None
+    if options.earth_field_norm is not None:
+        # VQF's dip is -asin(B_up / |B|) in radians: positive for a field pointing down (north hemisphere).
+        vqf.setMagRef(float(options.earth_field_norm), math.radians(float(options.earth_field_dip_deg)))
+    return vqf
+
+
+def holdoff_samples(rate_hz: float, holdoff_s: float) -> int:
+    """Whole samples after an invalid one during which the magnetometer stays ignored."""
+    return int(math.ceil(holdoff_s * rate_hz - 1e-9))
+
+
+def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
+    """Sample k may use its magnetometer iff samples k-holdoff .. k are all valid.
+
+    Vectorised: index of the last invalid sample at or before k (running maximum), then distance > holdoff.
+    """
+    valid = np.asarray(mag_valid, dtype=bool)
+    idx = np.arange(valid.size)
+    last_invalid = np.maximum.accumulate(np.where(valid, -(holdoff + 1), idx))
+    return (idx - last_invalid) > holdoff
+
+
+def _check_rows(name: str, arr: np.ndarray, n: int | None) -> np.ndarray:
+    a = np.ascontiguousarray(arr, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3 or (n is not None and a.shape[0] != n):
+        want = f"({n}, 3)" if n is not None else "(N, 3)"
+        raise ValueError(f"orientation.estimate: {name} must have shape {want}, got {a.shape}")
+    return a
+
+
+def estimate(
+    gyr: np.ndarray,
+    acc: np.ndarray,
+    mag: np.ndarray | None,
+    rate_hz: float,
+    *,
+    mag_valid: np.ndarray | None = None,
+    options: OrientationOptions | None = None,
+) -> np.ndarray:
+    """Batch orientation: (N, 3) gyr rad/s, acc m/s^2, mag any unit (or None: 6D) -> (N, 4) q_GS (w,x,y,z).
+
+    ``mag_valid`` (N,) bool: False while a coil is on (the hold-off follows). Rows of mag that are not
+    finite are skipped too (a missing sample, no hold-off). gyr and acc must be finite: a NaN would
+    poison the filter for good, so it is refused with the row named.
+    """
+    options = options or OrientationOptions()
+    gyr_a = _check_rows("gyr", gyr, None)
+    n = gyr_a.shape[0]
+    acc_a = _check_rows("acc", acc, n)
+    for name, a in (("gyr", gyr_a), ("acc", acc_a)):
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            raise ValueError(f"orientation.estimate: {name} row {int(np.argmax(bad))} is not finite")
+    vqf = _make_vqf(rate_hz, options)
+    if mag is None:
+        return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a)["quat6D"])
+    mag_a = _check_rows("mag", mag, n).copy()
+    use = np.isfinite(mag_a).all(axis=1)
+    if mag_valid is not None:
+        valid = np.asarray(mag_valid, dtype=bool)
+        if valid.shape != (n,):
+            raise ValueError(f"orientation.estimate: mag_valid must have shape ({n},), got {valid.shape}")
+        use &= usable_mag_mask(valid, holdoff_samples(rate_hz, options.mag_holdoff_s))
+    mag_a[~use] = 0.0  # VQF's own "no magnetometer sample" marker
+    return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a, mag_a)["quat9D"])
+
+
+class OrientationEstimator:
+    """Streaming form of :func:`estimate` for the daemon: one :meth:`update` per IMU sample.
+
+    Feeding the same samples gives the same quaternions as :func:`estimate`, bit for bit (same VQF core,
+    same gating).
+    """
+
+    def __init__(self, rate_hz: float, options: OrientationOptions | None = None) -> None:
+        self.options = options or OrientationOptions()
+        self.rate_hz = float(rate_hz)
+        self._vqf = _make_vqf(self.rate_hz, self.options)
+        self._holdoff = holdoff_samples(self.rate_hz, self.options.mag_holdoff_s)
+        self._since_invalid = self._holdoff + 1  # samples since the last coil-on sample
+        self._mag_used = False
+        self._zero = np.zeros(3)
+
+    def update(
+        self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
+    ) -> np.ndarray:
+        """One sample in, q_GS (w, x, y, z) out. Non-finite gyr/acc raise ValueError, state untouched."""
+        g = np.ascontiguousarray(gyr, dtype=np.float64)
+        a = np.ascontiguousarray(acc, dtype=np.float64)
+        if g.shape != (3,) or a.shape != (3,):
+            raise ValueError(
+                f"OrientationEstimator.update: gyr and acc must be (3,), got {g.shape}, {a.shape}"
+            )
+        if not (np.isfinite(g).all() and np.isfinite(a).all()):
+            raise ValueError(f"OrientationEstimator.update: gyr {g} or acc {a} is not finite")
+        if mag_valid:
+            self._since_invalid += 1
+        else:
+            self._since_invalid = 0
+        use = False
+        m = self._zero
+        if mag is not None:
+            m = np.ascontiguousarray(mag, dtype=np.float64)
+            if m.shape != (3,):
+                raise ValueError(f"OrientationEstimator.update: mag must be (3,), got {m.shape}")
+            use = self._since_invalid > self._holdoff and bool(np.isfinite(m).all())
+        self._mag_used = use
+        self._vqf.update(g, a, m if use else self._zero)
+        return self.quat_global_sensor
+
+    @property
+    def quat_global_sensor(self) -> np.ndarray:
+        """Current 9D estimate (6D heading drift stays if the magnetometer was never usable)."""
+        return quat_global_from_enu(self._vqf.getQuat9D())
+
+    @property
+    def mag_used(self) -> bool:
+        """Whether the last sample's magnetometer reached the heading correction."""
+        return self._mag_used
+
+    @property
+    def gyr_bias_radps(self) -> np.ndarray:
+        """VQF's gyroscope bias estimate, sensor frame."""
+        return np.asarray(self._vqf.getBiasEstimate()[0], dtype=float)
+
+    @property
+    def gyr_bias_sigma_radps(self) -> float:
+        return float(self._vqf.getBiasEstimate()[1])
+
+    @property
+    def rest_detected(self) -> bool:
+        return bool(self._vqf.getRestDetected())
+
+    @property
+    def mag_disturbed(self) -> bool:
+        """VQF's verdict that the earth-field norm or dip is off (the pose's COMPASS_DISTURBED)."""
+        return bool(self._vqf.getMagDistDetected())
+
+    @property
+    def mag_reference(self) -> tuple[float, float]:
+        """The accepted earth-field reference: (norm in the magnetometer's unit, dip in degrees)."""
+        return float(self._vqf.getMagRefNorm()), math.degrees(float(self._vqf.getMagRefDip()))
