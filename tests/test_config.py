@@ -34,49 +34,81 @@ def _err(text: str) -> str:
         ("[device]\nbaud = 115200\n", "config.toml: device: unknown section (known sections: devices,"),
         ("[coil.schedule]\npulse = 0.06\n", "config.toml: coil.schedule.pulse: unknown key"),
         ('[coil.schedule]\norder = ["X", "W"]\n', 'config.toml: coil.schedule.order[1]: expected one of "X"'),
-        ("[coil.schedule]\ncurrent_a = [1.0, 1.0]\n",
-         "config.toml: coil.schedule.current_a: expected an array of 3, got an array of 2"),
-        ('[coil.schedule]\ncurrent_a = [1.0, "a", 1.0]\n',
-         'config.toml: coil.schedule.current_a[1]: expected a number, got "a"'),
-        ("[coil.schedule]\ncurrent_a = [1.0, 2.0, 1.0]\n",
-         "config.toml: coil.schedule: current_a [1.0, 2.0, 1.0]"),
+        (
+            "[coil.schedule]\ncurrent_a = [1.0, 1.0]\n",
+            "config.toml: coil.schedule.current_a: expected an array of 3, got an array of 2",
+        ),
+        (
+            '[coil.schedule]\ncurrent_a = [1.0, "a", 1.0]\n',
+            'config.toml: coil.schedule.current_a[1]: expected a number, got "a"',
+        ),
+        (
+            "[coil.schedule]\ncurrent_a = [1.0, 2.0, 1.0]\n",
+            "config.toml: coil.schedule: current_a [1.0, 2.0, 1.0]",
+        ),
         ("[coil]\nschedule = 3\n", "config.toml: coil.schedule: expected a table, got 3"),
         ('[zenoh]\nmode = "server"\n', 'config.toml: zenoh.mode: expected one of "router", "peer", "client"'),
         ('[zenoh]\nlisten = "tcp/127.0.0.1:7447"\n', "config.toml: zenoh.listen: expected an array"),
         ('[zenoh]\nlisten = ["127.0.0.1:7447"]\n', "config.toml: zenoh: listen endpoint '127.0.0.1:7447'"),
         ('[zenoh]\nsubject = "a/b"\n', "config.toml: zenoh: subject 'a/b' must be letters"),
         ('[zenoh]\nprefix = "wear*"\n', "config.toml: zenoh: prefix 'wear*' must be"),
-        ('[zenoh]\nmode = "client"\nlisten = []\n',
-         "config.toml: zenoh: mode client needs at least one connect"),
+        (
+            '[zenoh]\nmode = "client"\nlisten = []\n',
+            "config.toml: zenoh: mode client needs at least one connect",
+        ),
         ('[zenoh]\npayload = "xml"\n', 'config.toml: zenoh.payload: expected one of "json", "cdr", "both"'),
         ('[logging]\nlevel = "verbose"\n', 'config.toml: logging.level: expected one of "debug"'),
-        ('[devices]\nsource_did = "xyz"\n', 'config.toml: devices.source_did: expected a device ID'),
-        ('[devices.segments]\n"00300101" = "arm"\n"0030010G" = "leg"\n',
-         "config.toml: devices.segments.0030010G: expected a device ID"),
-        ('[devices.segments]\n"00300101" = 5\n',
-         "config.toml: devices.segments.00300101: expected a string, got 5"),
-        ('[devices.segments]\n"00300101" = "arm"\n"0x00300101" = "leg"\n',
-         "config.toml: devices.segments.0x00300101: duplicate key"),
-        ('[devices.segments]\n"00300101" = "arm"\n"00300102" = "arm"\n',
-         "config.toml: devices: segment names ['arm'] appear twice"),
-        ('[devices.segments]\n"00300101" = "source"\n',
-         "config.toml: devices: segment name 'source' is reserved"),
+        ('[devices]\nsource_did = "xyz"\n', "config.toml: devices.source_did: expected a device ID"),
+        (
+            '[devices.segments]\n"00300101" = "arm"\n"0030010G" = "leg"\n',
+            "config.toml: devices.segments.0030010G: expected a device ID",
+        ),
+        (
+            '[devices.segments]\n"00300101" = 5\n',
+            "config.toml: devices.segments.00300101: expected a string, got 5",
+        ),
+        (
+            '[devices.segments]\n"00300101" = "arm"\n"0x00300101" = "leg"\n',
+            "config.toml: devices.segments.0x00300101: duplicate key",
+        ),
+        (
+            '[devices.segments]\n"00300101" = "arm"\n"00300102" = "arm"\n',
+            "config.toml: devices: segment names ['arm'] appear twice",
+        ),
+        (
+            '[devices.segments]\n"00300101" = "source"\n',
+            "config.toml: devices: segment name 'source' is reserved",
+        ),
         ('[devices]\nsource_did = "00300101"\n', "config.toml: devices: source_did 00300101 is also listed"),
-        ("[devices]\nexpected_mtx = 2\n",
-         "config.toml: devices: expected_mtx 2 is less than the source plus 2"),
+        (
+            "[devices]\nexpected_mtx = 2\n",
+            "config.toml: devices: expected_mtx 2 is less than the source plus 2",
+        ),
         ("[devices]\nbaud = 12345\n", "config.toml: devices: baud 12345 is not one the Xbus Master supports"),
-        ('[devices]\ntransport = "/dev/ttyUSB0"\n',
-         "config.toml: devices: transport '/dev/ttyUSB0' is not a URL"),
-        ("[coil.schedule]\nperiod_s = 0.2\n",
-         "config.toml: coil.schedule: pulse schedule: 3 pulses of 12 samples"),
-        ("[coil.schedule]\npulse_s = 0.061\n",
-         "config.toml: coil.schedule: pulse + gap of 101 ms is not a whole"),
-        ('[coil]\ntransport = "usb://1209:c011"\n',
-         "config.toml: coil.transport: simulated and real devices"),
-        ('[coil]\ncalibration_file = "/nonexistent/cal.toml"\n',
-         "config.toml: coil.calibration_file: no such file: /nonexistent/cal.toml"),
-        ("[recording]\nrotate_mb = inf\n",
-         "config.toml: recording.rotate_mb: expected a finite number, got inf"),
+        (
+            '[devices]\ntransport = "/dev/ttyUSB0"\n',
+            "config.toml: devices: transport '/dev/ttyUSB0' is not a URL",
+        ),
+        (
+            "[coil.schedule]\nperiod_s = 0.2\n",
+            "config.toml: coil.schedule: pulse schedule: 3 pulses of 12 samples",
+        ),
+        (
+            "[coil.schedule]\npulse_s = 0.061\n",
+            "config.toml: coil.schedule: pulse + gap of 101 ms is not a whole",
+        ),
+        (
+            '[coil]\ntransport = "usb://1209:c011"\n',
+            "config.toml: coil.transport: simulated and real devices",
+        ),
+        (
+            '[coil]\ncalibration_file = "/nonexistent/cal.toml"\n',
+            "config.toml: coil.calibration_file: no such file: /nonexistent/cal.toml",
+        ),
+        (
+            "[recording]\nrotate_mb = inf\n",
+            "config.toml: recording.rotate_mb: expected a finite number, got inf",
+        ),
         ("[devices\nbaud = 1\n", "config.toml: invalid TOML: "),
         ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
     ],
@@ -158,7 +190,8 @@ def test_generic_loader_on_a_foreign_dataclass():
     got = from_table(
         Outer,
         {"inner": {"gain": 2, "names": ["x"]}, "color": "green", "limit": 3, "pair": [1, "q"], "kind": "b"},
-        file="f.toml", key_prefix="filter",
+        file="f.toml",
+        key_prefix="filter",
     )
     assert got == Outer(Inner(2.0, ["x"]), Color.GREEN, 3, (1, "q"), "b")
     assert isinstance(got.inner.gain, float)
@@ -175,7 +208,10 @@ def test_generic_loader_on_a_foreign_dataclass():
 def _cli(*args):
     return subprocess.run(
         [sys.executable, "-m", "tracker", "config", *args],
-        capture_output=True, text=True, timeout=60, cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
     )
 
 

@@ -252,7 +252,9 @@ def _check_chunk(what: str, text: str) -> None:
 
 def _check_transport(url: str) -> None:
     if not re.fullmatch(r"[a-z][a-z0-9+]*://.*", url):
-        raise ValueError(f"transport {url!r} is not a URL like sim://, serial:///dev/ttyUSB0 or usb://1209:c011")
+        raise ValueError(
+            f"transport {url!r} is not a URL like sim://, serial:///dev/ttyUSB0 or usb://1209:c011"
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -454,7 +456,8 @@ def _cross_check(cfg: Config, file: str) -> None:
     sim_dev, sim_coil = cfg.devices.transport.startswith("sim:"), cfg.coil.transport.startswith("sim:")
     if sim_dev != sim_coil:
         raise ConfigError(
-            file, "coil.transport",
+            file,
+            "coil.transport",
             "simulated and real devices cannot be mixed (devices.transport and coil.transport must both "
             "be sim:// or both real)",
         )

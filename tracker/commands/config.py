@@ -27,6 +27,8 @@ def main(args: argparse.Namespace) -> int:
     if args.dump:
         sys.stdout.write(dumps(cfg))
     else:
-        print(f"{cfg.source}: OK ({len(cfg.segment_names)} segments: {', '.join(cfg.segment_names)}; "
-              f"{'simulated' if cfg.simulated else 'real'} devices)")
+        print(
+            f"{cfg.source}: OK ({len(cfg.segment_names)} segments: {', '.join(cfg.segment_names)}; "
+            f"{'simulated' if cfg.simulated else 'real'} devices)"
+        )
     return 0
