@@ -1,0 +1,479 @@
+"""Pulse demodulation: the field of each coil at one sensor, from its magnetometer and gyroscope samples.
+
+The model, per pulse cycle, in the sensor frame at the cycle's reference sample (the gyroscope turns
+every sample into that frame, so the earth field is one constant vector there):
+
+    y_i = Q_i m_i = b + d (t_i - t_ref) + sum_k A_k g_k(t_i) + noise
+
+m_i the magnetometer sample (T), Q_i the rotation sensor(t_i) -> sensor(t_ref) integrated from the
+gyroscope, b the earth field, d an optional linear drift (residual gyro bias, slow disturbances),
+A_k the field of pulse k (the unknowns) and g_k(t) the pulse's shape as the magnetometer sees it: the
+coil current's exponential rise (L/R) passed through the magnetometer's first-order lag (10 Hz, tau
+15.9 ms). Fitting that shape instead of averaging "settled" samples removes the bias a 60 ms pulse
+leaves (1 - exp(-60/15.9) = 97.7 % at the last sample) and the tail of one pulse in the next (8 % at
+40 ms). Used samples: during each pulse from ``settle_s`` after switch-on, and the pulse-off samples
+before the cycle's first pulse and after the last pulse has decayed (the baseline on both sides).
+Linear least squares, one design matrix for the three axes; cov(A_k) = sigma^2 [(X^T X)^-1]_kk I.
+
+Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x = current / I):
+    on:  x = 1 - e^(-s/r),  m y' = x - y, y(0) = 0  ->  y = 1 - (m e^(-s/m) - r e^(-s/r)) / (m - r)
+    off (s' = time since switch-off, x0 = x(D), y0 = y(D)):  x = x0 e^(-s'/r),
+         y = C e^(-s'/r) + (y0 - C) e^(-s'/m),  C = x0 r / (r - m)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import IntFlag
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from drivers.samples import BusSample, PulseEvent, PulseSchedule, ScheduleArmed
+from tracker.magnetic.options import MagneticOptions
+
+
+class PulseFlags(IntFlag):
+    NONE = 0
+    SATURATED = 1  # a sample of the pulse clipped at the magnetometer's range
+    TOO_FEW_SAMPLES = 2  # fewer than options.min_on_samples usable samples during the pulse
+    BASELINE_UNSTABLE = 4  # the earth-field baseline drifted or scattered beyond its limits
+    NONFINITE_INPUT = 8  # NaN / inf samples in the cycle (dropped; informational if enough remain)
+    COIL_FAILED = 16  # the board reported no current (open coil) or a fault for this coil
+    BASELINE_MISSING = 32  # no baseline samples on either side of the cycle
+    BASELINE_ONE_SIDED = 64  # baseline from one side only (no drift term); informational
+    EVENT_MISSING = 128  # the schedule says the coil fired but no PulseEvent came; modelled, not used
+
+
+UNUSABLE_PULSE = (
+    PulseFlags.SATURATED
+    | PulseFlags.TOO_FEW_SAMPLES
+    | PulseFlags.BASELINE_UNSTABLE
+    | PulseFlags.COIL_FAILED
+    | PulseFlags.BASELINE_MISSING
+    | PulseFlags.EVENT_MISSING
+)
+
+
+@dataclass(frozen=True)
+class PulseField:
+    """The field of coil ``coil`` at one sensor during one pulse.
+
+    ``field_T`` is in the sensor frame at sample ``index`` (the sample nearest the pulse's middle;
+    ``time_s`` is the exact middle on the sample clock). ``field_cycle_T`` is the same vector in the
+    sensor frame at the cycle's reference sample ``cycle_index`` (so the three pulses of a cycle share
+    one frame for the 6-DOF fix). ``current_a`` is the board's measured current (0: unknown / open).
+    """
+
+    coil: int
+    cycle: int
+    index: int
+    time_s: float
+    field_T: np.ndarray  # (3,)
+    cov_T2: np.ndarray  # (3, 3)
+    n_used: int
+    flags: PulseFlags = PulseFlags.NONE
+    current_a: float = 0.0
+    field_cycle_T: np.ndarray | None = None
+    cycle_index: int | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not (self.flags & UNUSABLE_PULSE) and bool(np.all(np.isfinite(self.field_T)))
+
+
+def pulse_shape(t_s: np.ndarray, t_on_s: float, duration_s: float, options: MagneticOptions) -> np.ndarray:
+    """g(t): the magnetometer's response to a unit pulse of the coil current (see the module notes)."""
+    t = np.asarray(t_s, dtype=float)
+    m, r = options.mag_lag_tau_s, options.coil_rise_tau_s
+    if m > 0 and r > 0 and abs(m - r) < 1e-6 * m:
+        r = m * (1.0 - 1e-4)  # the equal-tau limit, approached; error O(1e-4 * (s/m)^2 e^(-s/m))
+
+    def exp_neg(s, tau):
+        return np.exp(-np.clip(s, 0.0, None) / tau) if tau > 0 else np.zeros_like(s)
+
+    def rise(s):
+        if m <= 0:
+            return 1.0 - exp_neg(s, r)
+        if r <= 0:
+            return 1.0 - exp_neg(s, m)
+        return 1.0 - (m * exp_neg(s, m) - r * exp_neg(s, r)) / (m - r)
+
+    s = t - t_on_s
+    d = float(duration_s)
+    on = rise(s)
+    x0 = 1.0 - (np.exp(-d / r) if r > 0 else 0.0)
+    y0 = float(rise(np.array(d)))
+    s_off = s - d
+    if m <= 0:
+        off = x0 * exp_neg(s_off, r)
+    elif r <= 0:
+        off = y0 * exp_neg(s_off, m)
+    else:
+        c = x0 * r / (r - m)
+        off = c * exp_neg(s_off, r) + (y0 - c) * exp_neg(s_off, m)
+    return np.where(s < 0, 0.0, np.where(s < d, on, off))
+
+
+def _rotations_to_ref(idx: np.ndarray, gyr: np.ndarray, ref_pos: int, rate_hz: float) -> np.ndarray:
+    """Q_i (n, 3, 3): maps a vector in the sensor frame at sample i into the frame at sample ref_pos.
+
+    Sensor-to-world orientation obeys R' = R [w]x, so over one step R_(i+1) = R_i Exp(w dt), with w the
+    mean of the two rates (trapezoid); then Q_i = R_ref^T R_i.
+    """
+    n = len(idx)
+    dt = np.diff(idx) / rate_hz
+    w = 0.5 * (gyr[1:] + gyr[:-1])
+    steps = Rotation.from_rotvec(w * dt[:, None]).as_matrix() if n > 1 else np.zeros((0, 3, 3))
+    r_abs = np.empty((n, 3, 3))
+    r_abs[0] = np.eye(3)
+    for i in range(1, n):
+        r_abs[i] = r_abs[i - 1] @ steps[i - 1]
+    return np.einsum("ji,njk->nik", r_abs[ref_pos], r_abs)
+
+
+def demodulate_cycle(
+    index: np.ndarray,
+    gyr_radps: np.ndarray,
+    mag_norm: np.ndarray,
+    pulses: Sequence[PulseEvent],
+    options: MagneticOptions | None = None,
+    missing: Sequence[PulseEvent] = (),
+) -> list[PulseField]:
+    """The fields of the pulses of one cycle from one sensor's samples (pure; never raises on bad data).
+
+    ``index`` (n,) sample indices (increasing), ``gyr_radps`` (n, 3), ``mag_norm`` (n, 3) in units of
+    the earth field. ``pulses``: the cycle's PulseEvents. ``missing``: pulses the schedule says fired
+    but no event reported (their shape is modelled so they do not bias the rest; flagged, not used).
+    The samples should span from ``baseline_pre_s`` before the first pulse to ``decay_s +
+    baseline_post_s`` after the last one.
+    """
+    options = options or MagneticOptions()
+    rate = options.rate_hz
+    idx = np.asarray(index, dtype=np.int64).reshape(-1)
+    gyr = np.asarray(gyr_radps, dtype=float).reshape(-1, 3)
+    mag = np.asarray(mag_norm, dtype=float).reshape(-1, 3)
+    n = min(len(idx), len(gyr), len(mag))
+    idx, gyr, mag = idx[:n], gyr[:n], mag[:n]
+    order = np.argsort(idx, kind="stable")
+    idx, gyr, mag = idx[order], gyr[order], mag[order]
+    valid = [p for p in pulses if p.coil in (0, 1, 2) and p.duration_s > 0]
+    valid_missing = [p for p in missing if p.coil in (0, 1, 2) and p.duration_s > 0]
+    events = valid + valid_missing
+    is_missing = [False] * len(valid) + [True] * len(valid_missing)
+    if not events:
+        return []
+    t_on = np.array([p.start_index / rate for p in events])
+    t_off = t_on + np.array([p.duration_s for p in events])
+    t_mid = 0.5 * (t_on + t_off)
+    first_on, last_off = float(t_on.min()), float(t_off.max())
+    cycle_time = 0.5 * (first_on + last_off)
+    common = PulseFlags.NONE
+
+    t = idx / rate
+    finite_mag = np.all(np.isfinite(mag), axis=1)
+    finite_gyr = np.all(np.isfinite(gyr), axis=1)
+    if not (finite_mag.all() and finite_gyr.all()):
+        common |= PulseFlags.NONFINITE_INPUT
+    gyr = np.where(finite_gyr[:, None], gyr, 0.0)
+    mag_clean = np.where(finite_mag[:, None], mag, 0.0)
+    saturated = finite_mag & np.any(np.abs(mag_clean) >= options.saturation_norm, axis=1)
+    good = finite_mag & ~saturated
+
+    def nan_field(p, flags, is_miss, n_used=0):
+        k_mid = int(round((p.start_index / rate + p.duration_s / 2) * rate))
+        return PulseField(
+            p.coil, p.cycle, k_mid, p.start_index / rate + p.duration_s / 2, np.full(3, np.nan),
+            np.full((3, 3), np.nan), n_used, flags | (PulseFlags.EVENT_MISSING if is_miss else 0),
+            float(p.current_a), np.full(3, np.nan), int(round(cycle_time * rate)),
+        )
+
+    # which coils fire: an open coil (no current) contributes nothing and gets no regressor
+    fired = [not (p.current_a <= 0 and not miss) for p, miss in zip(events, is_missing, strict=True)]
+    on_masks = []
+    for p, a, b in zip(events, t_on, t_off, strict=True):
+        mask = (t >= a + options.settle_s - 1e-9) & (t < b - 1e-9)
+        mask &= (idx >= p.start_index) & (idx < p.end_index)
+        on_masks.append(mask)
+    pre = good & (t < first_on - 1e-9) & (t >= first_on - options.baseline_pre_s - 1e-9)
+    post_start = last_off + options.decay_s
+    post = good & (t >= post_start - 1e-9) & (t < post_start + options.baseline_post_s - 1e-9)
+    n_pre, n_post = int(pre.sum()), int(post.sum())
+
+    if n == 0 or (n_pre < options.min_baseline_samples and n_post < options.min_baseline_samples):
+        return [
+            nan_field(p, common | PulseFlags.BASELINE_MISSING | (0 if f else PulseFlags.COIL_FAILED), miss)
+            for p, f, miss in zip(events, fired, is_missing, strict=True)
+        ]
+    drift = options.baseline_drift
+    if n_pre < options.min_baseline_samples or n_post < options.min_baseline_samples:
+        common |= PulseFlags.BASELINE_ONE_SIDED
+        drift = False
+
+    # rotation compensation into the frame of the sample nearest the cycle's middle
+    ref_pos = int(np.argmin(np.abs(t - cycle_time)))
+    if options.rotation_compensation:
+        q_rot = _rotations_to_ref(idx, gyr, ref_pos, rate)
+    else:
+        q_rot = np.broadcast_to(np.eye(3), (n, 3, 3))
+    y = np.einsum("nij,nj->ni", q_rot, mag_clean) * options.earth_field_T
+
+    pulse_flags = []
+    use = pre | post
+    for mask, f in zip(on_masks, fired, strict=True):
+        fl = common
+        if not f:
+            fl |= PulseFlags.COIL_FAILED
+        if np.any(mask & saturated):
+            fl |= PulseFlags.SATURATED
+        sel = mask & good
+        if options.max_on_samples is not None and sel.sum() > options.max_on_samples:
+            keep = np.flatnonzero(sel)[-options.max_on_samples:]
+            sel = np.zeros_like(sel)
+            sel[keep] = True
+        if not (fl & PulseFlags.SATURATED):
+            use |= sel
+        n_on = int(sel.sum())
+        if n_on < options.min_on_samples:
+            fl |= PulseFlags.TOO_FEW_SAMPLES
+        pulse_flags.append((fl, sel))
+
+    cols = [np.ones(n)]
+    names: list = ["b"]
+    if drift:
+        cols.append(t - t[ref_pos])
+        names.append("d")
+    col_of_event: dict[int, int] = {}
+    for j, (p, a, f) in enumerate(zip(events, t_on, fired, strict=True)):
+        if f:
+            col_of_event[j] = len(cols)
+            cols.append(pulse_shape(t, a, p.duration_s, options))
+            names.append(j)
+    x_all = np.stack(cols, axis=1)
+    x = x_all[use]
+    yy = y[use]
+    out: list[PulseField] = []
+    sigma2 = options.mag_noise_T**2
+    with np.errstate(all="ignore"):
+        xtx = x.T @ x
+        # drop columns without support (e.g. a saturated pulse whose samples were all excluded) so
+        # the rest stays determined; those pulses are flagged already
+        support = np.abs(x).sum(axis=0) > 1e-6
+        keep_cols = np.flatnonzero(support)
+        try:
+            xtx_k = xtx[np.ix_(keep_cols, keep_cols)]
+            cov_k = np.linalg.inv(xtx_k)
+            beta_k = cov_k @ (x[:, keep_cols].T @ yy)
+            if not np.all(np.isfinite(beta_k)) or np.linalg.cond(xtx_k) > 1e12:
+                raise np.linalg.LinAlgError("ill-conditioned")
+        except np.linalg.LinAlgError:
+            return [
+                nan_field(p, fl | PulseFlags.TOO_FEW_SAMPLES, miss)
+                for p, (fl, _), miss in zip(events, pulse_flags, is_missing, strict=True)
+            ]
+    beta = np.full((x.shape[1], 3), np.nan)
+    beta[keep_cols] = beta_k
+    var = np.full(x.shape[1], np.nan)
+    var[keep_cols] = np.diag(cov_k) * sigma2
+
+    # baseline stability: the drift across the cycle, and the baseline samples' scatter
+    resid = yy - x[:, keep_cols] @ beta_k
+    base_rows = (pre | post)[use]
+    base_rms = 0.0
+    if base_rows.any():
+        base_rms = float(np.sqrt(np.mean(np.sum(resid[base_rows] ** 2, axis=1) / 3.0)))
+    change = 0.0
+    if drift:
+        span = (post_start + options.baseline_post_s) - (first_on - options.baseline_pre_s)
+        change = float(np.linalg.norm(beta[1]) * span)
+    max_rms_T = options.baseline_max_rms_sigma * options.mag_noise_T
+    if change > options.baseline_max_change_T or base_rms > max_rms_T:
+        common_unstable = PulseFlags.BASELINE_UNSTABLE
+    else:
+        common_unstable = PulseFlags.NONE
+
+    cycle_index = int(idx[ref_pos])
+    for j, (p, (fl, sel), miss) in enumerate(zip(events, pulse_flags, is_missing, strict=True)):
+        fl |= common_unstable
+        if miss:
+            fl |= PulseFlags.EVENT_MISSING
+        col = col_of_event.get(j)
+        if col is None or not np.isfinite(var[col]) or (fl & PulseFlags.TOO_FEW_SAMPLES):
+            out.append(nan_field(p, fl, False, int(sel.sum())))
+            continue
+        a_cyc = beta[col]
+        cov_cyc = np.eye(3) * var[col]
+        pos = int(np.argmin(np.abs(t - t_mid[j])))
+        q_i = q_rot[pos]  # sensor(at pulse) -> sensor(at ref)
+        a_pulse = q_i.T @ a_cyc
+        out.append(
+            PulseField(
+                p.coil, p.cycle, int(idx[pos]), float(t_mid[j]), a_pulse, q_i.T @ cov_cyc @ q_i,
+                int(sel.sum()), fl, float(p.current_a), a_cyc, cycle_index,
+            )
+        )
+    return out
+
+
+def demodulate_pulse(
+    index: np.ndarray,
+    gyr_radps: np.ndarray,
+    mag_norm: np.ndarray,
+    pulse: PulseEvent,
+    options: MagneticOptions | None = None,
+) -> PulseField:
+    """One pulse alone: its samples plus the pulse-off samples on both sides (see demodulate_cycle)."""
+    return demodulate_cycle(index, gyr_radps, mag_norm, [pulse], options)[0]
+
+
+class PulseDemodulator:
+    """Streaming demodulation for one remote sensor: feed samples and pulse events, get PulseFields.
+
+    A cycle is demodulated (all its pulses at once) when its post-pulse baseline has arrived: samples up
+    to ``decay_s + baseline_post_s`` after its last pulse, and either all of its pulses' events, a
+    later cycle's event, or samples a whole cycle past its first pulse. With the schedule known
+    (``arm``), pulses the schedule fired but no event reported are modelled and flagged EVENT_MISSING.
+    Deterministic: the output depends only on the sequence of inputs.
+    """
+
+    def __init__(self, options: MagneticOptions | None = None, pulses_per_cycle: int = 3,
+                 cycle_period_s: float = 0.6) -> None:
+        self.options = options or MagneticOptions()
+        self.options.validate()
+        self.pulses_per_cycle = pulses_per_cycle
+        self.cycle_period_s = cycle_period_s
+        self._idx: list[int] = []
+        self._gyr: list[np.ndarray] = []
+        self._mag: list[np.ndarray] = []
+        self._pending: dict[int, list[PulseEvent]] = {}
+        self._failed_coils: set[int] = set()
+        self._armed: ScheduleArmed | None = None
+        self._done_cycles: set[int] = set()
+        self.last_index: int | None = None
+
+    # ---- inputs --------------------------------------------------------------------------------------
+    def arm(self, armed: ScheduleArmed) -> None:
+        self._armed = armed
+        self.pulses_per_cycle = len(armed.schedule.order)
+        self.cycle_period_s = armed.schedule.period_s
+
+    def coil_failed(self, coil: int, failed: bool = True) -> None:
+        """A coil reported failed (CoilFault): its pulses are flagged COIL_FAILED until cleared."""
+        (self._failed_coils.add if failed else self._failed_coils.discard)(coil)
+
+    def add_bus_sample(self, sample: BusSample, row: int) -> list[PulseField]:
+        return self.add_sample(sample.index, sample.gyr_radps[row], sample.mag_norm[row])
+
+    def add_sample(self, index: int, gyr_radps: np.ndarray, mag_norm: np.ndarray) -> list[PulseField]:
+        index = int(index)
+        if self.last_index is not None and index <= self.last_index:
+            return []  # duplicate or out of order: the clock only goes forward
+        self.last_index = index
+        self._idx.append(index)
+        self._gyr.append(np.asarray(gyr_radps, dtype=float).reshape(3))
+        self._mag.append(np.asarray(mag_norm, dtype=float).reshape(3))
+        return self._emit_ready()
+
+    def add_pulse(self, event: PulseEvent) -> list[PulseField]:
+        if event.cycle in self._done_cycles:
+            return []
+        self._pending.setdefault(int(event.cycle), []).append(event)
+        return self._emit_ready()
+
+    def flush(self) -> list[PulseField]:
+        """End of stream: demodulate every pending cycle with what arrived."""
+        out = []
+        for cycle in sorted(self._pending):
+            out += self._demodulate(cycle)
+        return out
+
+    # ---- internals -----------------------------------------------------------------------------------
+    def _last_off_s(self, events: list[PulseEvent]) -> float:
+        return max(p.start_index / self.options.rate_hz + p.duration_s for p in events)
+
+    def _expected_missing(self, cycle: int, events: list[PulseEvent]) -> list[PulseEvent]:
+        if self._armed is None:
+            return []
+        sched: PulseSchedule = self._armed.schedule
+        have = {p.slot for p in events}
+        out = []
+        for slot, coil in enumerate(sched.order):
+            if slot in have:
+                continue
+            start = sched.pulse_start(self._armed.start_index, cycle, slot)
+            out.append(PulseEvent(coil, cycle, slot, start, start + sched.pulse_samples, sched.pulse_s,
+                                  sched.current_a[coil]))
+        return out
+
+    def _ready(self, cycle: int) -> bool:
+        events = self._pending[cycle]
+        if self.last_index is None:
+            return False
+        o = self.options
+        t_last = self.last_index / o.rate_hz
+        all_events = events + self._expected_missing(cycle, events)
+        end_s = self._last_off_s(all_events) + o.decay_s + o.baseline_post_s
+        if t_last < end_s - 1.5 / o.rate_hz:
+            return False
+        if len(events) >= self.pulses_per_cycle or self._armed is not None:
+            return True
+        later = any(c > cycle for c in self._pending)
+        first_on = min(p.start_index for p in events) / o.rate_hz
+        return later or t_last >= first_on + self.cycle_period_s
+
+    def _emit_ready(self) -> list[PulseField]:
+        out: list[PulseField] = []
+        for cycle in sorted(self._pending):
+            if self._ready(cycle):
+                out += self._demodulate(cycle)
+        self._trim()
+        return out
+
+    def _demodulate(self, cycle: int) -> list[PulseField]:
+        events = self._pending.pop(cycle)
+        self._done_cycles.add(cycle)
+        if len(self._done_cycles) > 64:
+            self._done_cycles = set(sorted(self._done_cycles)[-32:])
+        # one event per coil (a repeated report replaces the earlier one)
+        by_slot: dict[int, PulseEvent] = {}
+        for p in events:
+            by_slot[p.slot] = p
+        events = [by_slot[s] for s in sorted(by_slot)]
+        missing = self._expected_missing(cycle, events)
+        o = self.options
+        lo = min(p.start_index for p in events + missing) - o.baseline_pre_s * o.rate_hz - 1
+        hi = self._last_off_s(events + missing) * o.rate_hz + (o.decay_s + o.baseline_post_s) * o.rate_hz + 1
+        idx = np.asarray(self._idx, dtype=np.int64)
+        sel = (idx >= lo) & (idx <= hi)
+        fields = demodulate_cycle(
+            idx[sel],
+            np.asarray(self._gyr, dtype=float).reshape(-1, 3)[sel],
+            np.asarray(self._mag, dtype=float).reshape(-1, 3)[sel],
+            events,
+            o,
+            missing,
+        )
+        out = []
+        for f in fields:
+            if f.coil in self._failed_coils and not (f.flags & PulseFlags.COIL_FAILED):
+                f = PulseField(f.coil, f.cycle, f.index, f.time_s, f.field_T, f.cov_T2, f.n_used,
+                               f.flags | PulseFlags.COIL_FAILED, f.current_a, f.field_cycle_T, f.cycle_index)
+            out.append(f)
+        return out
+
+    def _trim(self) -> None:
+        """Keep the samples a pending or future cycle can still need (its pre-baseline and more)."""
+        o = self.options
+        if self.last_index is None:
+            return
+        keep_s = 2.0 * self.cycle_period_s + o.baseline_pre_s + o.decay_s + o.baseline_post_s + 0.1
+        lo = self.last_index - keep_s * o.rate_hz
+        if self._pending:
+            lo = min(lo, min(p.start_index for ev in self._pending.values() for p in ev)
+                     - o.baseline_pre_s * o.rate_hz - 2)
+        cut = 0
+        while cut < len(self._idx) and self._idx[cut] < lo:
+            cut += 1
+        if cut:
+            del self._idx[:cut], self._gyr[:cut], self._mag[:cut]

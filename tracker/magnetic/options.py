@@ -1,0 +1,97 @@
+"""Every parameter of the magnetic measurement, with its unit and why it has its default."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class MagneticOptions:
+    # ---- the magnetometer -------------------------------------------------------------------------
+    rate_hz: float = 120.0
+    """Sample rate of the XM (Hz); sample index k is at k / rate_hz on the sample clock."""
+    earth_field_T: float = 48.9e-6
+    """The MTx reports the field in units of the earth field; this converts them to tesla (Enschede
+    2006, IGRF: 48.9 uT; set it to the local total intensity)."""
+    mag_noise_T: float = 50e-9
+    """Magnetometer noise, RMS per axis per sample (T): 0.5 mGauss (reference/magnetic.md sec. 4)."""
+    saturation_norm: float = 1.53
+    """A sample component at or beyond this magnitude (normalised units) is clipped: 75 uT / 48.9 uT."""
+    mag_lag_tau_s: float = 1.0 / (2.0 * math.pi * 10.0)
+    """Time constant of the magnetometer's first-order response (s): 10 Hz bandwidth -> 15.9 ms. The
+    demodulator fits the lagged pulse shape, so unsettled samples do not bias the field; 0 = no lag."""
+    coil_rise_tau_s: float = 0.5e-3
+    """L/R time constant of the coil current (s); the same default as PulseSchedule.currents_at."""
+
+    # ---- which samples are used ---------------------------------------------------------------------
+    settle_s: float = 0.020
+    """Samples earlier than this after switch-on are not used (current rise, lag, timing jitter)."""
+    max_on_samples: int | None = None
+    """Use at most this many settled samples per pulse (the last ones); None = all of them."""
+    min_on_samples: int = 2
+    """Fewer usable samples in a pulse than this -> flagged too few samples, no field."""
+    baseline_pre_s: float = 0.100
+    """Pulse-off samples used before the cycle's first pulse for the earth-field baseline (s)."""
+    baseline_post_s: float = 0.100
+    """Pulse-off samples used after the cycle's last pulse has decayed (s)."""
+    decay_s: float = 0.080
+    """After a switch-off, samples within this time are not baseline (the lag's tail; 5 tau)."""
+    min_baseline_samples: int = 3
+    """At least this many baseline samples on each side of the cycle, else baseline flagged missing."""
+    baseline_drift: bool = True
+    """Fit a linear drift of the baseline over the cycle (residual gyro bias, slow disturbances)."""
+    rotation_compensation: bool = True
+    """Turn every sample into the sensor frame at the pulse's reference instant with the gyroscope."""
+    baseline_max_change_T: float = 1.0e-6
+    """Baseline drift across the cycle larger than this -> baseline unstable (T)."""
+    baseline_max_rms_sigma: float = 5.0
+    """Baseline residual RMS larger than this many mag_noise_T -> baseline unstable."""
+
+    # ---- the 6-DOF solution -----------------------------------------------------------------------
+    coil_model: Literal["loop", "dipole"] = "loop"
+    """Measurement model of the solver's refinement: the exact finite loop or the point dipole."""
+    coil_turns: int = 50
+    coil_radius_m: float = 0.0275
+    nominal_current_a: tuple[float, float, float] = (1.5, 1.5, 1.5)
+    use_measured_current: bool = True
+    """Scale each coil by the board's measured pulse current when it reports one (> 0)."""
+    calibration_file: Path | None = None
+    """JSON of per-coil gains and axes from tracker.magnetic.calibration; None = nominal coils."""
+    hemisphere: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """Source-frame vector into the half-space the sensor is in when no prediction decides (the
+    Polhemus convention); default: above the source."""
+    prediction_sigma_m: float = 0.05
+    """Position uncertainty assumed for a prediction given without covariance (m, per axis)."""
+    prediction_confidence: float = 3.0
+    """A prediction decides the hemisphere when its distance from the hemisphere boundary (the plane
+    through the source normal to the line of sight) exceeds this many sigma."""
+    max_nfev: int = 100
+    """Evaluation limit of the least-squares refinement."""
+    max_residual_nis: float = 1e4
+    """A refined fix whose normalised residual exceeds this is flagged not converged."""
+
+    def validate(self) -> None:
+        checks = {
+            "rate_hz": self.rate_hz > 0,
+            "earth_field_T": self.earth_field_T > 0,
+            "mag_noise_T": self.mag_noise_T > 0,
+            "saturation_norm": self.saturation_norm > 0,
+            "mag_lag_tau_s": self.mag_lag_tau_s >= 0,
+            "coil_rise_tau_s": self.coil_rise_tau_s >= 0,
+            "settle_s": self.settle_s >= 0,
+            "min_on_samples": self.min_on_samples >= 1,
+            "baseline_pre_s": self.baseline_pre_s > 0,
+            "baseline_post_s": self.baseline_post_s > 0,
+            "decay_s": self.decay_s >= 0,
+            "min_baseline_samples": self.min_baseline_samples >= 1,
+            "coil_model": self.coil_model in ("loop", "dipole"),
+            "coil_turns": self.coil_turns > 0,
+            "coil_radius_m": self.coil_radius_m > 0,
+            "hemisphere": sum(h * h for h in self.hemisphere) > 0,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"MagneticOptions: invalid {', '.join(bad)}: {self}")
