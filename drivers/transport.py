@@ -1,0 +1,419 @@
+"""Byte transports opened from a URL, for asyncio, never blocking the event loop.
+
+    serial:///dev/ttyUSB0?baud=460800&stopbits=2   pyserial; 2 stop bits by default (pre-2008 Xsens
+                                                   devices need them), RTS/DTR raised, low latency
+    rfcomm://00:11:22:33:44:55?channel=1           Linux Bluetooth RFCOMM socket
+    tcp://host:port                                e.g. a serial-to-network bridge
+    pty:///dev/pts/3  or a bare path               a tty (the simulated devices) in raw mode
+
+Other modules add schemes with :func:`register_scheme` (``usb://`` for the coil board, replay).
+Reads return whatever has arrived (at least one byte); the end of the stream raises
+:class:`TransportClosed` instead of returning ``b""``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import os
+import socket
+import termios
+import tty
+from collections.abc import Awaitable, Callable
+from urllib.parse import SplitResult, parse_qs, urlsplit
+
+
+class TransportError(OSError):
+    """A transport cannot be opened or used; the message names the URL and what is wrong."""
+
+
+class TransportClosed(TransportError):
+    """The other end hung up (EOF, device unplugged, pty closed)."""
+
+
+class Transport:
+    """A bidirectional byte stream. Subclasses implement the three coroutines."""
+
+    url: str = ""
+
+    async def read(self, max_bytes: int = 4096) -> bytes:
+        raise NotImplementedError
+
+    async def write(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    async def close(self) -> None:
+        raise NotImplementedError
+
+    async def __aenter__(self) -> Transport:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.url}>"
+
+
+# errors that mean the device is gone rather than a bug of ours
+_HANGUP = {errno.EIO, errno.ENXIO, errno.ENODEV, errno.EBADF, errno.EPIPE, errno.ECONNRESET, errno.ESHUTDOWN}
+
+
+class FdTransport(Transport):
+    """A non-blocking file descriptor served by ``loop.add_reader`` / ``add_writer`` (ttys, ptys).
+
+    ``owner`` is closed instead of the bare fd when given (a pyserial ``Serial``).
+    """
+
+    def __init__(self, fd: int, url: str, owner=None) -> None:
+        self.fd = fd
+        self.url = url
+        self._owner = owner
+        self._closed = False
+        os.set_blocking(fd, False)
+
+    def fileno(self) -> int:
+        return self.fd
+
+    async def _wait(self, add, remove) -> None:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        add(self.fd, lambda: fut.done() or fut.set_result(None))
+        try:
+            await fut
+        finally:
+            remove(self.fd)
+
+    async def read(self, max_bytes: int = 4096) -> bytes:
+        loop = asyncio.get_running_loop()
+        while True:
+            if self._closed:
+                raise TransportClosed(f"{self.url}: transport closed")
+            try:
+                data = os.read(self.fd, max_bytes)
+            except BlockingIOError:
+                await self._wait(loop.add_reader, loop.remove_reader)
+                continue
+            except InterruptedError:
+                continue
+            except OSError as e:
+                if e.errno in _HANGUP:
+                    raise TransportClosed(f"{self.url}: device hung up ({e.strerror})") from e
+                raise TransportError(f"{self.url}: read failed: {e}") from e
+            if not data:
+                raise TransportClosed(f"{self.url}: end of stream")
+            return data
+
+    async def write(self, data: bytes) -> None:
+        loop = asyncio.get_running_loop()
+        view = memoryview(data)
+        while view:
+            if self._closed:
+                raise TransportClosed(f"{self.url}: transport closed")
+            try:
+                n = os.write(self.fd, view)
+            except BlockingIOError:
+                await self._wait(loop.add_writer, loop.remove_writer)
+                continue
+            except InterruptedError:
+                continue
+            except OSError as e:
+                if e.errno in _HANGUP:
+                    raise TransportClosed(f"{self.url}: device hung up ({e.strerror})") from e
+                raise TransportError(f"{self.url}: write failed: {e}") from e
+            view = view[n:]
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._owner is not None:
+                self._owner.close()
+            else:
+                os.close(self.fd)
+        except OSError:
+            pass
+
+
+class SocketTransport(Transport):
+    """A connected non-blocking socket (RFCOMM; TCP uses asyncio streams below)."""
+
+    def __init__(self, sock: socket.socket, url: str) -> None:
+        self.sock = sock
+        self.url = url
+        self._closed = False
+
+    async def read(self, max_bytes: int = 4096) -> bytes:
+        if self._closed:
+            raise TransportClosed(f"{self.url}: transport closed")
+        try:
+            data = await asyncio.get_running_loop().sock_recv(self.sock, max_bytes)
+        except OSError as e:
+            raise TransportClosed(f"{self.url}: connection lost ({e})") from e
+        if not data:
+            raise TransportClosed(f"{self.url}: peer closed the connection")
+        return data
+
+    async def write(self, data: bytes) -> None:
+        if self._closed:
+            raise TransportClosed(f"{self.url}: transport closed")
+        try:
+            await asyncio.get_running_loop().sock_sendall(self.sock, data)
+        except OSError as e:
+            raise TransportClosed(f"{self.url}: connection lost ({e})") from e
+
+    async def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.sock.close()
+
+
+class StreamTransport(Transport):
+    """asyncio streams (TCP)."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, url: str) -> None:
+        self._reader = reader
+        self._writer = writer
+        self.url = url
+
+    async def read(self, max_bytes: int = 4096) -> bytes:
+        try:
+            data = await self._reader.read(max_bytes)
+        except OSError as e:
+            raise TransportClosed(f"{self.url}: connection lost ({e})") from e
+        if not data:
+            raise TransportClosed(f"{self.url}: peer closed the connection")
+        return data
+
+    async def write(self, data: bytes) -> None:
+        try:
+            self._writer.write(data)
+            await self._writer.drain()
+        except OSError as e:
+            raise TransportClosed(f"{self.url}: connection lost ({e})") from e
+
+    async def close(self) -> None:
+        self._writer.close()
+        try:
+            await self._writer.wait_closed()
+        except OSError:
+            pass
+
+
+# ---------------------------------------------------------------------------------------------------
+# URL parsing and the scheme registry
+
+Opener = Callable[[str], Awaitable[Transport]]
+_SCHEMES: dict[str, Opener] = {}
+
+
+def register_scheme(scheme: str, opener: Opener) -> None:
+    """Make ``open_transport("<scheme>://...")`` call ``await opener(url)``."""
+    _SCHEMES[scheme.lower()] = opener
+
+
+def registered_schemes() -> tuple[str, ...]:
+    return tuple(sorted(_SCHEMES))
+
+
+def _query(url: str, parts: SplitResult, allowed: dict[str, type]) -> dict:
+    out = {}
+    for key, values in parse_qs(parts.query, keep_blank_values=True, strict_parsing=False).items():
+        if key not in allowed:
+            raise TransportError(f"{url}: unknown option {key!r} (allowed: {', '.join(sorted(allowed))})")
+        try:
+            out[key] = allowed[key](values[-1])
+        except ValueError:
+            raise TransportError(f"{url}: option {key}={values[-1]!r} is not a valid "
+                                 f"{allowed[key].__name__}") from None
+    return out
+
+
+def _path(url: str, parts: SplitResult) -> str:
+    if parts.netloc:
+        raise TransportError(f"{url}: expected a device path ({parts.scheme}:///dev/...), "
+                             f"got host {parts.netloc!r}")
+    if not parts.path:
+        raise TransportError(f"{url}: no device path")
+    return parts.path
+
+
+def _bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t in ("1", "true", "yes", "on", ""):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(text)
+
+
+def _missing(url: str, path: str, e: OSError) -> TransportError:
+    if e.errno == errno.ENOENT:
+        return TransportError(f"{url}: no such device {path}")
+    if e.errno == errno.EACCES:
+        return TransportError(f"{url}: permission denied on {path} (is the user in the dialout group?)")
+    if e.errno == errno.EBUSY:
+        return TransportError(f"{url}: {path} is busy (another program has it open)")
+    return TransportError(f"{url}: cannot open {path}: {e.strerror or e}")
+
+
+async def _open_serial(url: str) -> Transport:
+    import serial  # pyserial
+
+    parts = urlsplit(url)
+    path = _path(url, parts)
+    opts = _query(url, parts, {"baud": int, "stopbits": int, "lowlatency": _bool})
+    baud = opts.get("baud", 115200)
+    stopbits = opts.get("stopbits", 2)
+    if stopbits not in (1, 2):
+        raise TransportError(f"{url}: stopbits must be 1 or 2, got {stopbits}")
+    if baud <= 0:
+        raise TransportError(f"{url}: baud must be positive, got {baud}")
+    try:
+        ser = serial.Serial()
+        ser.port = path
+        ser.baudrate = baud
+        ser.bytesize = serial.EIGHTBITS
+        ser.parity = serial.PARITY_NONE
+        ser.stopbits = serial.STOPBITS_TWO if stopbits == 2 else serial.STOPBITS_ONE
+        ser.xonxoff = ser.rtscts = ser.dsrdtr = False
+        ser.timeout = 0
+        ser.write_timeout = 0
+        # the XM gates its output on RTS; pyserial raises both lines on open unless told otherwise,
+        # and ignores the ioctl error on ttys without modem lines (ptys)
+        ser.rts = True
+        ser.dtr = True
+        ser.open()
+    except serial.SerialException as e:
+        inner = e.__cause__ if isinstance(e.__cause__, OSError) else None
+        if inner is None and e.errno is not None:
+            inner = OSError(e.errno, os.strerror(e.errno))  # pyserial keeps the errno, not the cause
+        if inner is not None:
+            raise _missing(url, path, inner) from e
+        raise TransportError(f"{url}: cannot open {path}: {e}") from e
+    except ValueError as e:  # pyserial rejects an unsupported baud rate with ValueError
+        raise TransportError(f"{url}: {e}") from e
+    if opts.get("lowlatency", True):
+        # ASYNC_LOW_LATENCY: the kernel passes bytes on at once instead of batching them. Drivers that
+        # do not support it (ptys, many USB adapters) refuse; the FTDI latency_timer is set by udev.
+        try:
+            ser.set_low_latency_mode(True)
+        except (ValueError, OSError, AttributeError, NotImplementedError):
+            pass
+    _min_one_byte(ser.fileno())
+    return FdTransport(ser.fileno(), url, owner=ser)
+
+
+def _min_one_byte(fd: int) -> None:
+    """VMIN = 1, VTIME = 0. pyserial leaves VMIN = 0, and then a non-blocking read of an idle tty
+    returns 0 bytes like a hang-up does; with VMIN = 1 it fails with EAGAIN and 0 bytes means EOF."""
+    attrs = termios.tcgetattr(fd)
+    attrs[6][termios.VMIN] = 1
+    attrs[6][termios.VTIME] = 0
+    termios.tcsetattr(fd, termios.TCSANOW, attrs)
+
+
+def _open_tty_path(url: str, path: str, baud: int | None = None) -> Transport:
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as e:
+        raise _missing(url, path, e) from e
+    try:
+        if os.isatty(fd):
+            tty.setraw(fd, termios.TCSANOW)  # VMIN = 1, VTIME = 0
+            if baud is not None:
+                attrs = termios.tcgetattr(fd)
+                speed = getattr(termios, f"B{baud}", None)
+                if speed is None:
+                    raise TransportError(f"{url}: baud {baud} is not a standard tty speed")
+                attrs[4] = attrs[5] = speed
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except BaseException:
+        os.close(fd)
+        raise
+    return FdTransport(fd, url)
+
+
+async def _open_pty(url: str) -> Transport:
+    parts = urlsplit(url)
+    path = _path(url, parts)
+    opts = _query(url, parts, {"baud": int})
+    return _open_tty_path(url, path, opts.get("baud"))
+
+
+async def _open_tcp(url: str) -> Transport:
+    parts = urlsplit(url)
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError as e:
+        raise TransportError(f"{url}: bad port ({e})") from None
+    if not host or port is None:
+        raise TransportError(f"{url}: expected tcp://host:port")
+    _query(url, parts, {})
+    try:
+        reader, writer = await asyncio.open_connection(host, port)
+    except OSError as e:
+        raise TransportError(f"{url}: cannot connect to {host}:{port}: {e.strerror or e}") from e
+    return StreamTransport(reader, writer, url)
+
+
+async def _open_rfcomm(url: str) -> Transport:
+    parts = urlsplit(url)
+    addr = parts.netloc.upper()
+    octets = addr.split(":")
+    if len(octets) != 6 or not all(len(o) == 2 and all(c in "0123456789ABCDEF" for c in o) for o in octets):
+        raise TransportError(f"{url}: expected a Bluetooth address like rfcomm://00:11:22:33:44:55?channel=1")
+    opts = _query(url, parts, {"channel": int})
+    channel = opts.get("channel", 1)
+    if not 1 <= channel <= 30:
+        raise TransportError(f"{url}: RFCOMM channel must be 1..30, got {channel}")
+    family = getattr(socket, "AF_BLUETOOTH", None)
+    proto = getattr(socket, "BTPROTO_RFCOMM", None)
+    if family is None or proto is None:
+        raise TransportError(f"{url}: this Python has no Bluetooth RFCOMM sockets (Linux with BlueZ needed); "
+                             "bind the device with `rfcomm bind` and use serial:///dev/rfcomm0 instead")
+    try:
+        sock = socket.socket(family, socket.SOCK_STREAM, proto)
+    except OSError as e:
+        raise TransportError(f"{url}: Bluetooth RFCOMM sockets unavailable here ({e.strerror or e}); "
+                             "is the bluetooth kernel module loaded?") from e
+    sock.setblocking(False)
+    try:
+        await asyncio.get_running_loop().sock_connect(sock, (addr, channel))
+    except OSError as e:
+        sock.close()
+        raise TransportError(f"{url}: cannot connect to {addr} channel {channel}: {e.strerror or e}") from e
+    return SocketTransport(sock, url)
+
+
+register_scheme("serial", _open_serial)
+register_scheme("pty", _open_pty)
+register_scheme("tty", _open_pty)
+register_scheme("tcp", _open_tcp)
+register_scheme("rfcomm", _open_rfcomm)
+
+
+async def open_transport(url: str) -> Transport:
+    """Open ``url``; a bare path (no scheme) is a tty opened raw, like ``pty://``."""
+    if not isinstance(url, str) or not url.strip():
+        raise TransportError(f"transport URL {url!r} is empty")
+    if "://" not in url:
+        if url.startswith("/") or url.startswith("."):
+            return _open_tty_path(url, url)
+        raise TransportError(f"{url}: not a URL (scheme://...) nor a device path")
+    scheme = url.split("://", 1)[0].lower()
+    opener = _SCHEMES.get(scheme)
+    if opener is None:
+        raise TransportError(f"{url}: unknown scheme {scheme!r} (known: {', '.join(registered_schemes())})")
+    return await opener(url)
+
+
+def with_query(url: str, **options) -> str:
+    """``url`` with query options replaced (e.g. the new baud rate after SetBaudrate + Reset)."""
+    from urllib.parse import urlencode, urlunsplit
+
+    parts = urlsplit(url)
+    q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
+    q.update({k: str(v) for k, v in options.items()})
+    return urlunsplit(parts._replace(query=urlencode(q)))

@@ -1,0 +1,409 @@
+"""The Xbus Master driver: start-up state machine, then a stream of :class:`BusSample`.
+
+Start-up follows reference/xbus.md, the sequence that works on real hardware:
+GoToConfig (scanning the stream past MTData for the ack, with retries and a random back-off),
+InitBus, ReqConfiguration, SetPeriod, per MTx SetOutputMode + SetOutputSettings (timestamp bits
+cleared: the XM adds one shared counter), ReqConfiguration again, GoToMeasurement.
+
+Sample indices: the first sample's 16-bit counter starts the index; every later sample advances it by
+the counter difference modulo 65536, so the index runs on past 65535. A difference d > 1 means d - 1
+sampling instants were lost (reported as ``gap``); d = 0 is a duplicate and a "backwards" difference
+(d >= 32768) a stale frame: both are counted and dropped, never reordered.
+
+One task at a time reads the transport: stop the ``samples()`` consumer before calling ``stop()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from drivers.samples import BusSample
+from drivers.transport import Transport, open_transport, with_query
+from firmware_protocol.xbus import BID_MASTER, MID, Frame, FrameDecoder, encode_frame, error_meaning
+from firmware_protocol.xbus_messages import (
+    FIXED_SCALE,
+    Configuration,
+    OutputMode,
+    OutputSettings,
+    XMLayout,
+    baud_to_code,
+    parse_configuration,
+    parse_error,
+    parse_init_bus_results,
+    rate_to_period,
+    u16,
+    u32,
+)
+
+
+class XbusError(Exception):
+    """Something went wrong talking to the Xbus Master."""
+
+
+class XbusDeviceError(XbusError):
+    """The device answered Error (0x42)."""
+
+    def __init__(self, code: int, bid: int | None, step: str) -> None:
+        self.code = code
+        self.bid = bid
+        self.step = step
+        self.meaning = error_meaning(code)
+        where = f" (MTx at BID {bid})" if bid not in (None, BID_MASTER) else ""
+        super().__init__(f"{step}: device error {code}: {self.meaning}{where}")
+
+
+class XbusTimeout(XbusError, TimeoutError):
+    """The device did not answer (or stopped streaming)."""
+
+    def __init__(self, step: str, detail: str) -> None:
+        self.step = step
+        super().__init__(f"{step}: {detail}")
+
+
+@dataclass(frozen=True, slots=True)
+class BusInfo:
+    master_did: int
+    dids: tuple[int, ...]  # MTx device IDs in BID order (BID i + 1)
+    configuration: Configuration  # the final one, read back after setting everything
+    rate_hz: float
+    layout: XMLayout
+
+
+@dataclass(slots=True)
+class XbusCounters:
+    frames: int = 0
+    bytes_in: int = 0
+    bytes_skipped: int = 0
+    checksum_failures: int = 0
+    length_errors: int = 0
+    samples: int = 0  # BusSamples delivered
+    gaps: int = 0  # sampling instants missing (sum of the gaps)
+    gap_events: int = 0  # counter jumps
+    duplicates: int = 0
+    backwards: int = 0  # stale frames (counter went back), dropped
+    restarts: int = 0  # the counter restarted (persistently backwards) and the index was re-anchored
+    bad_mtdata: int = 0  # MTData of the wrong length for the configuration
+    device_errors: int = 0
+    other_frames: int = 0  # frames no step was waiting for (MTData while configuring, stray acks)
+
+
+_CONFIG, _MEASUREMENT, _CLOSED = "config", "measurement", "closed"
+_RESTART_AFTER = 3  # consecutive "backwards" frames, themselves in sequence, that mean the counter restarted
+
+
+class XbusMaster:
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        rate_hz: float = 120.0,
+        output_mode: int = OutputMode.CALIBRATED,
+        output_settings: OutputSettings | int = 0,
+        ack_timeout_s: float = 0.5,
+        retries: int = 3,
+        init_bus_timeout_s: float = 3.0,
+        data_timeout_s: float | None = 1.0,
+        reopen: Callable[[str], Awaitable[Transport]] | None = None,
+        rng: random.Random | None = None,
+    ) -> None:
+        self.transport = transport
+        self.rate_hz = rate_hz
+        self.period = rate_to_period(rate_hz)
+        self.output_mode = int(output_mode)
+        s = output_settings if isinstance(output_settings, OutputSettings) else OutputSettings.from_value(
+            output_settings)
+        self.output_settings = s.without_timestamp()
+        self.ack_timeout_s = ack_timeout_s
+        self.retries = max(1, retries)
+        self.init_bus_timeout_s = max(init_bus_timeout_s, ack_timeout_s)
+        self.data_timeout_s = data_timeout_s
+        self._reopen = reopen or open_transport
+        self._rng = rng or random.Random()
+        self._decoder = FrameDecoder()
+        self._pending: deque[tuple[Frame, int]] = deque()
+        self._reading = False
+        self._counters = XbusCounters()
+        self.state = _CONFIG
+        self.info: BusInfo | None = None
+        self._reset_unwrap()
+
+    # ------------------------------------------------------------------ status
+
+    def counters(self) -> dict[str, int]:
+        c = self._counters
+        d = self._decoder
+        c.frames, c.bytes_in, c.bytes_skipped = d.frames, d.bytes_in, d.bytes_skipped
+        c.checksum_failures, c.length_errors = d.checksum_failures, d.length_errors
+        return asdict(c)
+
+    # ------------------------------------------------------------------ frame I/O
+
+    async def _fill(self, timeout_s: float | None) -> None:
+        if self._reading:
+            raise RuntimeError("XbusMaster: two tasks are reading the transport (stop samples() first)")
+        self._reading = True
+        try:
+            if timeout_s is None:
+                data = await self.transport.read(4096)
+            else:
+                async with asyncio.timeout(max(timeout_s, 0.0)):
+                    data = await self.transport.read(4096)
+        finally:
+            self._reading = False
+        t_ns = time.monotonic_ns()
+        for f in self._decoder.feed(data):
+            self._pending.append((f, t_ns))
+
+    async def _next_frame(self, deadline: float | None) -> tuple[Frame, int]:
+        """The next frame and the host time its last byte was read; TimeoutError past ``deadline``."""
+        while not self._pending:
+            await self._fill(None if deadline is None else deadline - time.monotonic())
+        return self._pending.popleft()
+
+    async def _send(self, bid: int, mid: int, data: bytes = b"") -> None:
+        await self.transport.write(encode_frame(bid, mid, data))
+
+    async def _request(
+        self,
+        step: str,
+        bid: int,
+        mid: int,
+        data: bytes = b"",
+        *,
+        timeout_s: float | None = None,
+        attempts: int | None = None,
+        errors_fatal: bool = True,
+    ) -> Frame:
+        """Send a message and wait for its reply (MID + 1 from the same BID), skipping whatever else
+        arrives (MTData still streaming, stray acks). Error (0x42) raises XbusDeviceError."""
+        reply = mid + 1
+        attempts = attempts or self.retries
+        timeout_s = timeout_s or self.ack_timeout_s
+        for attempt in range(attempts):
+            await self._send(bid, mid, data)
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    frame, _ = await self._next_frame(deadline)
+                except TimeoutError:
+                    break
+                if frame.mid == reply and frame.bid == bid:
+                    return frame
+                if frame.mid == MID.ERROR:
+                    self._counters.device_errors += 1
+                    err = _error_of(frame)
+                    if errors_fatal and frame.bid in (bid, BID_MASTER):
+                        raise XbusDeviceError(err[0], err[1], step)
+                    continue
+                if frame.mid == MID.WAKEUP:
+                    # a freshly powered (or reset) XM: acknowledge to keep it in Config
+                    await self._send(BID_MASTER, MID.WAKEUP_ACK)
+                    continue
+                self._counters.other_frames += 1
+            if attempt + 1 < attempts:
+                # random back-off: do not keep colliding with a device that is busy streaming
+                await asyncio.sleep(self._rng.uniform(0.005, 0.03) * (attempt + 1))
+        raise XbusTimeout(step, f"no reply (MID 0x{reply:02X}) from BID 0x{bid:02X} after "
+                                f"{attempts} attempt(s) of {timeout_s:g} s")
+
+    # ------------------------------------------------------------------ start-up
+
+    async def goto_config(self) -> None:
+        await self._request("GoToConfig", BID_MASTER, MID.GOTO_CONFIG, errors_fatal=False)
+        self.state = _CONFIG
+
+    async def start(self) -> BusInfo:
+        """Configure the bus and start measuring; returns what was found."""
+        await self.goto_config()
+        f = await self._request("InitBus", BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
+        try:
+            dids = parse_init_bus_results(f.data)
+        except ValueError as e:
+            raise XbusError(f"InitBus: {e}") from None
+        if not dids:
+            raise XbusError("InitBus: no MTx found on the bus (are they plugged in and is bus power on?)")
+        await self._configuration("ReqConfiguration")
+        await self._request("SetPeriod", BID_MASTER, MID.PERIOD, u16(self.period))
+        for k in range(1, len(dids) + 1):
+            await self._request(f"SetOutputMode (BID {k})", k, MID.OUTPUT_MODE, u16(self.output_mode))
+            await self._request(f"SetOutputSettings (BID {k})", k, MID.OUTPUT_SETTINGS,
+                                u32(self.output_settings.value))
+        cfg = await self._configuration("ReqConfiguration (final)")
+        if cfg.dids != tuple(dids):
+            raise XbusError(f"ReqConfiguration: devices {_hex(cfg.dids)} differ from InitBus {_hex(dids)}")
+        if cfg.period != self.period:
+            raise XbusError(f"ReqConfiguration: period {cfg.period} was not set to {self.period}")
+        try:
+            layout = XMLayout.from_configuration(cfg)
+        except ValueError as e:
+            raise XbusError(f"ReqConfiguration: {e}") from None
+        await self._request("GoToMeasurement", BID_MASTER, MID.GOTO_MEASUREMENT)
+        self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout)
+        self._prepare(layout)
+        self._reset_unwrap()
+        self.state = _MEASUREMENT
+        return self.info
+
+    async def _configuration(self, step: str) -> Configuration:
+        f = await self._request(step, BID_MASTER, MID.REQ_CONFIGURATION)
+        try:
+            return parse_configuration(f.data)
+        except ValueError as e:
+            raise XbusError(f"{step}: {e}") from None
+
+    async def stop(self) -> None:
+        """Return the XM to Config (it stops streaming)."""
+        if self.state == _CLOSED:
+            return
+        await self.goto_config()
+
+    async def close(self) -> None:
+        self.state = _CLOSED
+        await self.transport.close()
+
+    async def change_baudrate(self, baud: int) -> None:
+        """SetBaudrate, Reset, reopen the port at the new rate; leaves the XM in Config (call start())."""
+        code = baud_to_code(baud)
+        await self.goto_config()
+        await self._request("SetBaudrate", BID_MASTER, MID.BAUDRATE, bytes((code,)))
+        await self._request("Reset", BID_MASTER, MID.RESET)
+        url = with_query(self.transport.url, baud=baud)
+        await self.transport.close()
+        self.transport = await self._reopen(url)
+        self._decoder = _carry(self._decoder)
+        self._pending.clear()
+        self.info = None
+        await self.goto_config()
+
+    # ------------------------------------------------------------------ measurement
+
+    def _prepare(self, layout: XMLayout) -> None:
+        """Index arrays that pick acc/gyr/mag out of the flat tuple one ``unpack`` gives; devices that
+        lack a field point at a trailing NaN."""
+        n = len(layout.blocks)
+        nan_at = sum(b.n_values for b in layout.blocks) + 1
+        idx = {name: np.full((n, 3), nan_at, dtype=np.intp) for name in ("acc_mps2", "gyr_radps", "mag_norm")}
+        scale = {name: np.ones((n, 3)) for name in idx}
+        for i, (b, start) in enumerate(zip(layout.blocks, layout.starts, strict=True)):
+            for name in idx:
+                if name in b.offsets:
+                    k, _ = b.offsets[name]
+                    idx[name][i] = start + k + np.arange(3)
+                    if b.fixed:
+                        scale[name][i] = FIXED_SCALE
+        self._idx = idx
+        self._scale = scale if any(b.fixed for b in layout.blocks) else None
+        self._struct = layout.struct
+        self._payload_size = layout.size
+        self._nan_at = nan_at
+
+    def _reset_unwrap(self) -> None:
+        self._last_counter: int | None = None
+        self._last_index = 0
+        self._stale_run = 0
+        self._stale_last: int | None = None
+
+    def _unwrap(self, counter: int) -> tuple[int, int] | None:
+        """(index, gap) for a new counter value, or None to drop the frame."""
+        c = self._counters
+        if self._last_counter is None:
+            self._last_counter, self._last_index = counter, counter
+            return counter, 0
+        d = (counter - self._last_counter) & 0xFFFF
+        if d == 0:
+            c.duplicates += 1
+            return None
+        if d >= 0x8000:
+            c.backwards += 1
+            # a counter that keeps running from its new value has restarted (XM reset): re-anchor
+            if self._stale_last is not None and ((counter - self._stale_last) & 0xFFFF) == 1:
+                self._stale_run += 1
+            else:
+                self._stale_run = 1
+            self._stale_last = counter
+            if self._stale_run < _RESTART_AFTER:
+                return None
+            c.restarts += 1
+            d = 1
+        self._stale_run = 0
+        self._stale_last = None
+        self._last_counter = counter
+        self._last_index += d
+        if d > 1:
+            c.gaps += d - 1
+            c.gap_events += 1
+        return self._last_index, d - 1
+
+    def _sample(self, payload: bytes, t_ns: int) -> BusSample | None:
+        if len(payload) != self._payload_size:
+            self._counters.bad_mtdata += 1
+            return None
+        values = self._struct.unpack(payload)
+        r = self._unwrap(values[0])
+        if r is None:
+            return None
+        flat = np.empty(len(values) + 1)
+        flat[:-1] = values
+        flat[-1] = np.nan
+        idx = self._idx
+        acc, gyr, mag = flat[idx["acc_mps2"]], flat[idx["gyr_radps"]], flat[idx["mag_norm"]]
+        if self._scale is not None:
+            acc *= self._scale["acc_mps2"]
+            gyr *= self._scale["gyr_radps"]
+            mag *= self._scale["mag_norm"]
+        self._counters.samples += 1
+        assert self.info is not None
+        return BusSample(index=r[0], counter=values[0], dids=self.info.dids, acc_mps2=acc, gyr_radps=gyr,
+                         mag_norm=mag, host_time_ns=t_ns, gap=r[1])
+
+    async def samples(self) -> AsyncIterator[BusSample]:
+        """Bus samples until ``stop()``; raises XbusDeviceError on a device Error, XbusTimeout when no
+        MTData comes for ``data_timeout_s``, TransportClosed when the link goes away."""
+        if self.state != _MEASUREMENT or self.info is None:
+            raise XbusError("samples(): the XM is not measuring (call start() first)")
+        while self.state == _MEASUREMENT:
+            deadline = None if self.data_timeout_s is None else time.monotonic() + self.data_timeout_s
+            try:
+                frame, t_ns = await self._next_frame(deadline)
+            except TimeoutError:
+                raise XbusTimeout("measurement", f"no MTData for {self.data_timeout_s:g} s") from None
+            if frame.mid == MID.MTDATA and frame.bid == BID_MASTER:
+                s = self._sample(frame.data, t_ns)
+                if s is not None:
+                    yield s
+            elif frame.mid == MID.ERROR:
+                self._counters.device_errors += 1
+                code, bid = _error_of(frame)
+                raise XbusDeviceError(code, bid, "measurement")
+            elif frame.mid == MID.WAKEUP:
+                self.state = _CONFIG
+                raise XbusError("measurement: the XM sent WakeUp (it was reset or lost power)")
+            else:
+                self._counters.other_frames += 1
+
+
+def _error_of(frame: Frame) -> tuple[int, int | None]:
+    try:
+        e = parse_error(frame.data)
+        return e.code, e.bid if e.bid is not None else frame.bid
+    except ValueError:
+        return (frame.data[0] if frame.data else 0), frame.bid
+
+
+def _carry(old: FrameDecoder) -> FrameDecoder:
+    """A fresh decoder (nothing held back from the old port) that keeps the counters running."""
+    new = FrameDecoder(old.max_data_length)
+    new.frames, new.bytes_in, new.bytes_skipped = old.frames, old.bytes_in, old.bytes_skipped
+    new.checksum_failures, new.length_errors = old.checksum_failures, old.length_errors
+    return new
+
+
+def _hex(dids) -> str:
+    return "[" + ", ".join(f"0x{d:08X}" for d in dids) + "]"
