@@ -208,7 +208,7 @@ class Message:
 
     def payload(self) -> bytes:
         values = []
-        for name, wire, lo, hi in self.LAYOUT:
+        for name, _wire, lo, hi in self.LAYOUT:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ProtocolError(f"{type(self).__name__}.{name} must be an integer, got {v!r}")
@@ -491,7 +491,12 @@ class PulseStarted(Message):
     """Sent at switch-on (within 2 ms)."""
 
     TYPE: ClassVar[MsgType] = MsgType.PULSE_STARTED
-    LAYOUT: ClassVar = (_f("coil", "u8", 0, 2), _f("slot", "u8"), _f("cycle", "u32"), _f("start_count", "u32"))
+    LAYOUT: ClassVar = (
+        _f("coil", "u8", 0, 2),
+        _f("slot", "u8"),
+        _f("cycle", "u32"),
+        _f("start_count", "u32"),
+    )
     coil: int
     slot: int
     cycle: int
@@ -541,7 +546,9 @@ class Fault(Message):
         return Message.payload(self)
 
 
-COMMANDS: tuple[type[Message], ...] = (Hello, Configure, Arm, Stop, FireOnce, GetStatus, ClearFaults, KeepAlive)
+COMMANDS: tuple[type[Message], ...] = (
+    Hello, Configure, Arm, Stop, FireOnce, GetStatus, ClearFaults, KeepAlive,
+)
 BOARD_MESSAGES: tuple[type[Message], ...] = (Identity, Ack, Nak, Status, PulseStarted, PulseEnded, Fault)
 _BY_TYPE: dict[int, type[Message]] = {m.TYPE: m for m in COMMANDS + BOARD_MESSAGES + (StatusReply,)}
 
@@ -583,9 +590,19 @@ def decode_message(msg_type: int, payload: bytes) -> Message:
 
 
 @dataclass(frozen=True, slots=True)
+class Undecodable:
+    """A frame with a valid CRC whose content is not a message we know: the board answers it with a NAK
+    (UNKNOWN_TYPE or BAD_LENGTH), so it needs the seq; hosts ignore it."""
+
+    msg_type: int
+    payload: bytes
+    reason: str  # "unknown type" or the ProtocolError text
+
+
+@dataclass(frozen=True, slots=True)
 class Frame:
     seq: int
-    message: Message
+    message: Message | Undecodable
 
 
 @dataclass(slots=True)
@@ -614,7 +631,8 @@ class FrameDecoder:
     bounded by MAX_ENCODED: a run longer than that without a delimiter is discarded up to the next 0x00.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, report_undecodable: bool = False) -> None:
+        self.report_undecodable = report_undecodable
         self._buf = bytearray()
         self._overflow = False
         self.stats = DecoderStats()
@@ -674,12 +692,16 @@ class FrameDecoder:
         msg_type, seq = struct.unpack_from("<BH", body)
         try:
             msg = decode_message(msg_type, body[HEADER_LEN:])
-        except ProtocolError:
-            if msg_type in _BY_TYPE:
+        except ProtocolError as e:
+            known = msg_type in _BY_TYPE
+            if known:
                 self.stats.bad_payload += 1
             else:
                 self.stats.unknown_type += 1
             self.stats.bytes_skipped += skipped
+            if self.report_undecodable:
+                why = str(e) if known else "unknown type"
+                return Frame(seq, Undecodable(msg_type, bytes(body[HEADER_LEN:]), why))
             return None
         self.stats.frames += 1
         return Frame(seq, msg)
