@@ -1,0 +1,41 @@
+"""``tracker bench [--only PART] [--json FILE]``: run the benchmarks of tracker/bench and print a table."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+NAME = "bench"
+HELP = "measure throughput (decoder, ...) and print a table; --json writes the figures"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--only", action="append", metavar="PART",
+                        help="run only this part (repeatable, or comma-separated)")
+    parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON to FILE")
+    parser.add_argument("--quick", action="store_true", help="smaller inputs, fewer repeats")
+
+
+def main(args) -> int:
+    from tracker.bench import parts
+
+    available = parts()
+    wanted = [p for item in (args.only or []) for p in item.split(",") if p] or list(available)
+    unknown = [p for p in wanted if p not in available]
+    if unknown:
+        print(f"tracker bench: unknown part(s) {', '.join(unknown)}; available: {', '.join(available)}",
+              file=sys.stderr)
+        return 2
+    results: dict[str, dict] = {}
+    for name in wanted:
+        results[name] = available[name].run(quick=args.quick)
+    rows = [(part, key, value) for part, figures in results.items() for key, value in figures.items()]
+    w0 = max(len("part"), *(len(r[0]) for r in rows))
+    w1 = max(len("figure"), *(len(r[1]) for r in rows))
+    print(f"{'part':<{w0}}  {'figure':<{w1}}  value")
+    for part, key, value in rows:
+        print(f"{part:<{w0}}  {key:<{w1}}  {value}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0

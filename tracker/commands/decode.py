@@ -1,0 +1,230 @@
+"""``tracker decode FILE|-``: one JSON object per Xbus frame, then a summary line (like gpsdecode).
+
+MTData is parsed with the most recent Configuration seen in the stream; without one it is shown as
+bytes only. An MCAP recording is read through drivers.recording (its Xbus Master byte channel).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from firmware_protocol.xbus import MID, Frame, FrameDecoder, error_meaning
+from firmware_protocol.xbus_messages import (
+    BAUD_FROM_CODE,
+    OutputMode,
+    OutputSettings,
+    XMLayout,
+    parse_configuration,
+    parse_device_id,
+    parse_error,
+    parse_fw_rev,
+    parse_init_bus_results,
+    parse_product_code,
+    parse_u16,
+)
+
+NAME = "decode"
+HELP = "print the Xbus frames of a capture (file, - for stdin, or .mcap) as JSON lines"
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+CHUNK = 1 << 16
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("file", help="raw byte capture of an Xbus Master, '-' for stdin, or an MCAP file")
+    parser.add_argument("--no-frames", action="store_true", help="print only the summary line")
+
+
+def _json_float(x):
+    """JSON has no NaN or infinity (garbage can decode to them): null instead."""
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+def _mode_flags(mode: int) -> list[str]:
+    return [f.name.lower() for f in OutputMode if mode & f]
+
+
+def _settings(value: int) -> dict:
+    s = OutputSettings.from_value(value)
+    return {
+        "value": value,
+        "sample_counter": s.sample_counter,
+        "orientation": s.orientation.name.lower(),
+        "acc": s.acc,
+        "gyr": s.gyr,
+        "mag": s.mag,
+        "number_format": s.number_format.name.lower(),
+    }
+
+
+class FrameInterpreter:
+    """Turns frames into JSON-able dicts; remembers the latest Configuration for MTData."""
+
+    def __init__(self) -> None:
+        self.layout: XMLayout | None = None
+        self.configuration = None
+
+    def fields(self, f: Frame) -> dict | None:
+        mid, d = f.mid, f.data
+        if mid == MID.CONFIGURATION:
+            cfg = parse_configuration(d)
+            self.configuration = cfg
+            try:
+                self.layout = XMLayout.from_configuration(cfg)
+            except ValueError as e:
+                self.layout = None
+                out = cfg.to_dict()
+                out["layout_error"] = str(e)
+                return out
+            out = cfg.to_dict()
+            for dev, block in zip(out["devices"], self.layout.blocks, strict=True):
+                dev["output_mode_flags"] = _mode_flags(dev["output_mode"])
+                dev["output_settings_fields"] = _settings(dev["output_settings"])
+                dev["fields"] = [name for name, _ in block.fields]
+            return out
+        if mid == MID.MTDATA:
+            if self.layout is None:
+                return {"note": "no Configuration seen yet: MTData not parsed"}
+            xm = self.layout.parse(d)
+            devices = []
+            for i, b in enumerate(xm.blocks):
+                dev = {"bid": i + 1}
+                if self.configuration is not None:
+                    dev["did"] = f"0x{self.configuration.devices[i].did:08X}"
+                for name in ("raw", "temperature_c", "acc_mps2", "gyr_radps", "mag_norm", "orientation",
+                             "status", "counter"):
+                    v = getattr(b, name)
+                    if v is not None:
+                        dev[name] = [_json_float(x) for x in v] if isinstance(v, tuple) else _json_float(v)
+                devices.append(dev)
+            return {"counter": xm.counter, "devices": devices}
+        if mid == MID.ERROR:
+            e = parse_error(d)
+            out = {"code": e.code, "meaning": error_meaning(e.code)}
+            if e.bid is not None:
+                out["failing_bid"] = e.bid
+            return out
+        if mid == MID.DEVICE_ID and d:
+            return {"did": f"0x{parse_device_id(d):08X}"}
+        if mid == MID.INIT_BUS_RESULTS:
+            return {"dids": [f"0x{x:08X}" for x in parse_init_bus_results(d)]}
+        if mid in (MID.PERIOD, MID.PERIOD_ACK) and d:
+            p = parse_u16(d, "period")
+            return {"period": p, "rate_hz": 115200 / p if p else None}
+        if mid in (MID.OUTPUT_MODE, MID.OUTPUT_MODE_ACK) and d:
+            m = parse_u16(d, "output mode")
+            return {"output_mode": m, "flags": _mode_flags(m)}
+        if mid in (MID.OUTPUT_SETTINGS, MID.OUTPUT_SETTINGS_ACK) and d:
+            if len(d) != 4:
+                raise ValueError(f"OutputSettings: expected 4 data bytes, got {len(d)}")
+            return _settings(int.from_bytes(d, "big"))
+        if mid in (MID.BAUDRATE, MID.BAUDRATE_ACK) and d:
+            if len(d) != 1:
+                raise ValueError(f"Baudrate: expected 1 data byte, got {len(d)}")
+            return {"code": d[0], "baud": BAUD_FROM_CODE.get(d[0])}
+        if mid == MID.DATA_LENGTH:
+            return {"data_length": parse_u16(d, "data length")}
+        if mid in (MID.BUS_POWER, MID.BUS_POWER_ACK) and d:
+            return {"bus_power": parse_u16(d, "bus power")}
+        if mid in (MID.ERROR_MODE, MID.ERROR_MODE_ACK, MID.XM_ERROR_MODE, MID.XM_ERROR_MODE_ACK) and d:
+            return {"error_mode": parse_u16(d, "error mode")}
+        if mid in (MID.SYNC_MODE, MID.SYNC_MODE_ACK) and d:
+            return {"sync_mode": d[0]}
+        if mid == MID.FW_REV:
+            return {"firmware": ".".join(str(x) for x in parse_fw_rev(d))}
+        if mid == MID.PRODUCT_CODE:
+            return {"product_code": parse_product_code(d)}
+        if mid == MID.BATTERY_LEVEL and d:
+            return {"battery_level": d[0]}
+        return None
+
+    def to_dict(self, f: Frame) -> dict:
+        out = {"bid": f.bid, "mid": f.mid, "name": f.name, "length": len(f.data), "payload": f.data.hex()}
+        try:
+            fields = self.fields(f)
+        except (ValueError, IndexError) as e:  # a well-framed message with a malformed payload
+            out["error"] = str(e)
+        else:
+            if fields is not None:
+                out["fields"] = fields
+        return out
+
+
+def _chunks_of(stream) -> Iterator[bytes]:
+    while True:
+        data = stream.read(CHUNK)
+        if not data:
+            return
+        yield data
+
+
+def _mcap_chunks(path: Path) -> Iterable[bytes]:
+    try:
+        from drivers import recording  # written by the simulation/recording work
+    except ImportError:
+        raise SystemExit(f"tracker decode: {path} is an MCAP recording, but this build has no MCAP reader "
+                         "(drivers/recording.py is missing); decode a raw byte capture instead") from None
+    reader = getattr(recording, "iter_xm_bytes", None)
+    if reader is None:
+        raise SystemExit(f"tracker decode: {path}: drivers.recording has no iter_xm_bytes(path) to read the "
+                         "Xbus Master byte channel")
+    return reader(path)
+
+
+def decode_stream(chunks: Iterable[bytes], out, *, frames: bool = True) -> dict:
+    """Decode ``chunks`` and write JSON lines to ``out``; returns the summary."""
+    decoder = FrameDecoder()
+    interp = FrameInterpreter()
+    counts: dict[str, int] = {}
+    write = out.write
+    for chunk in chunks:
+        for f in decoder.feed(chunk):
+            counts[f.name] = counts.get(f.name, 0) + 1
+            if frames:
+                write(json.dumps(interp.to_dict(f)) + "\n")
+    for f in decoder.flush():
+        counts[f.name] = counts.get(f.name, 0) + 1
+        if frames:
+            write(json.dumps(interp.to_dict(f)) + "\n")
+    summary = {
+        "summary": True,
+        "frames": decoder.frames,
+        "bytes": decoder.bytes_in,
+        "bytes_skipped": decoder.bytes_skipped,
+        "checksum_failures": decoder.checksum_failures,
+        "length_errors": decoder.length_errors,
+        "messages": counts,
+    }
+    write(json.dumps(summary) + "\n")
+    return summary
+
+
+def main(args) -> int:
+    name = args.file
+    if name == "-":
+        chunks: Iterable[bytes] = _chunks_of(sys.stdin.buffer)
+        decode_stream(chunks, sys.stdout, frames=not args.no_frames)
+        return 0
+    path = Path(name)
+    try:
+        fh = path.open("rb")
+    except OSError as e:
+        print(f"tracker decode: cannot open {path}: {e.strerror or e}", file=sys.stderr)
+        return 66  # EX_NOINPUT
+    with fh:
+        head = fh.read(len(MCAP_MAGIC))
+        if head == MCAP_MAGIC or path.suffix.lower() == ".mcap":
+            fh.close()
+            decode_stream(_mcap_chunks(path), sys.stdout, frames=not args.no_frames)
+            return 0
+
+        def chunks() -> Iterator[bytes]:
+            yield head
+            yield from _chunks_of(fh)
+
+        decode_stream(chunks(), sys.stdout, frames=not args.no_frames)
+    return 0
