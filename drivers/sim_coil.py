@@ -137,6 +137,7 @@ class SimulatedCoilBoard:
                 self._link.unlink()
             self._link.symlink_to(self._tty)
         self._loop.add_reader(self._master, self._on_readable)
+        self._send(self._status())  # as after every reset
         self._timer = asyncio.create_task(self._board_timer(), name="sim-coil-timer")
         return self.path
 
@@ -399,8 +400,10 @@ class SimulatedCoilBoard:
             return
         msg = frame.message
         if isinstance(msg, P.Undecodable):
-            reason = P.NakReason.UNKNOWN_TYPE if msg.reason == "unknown type" else P.NakReason.BAD_LENGTH
-            reply: P.Message = P.Nak(frame.seq, msg.msg_type, reason)
+            reason = {"type": P.NakReason.UNKNOWN_TYPE, "length": P.NakReason.BAD_LENGTH}.get(
+                msg.kind, P.NakReason.OUT_OF_RANGE
+            )
+            reply: P.Message = P.Nak(frame.seq, msg.msg_type, reason, msg.offset or 0)
         elif not isinstance(msg, P.COMMANDS):
             reply = P.Nak(frame.seq, msg.TYPE, P.NakReason.UNKNOWN_TYPE)
         else:
@@ -440,7 +443,7 @@ class SimulatedCoilBoard:
         if isinstance(msg, P.Configure):
             if busy:
                 return self._nak(seq, msg, P.NakReason.BAD_STATE, st)
-            for off, c in zip((20, 22, 24), msg.current_ma, strict=True):
+            for off, c in zip((16, 18, 20), msg.current_ma, strict=True):
                 if c > self.max_current_ma:
                     return self._nak(seq, msg, P.NakReason.OUT_OF_RANGE, off)
             if msg.pulse_us > self.max_pulse_us:

@@ -192,7 +192,15 @@ def fault_flag(kind: FaultKind, coil: int | None) -> FaultFlags:
 
 # -------------------------------------------------------------------------------------- messages
 class ProtocolError(ValueError):
-    """A message that cannot be encoded (a field out of range), naming the message and the field."""
+    """A message that cannot be encoded or decoded, naming the message and the field.
+
+    ``kind``: "range" (a field outside its range; ``offset`` = its byte offset in the payload, what the
+    board puts in NAK OUT_OF_RANGE), "length" (payload too short) or "type" (unknown message type)."""
+
+    def __init__(self, text: str, *, kind: str = "range", offset: int | None = None) -> None:
+        super().__init__(text)
+        self.kind = kind
+        self.offset = offset
 
 
 _RANGES = {"u8": (0, 0xFF), "u16": (0, 0xFFFF), "i16": (-0x8000, 0x7FFF), "u32": (0, U32_MAX)}
@@ -206,15 +214,30 @@ class Message:
     TYPE: ClassVar[MsgType]
     LAYOUT: ClassVar[tuple[tuple[str, str, int, int], ...]] = ()
 
-    def payload(self) -> bytes:
-        values = []
+    @classmethod
+    def offset_of(cls, name: str) -> int:
+        off = 0
+        for n, wire, _, _ in cls.LAYOUT:
+            if n == name:
+                return off
+            off += struct.calcsize("<" + _FMT[wire])
+        raise KeyError(name)
+
+    def _bad(self, name: str, text: str) -> ProtocolError:
+        return ProtocolError(f"{type(self).__name__}.{name} {text}", offset=self.offset_of(name))
+
+    def validate(self) -> None:
+        """Every field an integer within its range; raises ProtocolError naming the first bad one."""
         for name, _wire, lo, hi in self.LAYOUT:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
-                raise ProtocolError(f"{type(self).__name__}.{name} must be an integer, got {v!r}")
+                raise self._bad(name, f"must be an integer, got {v!r}")
             if not lo <= v <= hi:
-                raise ProtocolError(f"{type(self).__name__}.{name} = {v} is outside {lo}..{hi}")
-            values.append(int(v))
+                raise self._bad(name, f"= {v} is outside {lo}..{hi}")
+
+    def payload(self) -> bytes:
+        self.validate()
+        values = [int(getattr(self, name)) for name, *_ in self.LAYOUT]
         return struct.pack("<" + "".join(_FMT[w] for _, w, _, _ in self.LAYOUT), *values)
 
     @classmethod
@@ -226,9 +249,11 @@ class Message:
         """Longer payloads are accepted (a later minor version appends fields); shorter raise."""
         n = cls.payload_len()
         if len(payload) < n:
-            raise ProtocolError(f"{cls.__name__}: payload of {len(payload)} bytes, need {n}")
+            raise ProtocolError(f"{cls.__name__}: payload of {len(payload)} bytes, need {n}", kind="length")
         values = struct.unpack_from("<" + "".join(_FMT[w] for _, w, _, _ in cls.LAYOUT), payload)
-        return cls(*values)
+        msg = cls(*values)
+        msg.validate()
+        return msg
 
 
 def _f(name: str, wire: str, lo: int | None = None, hi: int | None = None) -> tuple[str, str, int, int]:
@@ -286,20 +311,18 @@ class Configure(Message):
     keepalive_ms: int = 1000
     status_period_ms: int = 1000  # periodic STATUS; 0 = none
 
-    def payload(self) -> bytes:
+    def validate(self) -> None:
+        Message.validate(self)
         order = (self.order0, self.order1, self.order2)
         for j, c in enumerate(order):
             used = j < self.n_pulses
             if used and c > 2 or not used and c != NO_COIL:
-                raise ProtocolError(
-                    f"Configure.order{j} = {c}: used entries name coil 0..2, unused ones are 0xFF"
-                )
+                raise self._bad(f"order{j}", f"= {c}: used entries name coil 0..2, unused ones are 0xFF")
         if self.n_pulses * self.slot_samples > self.period_samples:
-            raise ProtocolError(
-                f"Configure: {self.n_pulses} slots of {self.slot_samples} samples exceed the period of "
-                f"{self.period_samples} samples"
+            raise self._bad(
+                "slot_samples",
+                f"= {self.slot_samples}: {self.n_pulses} slots exceed the period of {self.period_samples}",
             )
-        return Message.payload(self)
 
     @property
     def order(self) -> tuple[int, ...]:
@@ -540,10 +563,10 @@ class Fault(Message):
     count: int  # sync count at which the board saw it
     value: int = 0
 
-    def payload(self) -> bytes:
+    def validate(self) -> None:
+        Message.validate(self)
         if not (self.coil in (0, 1, 2) or self.coil == NO_COIL):
-            raise ProtocolError(f"Fault.coil = {self.coil} must be 0..2 or 0xFF (board)")
-        return Message.payload(self)
+            raise self._bad("coil", f"= {self.coil} must be 0..2 or 0xFF (board)")
 
 
 COMMANDS: tuple[type[Message], ...] = (
@@ -577,15 +600,11 @@ def decode_message(msg_type: int, payload: bytes) -> Message:
     """Typed message from a frame's type and payload; raises ProtocolError (unknown type, short payload)."""
     cls = _BY_TYPE.get(msg_type)
     if cls is None:
-        raise ProtocolError(f"unknown message type 0x{msg_type:02X}")
+        raise ProtocolError(f"unknown message type 0x{msg_type:02X}", kind="type")
     msg = cls.from_payload(payload)
     if isinstance(msg, StatusReply):
         body = {f: getattr(msg, f) for f, *_ in _STATUS_BODY}
         return Status(ref_seq=msg.ref_seq, **body)
-    if isinstance(msg, Configure):
-        msg.payload()  # order / slot consistency: raises ProtocolError naming the field
-    if isinstance(msg, Fault) and not (msg.coil in (0, 1, 2) or msg.coil == NO_COIL):
-        raise ProtocolError(f"Fault.coil = {msg.coil} must be 0..2 or 0xFF")
     return msg
 
 
@@ -596,7 +615,9 @@ class Undecodable:
 
     msg_type: int
     payload: bytes
-    reason: str  # "unknown type" or the ProtocolError text
+    kind: str  # "type", "length" or "range" (ProtocolError.kind)
+    offset: int | None  # of the bad field, for "range"
+    text: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -693,15 +714,13 @@ class FrameDecoder:
         try:
             msg = decode_message(msg_type, body[HEADER_LEN:])
         except ProtocolError as e:
-            known = msg_type in _BY_TYPE
-            if known:
-                self.stats.bad_payload += 1
-            else:
+            if e.kind == "type":
                 self.stats.unknown_type += 1
+            else:
+                self.stats.bad_payload += 1
             self.stats.bytes_skipped += skipped
             if self.report_undecodable:
-                why = str(e) if known else "unknown type"
-                return Frame(seq, Undecodable(msg_type, bytes(body[HEADER_LEN:]), why))
+                return Frame(seq, Undecodable(msg_type, bytes(body[HEADER_LEN:]), e.kind, e.offset, str(e)))
             return None
         self.stats.frames += 1
         return Frame(seq, msg)
