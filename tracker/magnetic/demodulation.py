@@ -133,6 +133,26 @@ def _rotations_to_ref(idx: np.ndarray, gyr: np.ndarray, ref_pos: int, rate_hz: f
     return np.einsum("ji,njk->nik", r_abs[ref_pos], r_abs)
 
 
+def _rotation_lag_term(t, gyr, mag_T, q_rot, tau):
+    """The part of the rotated samples that the lag makes of the rotation itself.
+
+    The lag acts in the turning sensor frame: m' = (x - m) / tau with x = R^T b. In the reference
+    frame z = Q m: z' = Q [w]x m + Q m' = (Q x - z) / tau + Q (w x m), i.e. z = lag(Q x + tau u) with
+    u = Q (w x m) known from the data. So z - lag(tau u) = lag(Q x) is the model the fit expects
+    (constant earth field plus lagged pulses). lag(tau u) is integrated over the samples with the
+    exact first-order update for an input linear between samples, started in steady state.
+    """
+    u = np.einsum("nij,nj->ni", q_rot, np.cross(gyr, mag_T)) * tau
+    c = np.empty_like(u)
+    c[0] = u[0]
+    for i in range(1, len(t)):
+        h = t[i] - t[i - 1]
+        e = np.exp(-h / tau)
+        c2 = 1.0 - tau / h * (1.0 - e)
+        c[i] = e * c[i - 1] + (1.0 - e) * u[i - 1] + (u[i] - u[i - 1]) * c2
+    return c
+
+
 def demodulate_cycle(
     index: np.ndarray,
     gyr_radps: np.ndarray,
@@ -218,6 +238,8 @@ def demodulate_cycle(
     else:
         q_rot = np.broadcast_to(np.eye(3), (n, 3, 3))
     y = np.einsum("nij,nj->ni", q_rot, mag_clean) * options.earth_field_T
+    if options.rotation_compensation and options.mag_lag_tau_s > 0 and n > 1:
+        y = y - _rotation_lag_term(t, gyr, mag_clean * options.earth_field_T, q_rot, options.mag_lag_tau_s)
 
     pulse_flags = []
     use = pre | post

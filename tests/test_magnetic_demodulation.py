@@ -1,0 +1,229 @@
+"""Pulse demodulation on synthetic recordings: lag and rotation undone, noise as claimed, bad input
+flagged (never raised), the streaming demodulator equal to the pure function."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drivers.samples import PulseSchedule, ScheduleArmed
+from tracker.coil_model import CoilSet
+from tracker.magnetic.demodulation import (
+    PulseDemodulator,
+    PulseFlags,
+    demodulate_cycle,
+    demodulate_pulse,
+    pulse_shape,
+)
+from tracker.magnetic.options import MagneticOptions
+from tracker.magnetic.solver import MagneticFlags, Prediction, solve_fields
+from tracker.magnetic.synthetic import static_sensor_recording
+
+COILS = CoilSet()
+Q = np.array([0.12, -0.18, 0.25])
+ROT = Rotation.from_rotvec([0.3, -1.0, 0.5])
+
+
+def _truth_sensor(q, rot_at_pulse, coil, current=1.5):
+    return rot_at_pulse.inv().apply(COILS.field_T(q, coil, current))
+
+
+def _rel_err(f, rec, q=Q):
+    rot = rec.R_source_sensor[int(np.flatnonzero(rec.index == f.index)[0])]
+    truth = _truth_sensor(q, rot, f.coil)
+    return np.linalg.norm(f.field_T - truth) / np.linalg.norm(truth)
+
+
+def test_pulse_shape_is_the_lagged_current():
+    opts = MagneticOptions()
+    t = np.array([-0.01, 0.0, 0.03, 0.0599, 0.07, 0.2])
+    g = pulse_shape(t, 0.0, 0.06, opts)
+    assert g[0] == 0 and g[1] == 0
+    assert g[3] == pytest.approx(1 - np.exp(-0.06 / opts.mag_lag_tau_s), abs=0.01)  # 97.7 %: never settled
+    assert 0 < g[5] < 1e-3 and g[4] < g[3]
+    no_lag = pulse_shape(t, 0.0, 0.06, dataclasses.replace(opts, mag_lag_tau_s=0.0, coil_rise_tau_s=0.0))
+    np.testing.assert_array_equal(no_lag, [0, 1, 1, 1, 0, 0])
+
+
+def test_noiseless_fields_match_the_truth_despite_the_lag():
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    fields = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, MagneticOptions())
+    assert [f.coil for f in fields] == [0, 1, 2]
+    for f in fields:
+        assert f.ok and f.flags == PulseFlags.NONE and f.n_used == 5
+        assert _rel_err(f, rec) < 2e-5
+    # ignoring the lag (plain mean of the "settled" samples) is biased by percent
+    naive = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events,
+                             MagneticOptions(mag_lag_tau_s=0.0))
+    assert min(_rel_err(f, rec) for f in naive) > 0.02
+
+
+def test_rotation_during_the_cycle_is_compensated_with_the_gyroscope():
+    omega = np.radians([40.0, -25.0, 60.0])  # deg/s, a brisk turn
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, omega_sensor_radps=omega)
+    opts = MagneticOptions()
+    fields = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts)
+    assert all(f.ok for f in fields)
+    assert max(_rel_err(f, rec) for f in fields) < 1e-3
+    off = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events,
+                           dataclasses.replace(opts, rotation_compensation=False))
+    assert max(_rel_err(f, rec) for f in off) > 10 * max(_rel_err(f, rec) for f in fields)
+    # the fix from the cycle-frame columns is the orientation at the cycle's reference sample
+    fix = solve_fields(fields, COILS, opts, Prediction(Q))
+    ref = rec.R_source_sensor[int(np.flatnonzero(rec.index == fix.index)[0])]
+    assert np.linalg.norm(fix.q_source_m - Q) < 1e-3
+    assert np.degrees((fix.R_source_sensor * ref.inv()).magnitude()) < 0.2
+
+
+def test_covariance_matches_the_scatter():
+    opts = MagneticOptions(mag_noise_T=50e-9)
+    z2 = []
+    for seed in range(60):
+        rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, mag_noise_T=50e-9,
+                                      rng=np.random.default_rng(seed))
+        for f in demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts):
+            rot = rec.R_source_sensor[int(np.flatnonzero(rec.index == f.index)[0])]
+            d = f.field_T - _truth_sensor(Q, rot, f.coil)
+            z2.append(d @ np.linalg.solve(f.cov_T2, d))
+    # chi-square with 3 dof: mean 3; 180 draws -> standard error 0.2
+    assert np.mean(z2) == pytest.approx(3.0, abs=0.6)
+
+
+def test_saturated_pulse_is_flagged_and_not_used():
+    q_close = np.array([0.075, 0.0, 0.0])  # on the X axis at 7.5 cm: 70 uT of coil + 19 uT of earth
+    rot = Rotation.identity()
+    earth_up = np.array([18.9e-6, 0.0, 45.1e-6])  # (a southern-hemisphere dip: only coil X clips)
+    rec = static_sensor_recording(q_close, rot, COILS, n_cycles=1, earth_source_T=earth_up)
+    assert np.abs(rec.mag_norm).max() == pytest.approx(1.53)
+    fields = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, MagneticOptions())
+    by_coil = {f.coil: f for f in fields}
+    assert by_coil[0].flags & PulseFlags.SATURATED and not by_coil[0].ok
+    assert by_coil[1].ok and by_coil[2].ok
+    fix = solve_fields(fields, COILS, MagneticOptions(), Prediction(q_close, R_source_sensor=rot))
+    assert fix.flags & MagneticFlags.SATURATED and fix.flags & MagneticFlags.COIL_MISSING
+    assert fix.coils_used == (1, 2) and fix.ok
+    assert np.linalg.norm(fix.q_source_m - q_close) < 1e-3
+
+
+def test_nan_samples_missing_samples_and_open_coils():
+    opts = MagneticOptions()
+    # the Z coil is open: the board fires it but no current flows (and it reports 0 A)
+    open_z = PulseSchedule(current_a=(1.5, 1.5, 0.0))
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, schedule=open_z)
+    ev = {e.coil: e for e in rec.events}
+    mag = rec.mag_norm.copy()
+    gyr = rec.gyr_radps.copy()
+    # one NaN sample inside pulse X, an inf gyro sample: dropped, flagged, still usable
+    mag[np.flatnonzero(rec.index == ev[0].start_index + 5)[0]] = np.nan
+    gyr[3] = np.inf
+    # pulse Y has no samples at all (a gap in the bus)
+    keep = ~((rec.index >= ev[1].start_index) & (rec.index < ev[1].end_index))
+    # the board measured no current in Z: open coil
+    events = [ev[0], ev[1], ev[2]]
+    assert ev[2].current_a == 0.0
+    fields = demodulate_cycle(rec.index[keep], gyr[keep], mag[keep], events, opts)
+    by_coil = {f.coil: f for f in fields}
+    assert by_coil[0].ok and by_coil[0].flags & PulseFlags.NONFINITE_INPUT and by_coil[0].n_used == 4
+    assert _rel_err(by_coil[0], rec) < 1e-4
+    assert by_coil[1].flags & PulseFlags.TOO_FEW_SAMPLES and not np.any(np.isfinite(by_coil[1].field_T))
+    assert by_coil[2].flags & PulseFlags.COIL_FAILED and not by_coil[2].ok
+    fix = solve_fields(fields, COILS, opts, Prediction(Q))
+    assert fix.flags & MagneticFlags.NO_SOLUTION and not fix.ok  # only one coil left
+
+
+def test_garbage_never_raises():
+    opts = MagneticOptions()
+    rng = np.random.default_rng(1)
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    junk = [
+        (rec.index, rec.gyr_radps, np.full_like(rec.mag_norm, np.nan)),
+        (rec.index, rec.gyr_radps, rng.normal(scale=1e6, size=rec.mag_norm.shape)),
+        (rec.index[:0], rec.gyr_radps[:0], rec.mag_norm[:0]),
+        (rec.index, rec.gyr_radps[:10], rec.mag_norm),
+        (rng.permutation(rec.index), rec.gyr_radps, rec.mag_norm),
+        (rec.index, np.full_like(rec.gyr_radps, 1e9), rec.mag_norm),
+    ]
+    for idx, gyr, mag in junk:
+        fields = demodulate_cycle(idx, gyr, mag, rec.events, opts)
+        assert len(fields) == 3
+        fix = solve_fields(fields, COILS, opts)
+        assert isinstance(fix.flags, MagneticFlags)
+    assert demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, [], opts) == []
+    one = demodulate_pulse(rec.index, rec.gyr_radps, rec.mag_norm, rec.events[1], opts)
+    assert one.coil == 1 and np.isfinite(one.field_T).all()
+
+
+def test_unstable_baseline_is_flagged():
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    mag = rec.mag_norm.copy()
+    step_at = rec.events[1].start_index
+    mag[rec.index >= step_at] += 3e-6 / 48.9e-6  # a 3 uT disturbance appears mid-cycle
+    fields = demodulate_cycle(rec.index, rec.gyr_radps, mag, rec.events, MagneticOptions())
+    assert all(f.flags & PulseFlags.BASELINE_UNSTABLE for f in fields)
+    assert solve_fields(fields, COILS).flags & MagneticFlags.NO_SOLUTION
+
+
+def _stream(rec, demod, drop_event=None):
+    out = []
+    events = list(rec.events)
+    pending = sorted(events, key=lambda e: e.end_index)
+    for k, i in enumerate(rec.index):
+        out += demod.add_sample(i, rec.gyr_radps[k], rec.mag_norm[k])
+        while pending and pending[0].end_index <= i:  # the board reports a pulse once it ended
+            e = pending.pop(0)
+            if e is not drop_event:
+                out += demod.add_pulse(e)
+    return out + demod.flush()
+
+
+def test_streaming_equals_the_pure_function_and_waits_for_the_baseline():
+    opts = MagneticOptions(mag_noise_T=20e-9)
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=3, mag_noise_T=20e-9,
+                                  rng=np.random.default_rng(3))
+    demod = PulseDemodulator(opts)
+    emitted_at = []
+    out = []
+    for k, i in enumerate(rec.index):
+        new = demod.add_sample(i, rec.gyr_radps[k], rec.mag_norm[k])
+        for e in rec.events:
+            if e.end_index == i:
+                new += demod.add_pulse(e)
+        emitted_at += [(f.cycle, i) for f in new]
+        out += new
+    assert [(f.cycle, f.coil) for f in out] == [(c, k) for c in range(3) for k in range(3)]
+    for cycle in range(3):
+        ev = [e for e in rec.events if e.cycle == cycle]
+        last_off = max(e.start_index + e.duration_s * 120 for e in ev)
+        first_emit = min(i for c, i in emitted_at if c == cycle)
+        assert first_emit >= last_off + (opts.decay_s + opts.baseline_post_s) * 120 - 2
+        sel = (rec.index >= ev[0].start_index - 12) & (rec.index <= last_off + 22)
+        pure = demodulate_cycle(rec.index[sel], rec.gyr_radps[sel], rec.mag_norm[sel], ev, opts)
+        for a, b in zip(pure, [f for f in out if f.cycle == cycle], strict=True):
+            np.testing.assert_array_equal(a.field_T, b.field_T)
+    # and it is deterministic
+    again = _stream(rec, PulseDemodulator(opts))
+    assert all(np.array_equal(a.field_T, b.field_T) for a, b in zip(out, again, strict=True))
+
+
+def test_a_lost_event_with_the_schedule_known_is_modelled_and_flagged():
+    sched = PulseSchedule()
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=2, schedule=sched, start_index=60)
+    demod = PulseDemodulator(MagneticOptions())
+    demod.arm(ScheduleArmed(60, sched))
+    lost = rec.events[4]  # cycle 1, coil Y
+    out = _stream(rec, demod, drop_event=lost)
+    cyc1 = {f.coil: f for f in out if f.cycle == 1}
+    assert cyc1[1].flags & PulseFlags.EVENT_MISSING and not cyc1[1].ok
+    assert cyc1[0].ok and cyc1[2].ok
+    assert max(_rel_err(cyc1[k], rec) for k in (0, 2)) < 2e-5
+    fix = solve_fields(list(cyc1.values()), COILS, prediction=Prediction(Q, R_source_sensor=ROT))
+    assert fix.ok and fix.flags & MagneticFlags.COIL_MISSING and np.linalg.norm(fix.q_source_m - Q) < 1e-4
+
+
+def test_a_coil_fault_marks_its_pulses():
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    demod = PulseDemodulator(MagneticOptions())
+    demod.coil_failed(0)
+    out = _stream(rec, demod)
+    assert {f.coil: bool(f.flags & PulseFlags.COIL_FAILED) for f in out} == {0: True, 1: False, 2: False}
