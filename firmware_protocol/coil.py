@@ -79,6 +79,8 @@ def cobs_encode(data: bytes) -> bytes:
 
 def cobs_decode(data: bytes) -> bytes | None:
     """Inverse of :func:`cobs_encode` for one frame without its delimiter; None if it is not valid COBS."""
+    if not data:
+        return None
     out = bytearray()
     i = 0
     n = len(data)
@@ -735,14 +737,16 @@ class SeqVerdict(IntEnum):
 class SeqTracker:
     """Sequence numbers of one direction: seq increments by 1 (mod 2^16) per frame sent.
 
-    A seq equal to one of the last ``window`` seen is a duplicate; any other seq is new and the frames
-    skipped since the previous one are counted as lost. The first frame, and a frame after a sender
-    restart (seq 0 again, e.g. a board reset), set the baseline without counting loss."""
+    A seq equal to one of the last ``window`` seen is a duplicate (dropped). A seq ahead of the last
+    (by less than 2^15) is new, and the frames skipped are counted lost; one behind is a late frame
+    (delivered; it was counted lost, so ``lost`` is decremented). The first frame, and seq 0 not
+    following 65535 (the sender restarted, e.g. a board reset), set the baseline without counting loss."""
 
     window: int = 16
     last: int | None = None
     lost: int = 0
     duplicates: int = 0
+    late: int = 0
     restarts: int = 0
     _recent: list[int] = field(default_factory=list)
 
@@ -751,13 +755,19 @@ class SeqTracker:
             if seq in self._recent:
                 self.duplicates += 1
                 return SeqVerdict.DUPLICATE
-            gap = (seq - self.last - 1) & 0xFFFF
-            if seq == 0 and gap != 0:
+            ahead = (seq - self.last) & 0xFFFF
+            if seq == 0 and ahead != 1:
                 self.restarts += 1
                 self._recent.clear()
+                self.last = seq
+            elif ahead < 0x8000:
+                self.lost += ahead - 1
+                self.last = seq
             else:
-                self.lost += gap
-        self.last = seq
+                self.late += 1
+                self.lost = max(0, self.lost - 1)
+        else:
+            self.last = seq
         self._recent.append(seq)
         if len(self._recent) > self.window:
             del self._recent[0]
