@@ -411,9 +411,10 @@ async def open_transport(url: str) -> Transport:
 
 def with_query(url: str, **options) -> str:
     """``url`` with query options replaced (e.g. the new baud rate after SetBaudrate + Reset)."""
-    from urllib.parse import urlencode, urlunsplit
+    from urllib.parse import urlencode
 
-    parts = urlsplit(url)
-    q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
+    # not urlunsplit: it turns serial:///dev/x into serial:/dev/x
+    base, _, query = url.partition("?")
+    q = {k: v[-1] for k, v in parse_qs(query, keep_blank_values=True).items()}
     q.update({k: str(v) for k, v in options.items()})
-    return urlunsplit(parts._replace(query=urlencode(q)))
+    return f"{base}?{urlencode(q)}"

@@ -1,0 +1,211 @@
+"""Transports from URLs (drivers.transport), over real ptys and a real TCP socket."""
+
+import asyncio
+import os
+import termios
+import tty
+
+import pytest
+
+from drivers.transport import (
+    Transport,
+    TransportClosed,
+    TransportError,
+    open_transport,
+    register_scheme,
+    with_query,
+)
+
+ALL_BYTES = bytes(range(256)) * 4
+
+
+@pytest.fixture
+def pty_pair():
+    m, s = os.openpty()
+    tty.setraw(s)
+    name = os.ttyname(s)
+    yield m, name
+    for fd in (m, s):
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+
+
+async def _read_n(t: Transport, n: int) -> bytes:
+    out = b""
+    while len(out) < n:
+        chunk = await t.read(4096)
+        assert chunk  # never b""
+        out += chunk
+    return out
+
+
+def _master_read(m: int, n: int) -> bytes:
+    out = b""
+    while len(out) < n:
+        out += os.read(m, n - len(out))
+    return out
+
+
+@pytest.mark.parametrize("form", ["serial", "pty", "bare"])
+def test_tty_round_trip_is_raw(pty_pair, form):
+    m, name = pty_pair
+    url = {"serial": f"serial://{name}?baud=460800", "pty": f"pty://{name}", "bare": name}[form]
+
+    async def main():
+        t = await open_transport(url)
+        assert t.url == url
+        os.write(m, ALL_BYTES)  # includes \r, \n, ^C, ^S, ^D: nothing may be translated or eaten
+        assert await _read_n(t, len(ALL_BYTES)) == ALL_BYTES
+        await t.write(ALL_BYTES)
+        assert _master_read(m, len(ALL_BYTES)) == ALL_BYTES
+        await t.close()
+
+    asyncio.run(main())
+
+
+def test_serial_line_settings(pty_pair):
+    m, name = pty_pair
+
+    async def main():
+        t = await open_transport(f"serial://{name}?baud=921600")
+        attrs = termios.tcgetattr(m)  # the master sees the slave's line settings
+        assert attrs[5] == termios.B921600
+        assert attrs[2] & termios.CSTOPB  # 2 stop bits by default
+        assert attrs[2] & termios.CSIZE == termios.CS8 and not attrs[2] & termios.PARENB
+        await t.close()
+        t = await open_transport(f"serial://{name}?baud=115200&stopbits=1")
+        attrs = termios.tcgetattr(m)
+        assert attrs[5] == termios.B115200 and not attrs[2] & termios.CSTOPB
+        await t.close()
+
+    asyncio.run(main())
+
+
+def test_hang_up_raises_transport_closed_and_read_never_blocks_the_loop(pty_pair):
+    m, name = pty_pair
+
+    async def main():
+        t = await open_transport(f"serial://{name}")
+        ticks = 0
+
+        async def ticker():
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0.005)
+                ticks += 1
+
+        tick_task = asyncio.create_task(ticker())
+        reader = asyncio.create_task(t.read())
+        await asyncio.sleep(0.1)
+        assert not reader.done()  # idle line: the read waits ...
+        assert ticks >= 5  # ... without blocking the event loop
+        os.close(m)
+        with pytest.raises(TransportClosed):
+            await asyncio.wait_for(reader, 2)
+        tick_task.cancel()
+        await t.close()
+
+    asyncio.run(main())
+
+
+def test_tcp_round_trip_and_peer_close():
+    async def main():
+        got = asyncio.Queue()
+
+        async def handle(reader, writer):
+            writer.write(b"\xfa\xff\x30\x00\xd1")
+            await writer.drain()
+            await got.put(await reader.readexactly(3))
+            writer.close()
+
+        server = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        t = await open_transport(f"tcp://127.0.0.1:{port}")
+        assert await _read_n(t, 5) == b"\xfa\xff\x30\x00\xd1"
+        await t.write(b"abc")
+        assert await got.get() == b"abc"
+        with pytest.raises(TransportClosed):
+            for _ in range(10):
+                await t.read()
+        await t.close()
+        server.close()
+        await server.wait_closed()
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize("url,message", [
+    ("serial:///dev/does-not-exist", "no such device /dev/does-not-exist"),
+    ("serial://dev/ttyUSB0", "expected a device path"),
+    ("serial:///dev/null?baud=fast", "baud='fast' is not a valid int"),
+    ("serial:///dev/null?parity=E", "unknown option 'parity'"),
+    ("serial:///dev/null?stopbits=3", "stopbits must be 1 or 2"),
+    ("pty:///dev/does-not-exist", "no such device"),
+    ("/dev/does-not-exist", "no such device"),
+    ("tcp://localhost", "expected tcp://host:port"),
+    ("tcp://localhost:notaport", "bad port"),
+    ("rfcomm://not-an-address", "Bluetooth address"),
+    ("rfcomm://00:11:22:33:44:55?channel=99", "channel must be 1..30"),
+    ("bogus://x", "unknown scheme 'bogus'"),
+    ("", "empty"),
+    ("ttyUSB0", "not a URL"),
+])
+def test_bad_urls_get_clear_errors_naming_the_url(url, message):
+    with pytest.raises(TransportError) as e:
+        asyncio.run(open_transport(url))
+    assert message in str(e.value)
+    if url:
+        assert url in str(e.value)
+
+
+def test_rfcomm_unavailable_or_unreachable_is_a_clear_error():
+    # no Bluetooth adapter here: either the socket family is missing or connecting fails, never a hang
+    with pytest.raises(TransportError, match="rfcomm://00:11:22:33:44:55"):
+        asyncio.run(asyncio.wait_for(open_transport("rfcomm://00:11:22:33:44:55?channel=1"), 10))
+
+
+def test_connection_refused_is_a_transport_error():
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nobody listens there now
+    with pytest.raises(TransportError, match="cannot connect"):
+        asyncio.run(open_transport(f"tcp://127.0.0.1:{port}"))
+
+
+def test_register_scheme():
+    class Loopback(Transport):
+        def __init__(self, url):
+            self.url = url
+            self.buf = asyncio.Queue()
+
+        async def read(self, max_bytes=4096):
+            return await self.buf.get()
+
+        async def write(self, data):
+            await self.buf.put(bytes(data))
+
+        async def close(self):
+            pass
+
+    async def opener(url):
+        return Loopback(url)
+
+    register_scheme("loop-test", opener)
+
+    async def main():
+        t = await open_transport("loop-test://x")
+        await t.write(b"hi")
+        assert await t.read() == b"hi"
+
+    asyncio.run(main())
+
+
+def test_with_query_replaces_the_baud_rate():
+    assert with_query("serial:///dev/ttyUSB0?baud=115200&stopbits=2", baud=921600) == \
+        "serial:///dev/ttyUSB0?baud=921600&stopbits=2"
+    assert with_query("serial:///dev/ttyUSB0", baud=460800) == "serial:///dev/ttyUSB0?baud=460800"

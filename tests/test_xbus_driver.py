@@ -1,0 +1,429 @@
+"""XbusMaster against the simulated Xbus Master over a real pty and the real pyserial path."""
+
+import asyncio
+import os
+
+import numpy as np
+import pytest
+
+from drivers.sim_xbus import SimFaults, SimulatedXbusMaster
+from drivers.transport import TransportClosed, open_transport
+from drivers.xbus_master import XbusDeviceError, XbusError, XbusMaster, XbusTimeout
+from firmware_protocol.xbus import MID, FrameDecoder, encode_frame
+from firmware_protocol.xbus_messages import OutputMode, OutputSettings, parse_error
+
+DIDS = (0x00300A01, 0x00300A02, 0x00300A03)
+RATE_HZ = 120.0
+
+
+def source(n: int):
+    """Distinct, deterministic values per sample and device (so a lost or shuffled sample shows)."""
+    t = n / RATE_HZ
+    i = np.arange(len(DIDS))[:, None]
+    axis = np.arange(3)[None, :]
+    acc = np.sin(0.7 * t + i + 0.3 * axis) + np.array([0.0, 0.0, 9.81])
+    gyr = 0.5 * np.cos(1.3 * t + 2 * i + axis)
+    mag = 0.6 * np.sin(0.2 * t + 3 * i - axis)
+    return acc, gyr, mag
+
+
+def expected(n: int):
+    return tuple(a.astype(np.float32).astype(np.float64) for a in source(n))
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 60))
+
+
+async def _connect(sim, **kw) -> XbusMaster:
+    t = await open_transport(f"serial://{sim.path}?baud=460800")
+    return XbusMaster(t, rate_hz=RATE_HZ, ack_timeout_s=kw.pop("ack_timeout_s", 0.3), **kw)
+
+
+async def _collect(xm: XbusMaster, last_index: int) -> list:
+    out = []
+    async for s in xm.samples():
+        out.append(s)
+        if s.index >= last_index:
+            break
+    return out
+
+
+def test_sixty_seconds_of_three_mtx_arrive_with_values_and_index():
+    n_samples = int(60 * RATE_HZ)
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, duration_s=60.0) as sim:
+            xm = await _connect(sim)
+            info = await xm.start()
+            assert info.dids == DIDS and info.rate_hz == RATE_HZ
+            assert info.configuration.period == 960
+            for dev in info.configuration.devices:
+                # the factory settings had the per-MTx counter on: the driver cleared it
+                assert dev.output_settings & 0x3 == 0 and dev.data_length == 36
+                assert dev.output_mode == OutputMode.CALIBRATED
+            samples = await _collect(xm, n_samples - 1)
+            await xm.stop()
+            assert sim.state == "config"
+            counters = xm.counters()
+            await xm.close()
+            return samples, counters, sim.stats
+
+    samples, counters, stats = run(main())
+    assert stats.samples_produced == n_samples
+    assert [s.index for s in samples] == list(range(n_samples))
+    assert [s.counter for s in samples] == [n & 0xFFFF for n in range(n_samples)]
+    assert all(s.gap == 0 and s.dids == DIDS for s in samples)
+    for s in samples:
+        acc, gyr, mag = expected(s.index)
+        assert np.array_equal(s.acc_mps2, acc) and np.array_equal(s.gyr_radps, gyr)
+        assert np.array_equal(s.mag_norm, mag)
+        assert s.acc_mps2.shape == (3, 3) and s.acc_mps2.dtype == np.float64
+    host = [s.host_time_ns for s in samples]
+    assert host == sorted(host) and host[0] > 0
+    assert counters["samples"] == n_samples and counters["gaps"] == 0
+    assert counters["bytes_skipped"] == 0 and counters["checksum_failures"] == 0
+
+
+def test_dropped_and_corrupted_samples_are_reported_as_exact_gaps():
+    faults = SimFaults(drop={10, 11, 12, 500}, corrupt={1000, 1001})
+    ticks = []
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=1200, faults=faults,
+                                       on_tick=ticks.append) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 1199)
+            await xm.stop()
+            await xm.close()
+            return samples, xm.counters()
+
+    samples, c = run(main())
+    lost = {10, 11, 12, 500, 1000, 1001}
+    assert [s.index for s in samples] == [n for n in range(1200) if n not in lost]
+    gaps = {s.index: s.gap for s in samples if s.gap}
+    assert gaps == {13: 3, 501: 1, 1002: 2}
+    assert c["gaps"] == 6 and c["gap_events"] == 3 and c["checksum_failures"] >= 2
+    assert ticks == list(range(1200))  # every instant ticks, sent or not
+    for s in samples:
+        assert np.array_equal(s.acc_mps2, expected(s.index)[0])
+
+
+def test_garbage_between_frames_loses_nothing_valid():
+    faults = SimFaults(garbage_every=3, garbage_bytes=40, garbage_preambles=True, seed=7)
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=3000, faults=faults) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 2999)
+            await xm.stop()
+            await xm.close()
+            return samples, xm.counters(), sim.stats
+
+    samples, c, stats = run(main())
+    assert [s.index for s in samples] == list(range(3000))
+    assert all(s.gap == 0 for s in samples)
+    assert stats.garbage_bytes > 0 and c["bytes_skipped"] == stats.garbage_bytes
+    assert c["checksum_failures"] >= 900  # each burst held a stray preamble with a bad checksum
+    for s in samples[::97]:
+        assert np.array_equal(s.gyr_radps, expected(s.index)[1])
+
+
+def test_duplicate_is_dropped_and_counted():
+    faults = SimFaults(duplicate={5, 6})
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=20, faults=faults) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 19)
+            await xm.close()
+            return samples, xm.counters()
+
+    samples, c = run(main())
+    assert [s.index for s in samples] == list(range(20))
+    assert c["duplicates"] == 2 and c["gaps"] == 0
+
+
+def test_counter_wraps_and_the_index_runs_on():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=40, counter0=65520) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 65520 + 39)
+            await xm.close()
+            return samples
+
+    samples = run(main())
+    assert [s.index for s in samples] == list(range(65520, 65560))
+    assert [s.counter for s in samples] == [n & 0xFFFF for n in range(65520, 65560)]
+    assert samples[16].counter == 0 and samples[16].index == 65536
+    for s in samples:
+        assert np.array_equal(s.mag_norm, expected(s.index)[2])
+
+
+def test_gap_across_the_wrap():
+    faults = SimFaults(drop={65534, 65535, 65536})
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=10, counter0=65530,
+                                       faults=faults) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 65539)
+            await xm.close()
+            return samples
+
+    samples = run(main())
+    assert [s.index for s in samples] == [65530, 65531, 65532, 65533, 65537, 65538, 65539]
+    assert samples[4].gap == 3 and samples[4].counter == 1
+
+
+def test_go_to_config_is_found_past_streaming_mtdata():
+    async def main():
+        # an XM that powered up into measurement (WakeUp not acknowledged) and streams in real time
+        async with SimulatedXbusMaster(DIDS, source, realtime=True, power_up_measurement=True,
+                                       period=225) as sim:
+            await asyncio.sleep(0.15)
+            assert sim.state == "measurement"
+            xm = await _connect(sim)
+            await asyncio.sleep(0.05)  # MTData piles up before the driver says anything
+            info = await xm.start()
+            samples = await _collect(xm, 30)
+            await xm.close()
+            return info, samples, xm.counters()
+
+    info, samples, c = run(main())
+    assert info.configuration.period == 960
+    assert c["other_frames"] > 0  # MTData skipped while waiting for the ack
+    assert [s.index for s in samples] == list(range(31))
+
+
+def test_device_error_invalid_period():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source) as sim:
+            t = await open_transport(sim.url)
+            xm = XbusMaster(t, rate_hz=1152.0 / 2.4)  # period 240: fine
+            await xm.start()
+            await xm.stop()
+            await t.close()
+            t = await open_transport(sim.url)
+            xm = XbusMaster(t, rate_hz=960.0)  # period 120 < 225: faster than an MTx samples
+            try:
+                await xm.start()
+            finally:
+                await t.close()
+
+    with pytest.raises(XbusDeviceError) as e:
+        run(main())
+    assert e.value.code == 3 and e.value.step == "SetPeriod" and "invalid period" in str(e.value)
+
+
+def test_device_error_payload_limit():
+    async def main():
+        async with SimulatedXbusMaster([0x00300B00 + i for i in range(5)], source) as sim:
+            t = await open_transport(sim.url)
+            # 5 MTx with calibrated data + quaternion: 2 + 5 * 52 = 262 bytes > 254
+            xm = XbusMaster(t, output_mode=OutputMode.CALIBRATED | OutputMode.ORIENTATION)
+            try:
+                await xm.start()
+            finally:
+                await t.close()
+
+    with pytest.raises(XbusDeviceError) as e:
+        run(main())
+    assert e.value.code == 26 and e.value.step == "GoToMeasurement"
+
+
+def test_unknown_and_malformed_messages_get_error_4():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source) as sim:
+            t = await open_transport(sim.url)
+            d = FrameDecoder()
+            replies = []
+            for frame in (encode_frame(0xFF, 0x60), encode_frame(0xFF, MID.PERIOD, b"\x01"),
+                          encode_frame(0xFF, MID.BAUDRATE, b"\x33"),
+                          encode_frame(0x02, MID.OUTPUT_MODE, b"")):
+                await t.write(frame)
+                while True:
+                    got = [f for f in d.feed(await t.read()) if f.mid != MID.WAKEUP]
+                    if got:
+                        replies += got
+                        break
+            await t.close()
+            return replies
+
+    replies = run(main())
+    assert [(f.mid, parse_error(f.data).code) for f in replies] == [
+        (MID.ERROR, 4), (MID.ERROR, 4), (MID.ERROR, 32), (MID.ERROR, 2)]
+    assert replies[3].bid == 0x02
+
+
+def test_silent_device_times_out_naming_the_step():
+    async def main(silent):
+        async with SimulatedXbusMaster(DIDS, source, faults=SimFaults(silent_mids=silent)) as sim:
+            t = await open_transport(sim.url)
+            xm = XbusMaster(t, ack_timeout_s=0.05, retries=2)
+            try:
+                await xm.start()
+            finally:
+                await t.close()
+
+    with pytest.raises(XbusTimeout) as e:
+        run(main({MID.REQ_CONFIGURATION}))
+    assert e.value.step == "ReqConfiguration" and "after 2 attempt(s)" in str(e.value)
+    with pytest.raises(XbusTimeout) as e:
+        run(main({MID.GOTO_CONFIG}))
+    assert e.value.step == "GoToConfig"
+    with pytest.raises(XbusTimeout) as e:
+        run(main({MID.OUTPUT_SETTINGS}))
+    assert e.value.step == "SetOutputSettings (BID 1)"
+
+
+def test_stall_longer_than_the_data_timeout():
+    async def main():
+        faults = SimFaults(stall={50: 1.0})
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, faults=faults) as sim:
+            xm = await _connect(sim, data_timeout_s=0.2)
+            await xm.start()
+            got = []
+            try:
+                async for s in xm.samples():
+                    got.append(s.index)
+            finally:
+                await xm.close()
+
+    with pytest.raises(XbusTimeout, match="measurement: no MTData for 0.2 s"):
+        run(main())
+
+
+def test_short_stall_loses_nothing():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=200,
+                                       faults=SimFaults(stall={50: 0.15})) as sim:
+            xm = await _connect(sim, data_timeout_s=1.0)
+            await xm.start()
+            samples = await _collect(xm, 199)
+            await xm.close()
+            return samples
+
+    assert [s.index for s in run(main())] == list(range(200))
+
+
+def test_mtx_dropping_off_the_bus_is_a_device_error_naming_it():
+    async def main():
+        faults = SimFaults(drop_device={100: 2})
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, faults=faults) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            got = []
+            try:
+                async for s in xm.samples():
+                    got.append(s.index)
+            except XbusDeviceError as e:
+                return got, e, sim.state
+            finally:
+                await xm.close()
+
+    got, e, state = run(main())
+    assert got == list(range(100))
+    assert e.code == 29 and e.bid == 2 and "BID 2" in str(e) and state == "config"
+
+
+def test_disconnect_and_come_back_on_the_same_path():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False,
+                                       faults=SimFaults(disconnect={300: 0.2})) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            got = []
+            with pytest.raises(TransportClosed):
+                async for s in xm.samples():
+                    got.append(s.index)
+            await xm.close()
+            # what was in flight when the cable went is lost, what arrived is in order
+            assert 0 < len(got) <= 300 and got == list(range(len(got)))
+            for _ in range(100):  # the symlink is re-pointed at the new pty
+                await asyncio.sleep(0.02)
+                if sim.state != "off":
+                    break
+            assert os.path.realpath(sim.path) == sim.pty_name
+            xm = await _connect(sim)
+            await xm.start()
+            again = await _collect(xm, 9)
+            await xm.close()
+            return again, sim.stats.disconnects
+
+    again, disconnects = run(main())
+    assert [s.index for s in again] == list(range(10)) and disconnects == 1
+
+
+def test_change_baudrate_reopens_at_the_new_rate():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, baudrate=460800, max_samples=5) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            await xm.change_baudrate(921600)
+            assert "baud=921600" in xm.transport.url and sim.baudrate == 921600
+            # the sim discards output when the host's line speed differs, so this works only if the
+            # driver really reopened the port at 921600
+            await xm.start()
+            samples = await _collect(xm, 4)
+            await xm.close()
+            return samples, sim.stats.bytes_discarded
+
+    samples, discarded = run(main())
+    assert [s.index for s in samples] == list(range(5))
+
+
+def test_wrong_line_speed_sees_nothing():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, baudrate=921600) as sim:
+            t = await open_transport(f"serial://{sim.path}?baud=115200")
+            xm = XbusMaster(t, ack_timeout_s=0.05, retries=2)
+            try:
+                await xm.start()
+            finally:
+                await t.close()
+
+    with pytest.raises(XbusTimeout, match="GoToConfig"):
+        run(main())
+
+
+def test_fixed_point_output_and_a_sample_before_start_is_refused():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=10) as sim:
+            t = await open_transport(sim.url)
+            xm = XbusMaster(t, output_settings=OutputSettings(sample_counter=True, number_format=1))
+            with pytest.raises(XbusError, match="call start"):
+                async for _ in xm.samples():
+                    pass
+            info = await xm.start()
+            samples = await _collect(xm, 9)
+            await t.close()
+            return info, samples
+
+    info, samples = run(main())
+    assert all(d.output_settings == 0x100 for d in info.configuration.devices)
+    for s in samples:
+        acc = source(s.index)[0]
+        # 12.20 fixed point: within half a step of 2^-20
+        assert np.max(np.abs(s.acc_mps2 - acc)) <= 2.0 ** -21 + 1e-15
+
+
+def test_realtime_stream_is_paced():
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=True, max_samples=24) as sim:
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 23)
+            await xm.close()
+            return samples
+
+    samples = run(main())
+    assert [s.index for s in samples] == list(range(24))
+    spread_ns = samples[-1].host_time_ns - samples[0].host_time_ns
+    # 23 periods of 1/120 s: paced, not dumped at once (a loose bound: this is not a timing test)
+    assert spread_ns > 0.5 * 23 / RATE_HZ * 1e9
