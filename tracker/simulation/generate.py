@@ -198,7 +198,12 @@ class Simulator:
     def n_chunks(self) -> int:
         return math.ceil(self.n_samples / self.chunk_samples)
 
-    def run_chunk(self, c: int, keep_internal: bool = False) -> Chunk:
+    def prepare(self, c: int) -> PreparedChunk:
+        """Everything of chunk c that does not depend on the coil currents (chunks in order).
+
+        The field at a point is affine in the coil currents (earth + disturbances + sum_k I_k g_k,
+        the soft-iron sphere's induced moment included), so it is stored as B0 and the unit-current
+        fields g_k; ``advance`` then applies whatever currents the coil board reports."""
         if c != self._next_chunk:
             raise ValueError(f"chunks must be run in order: expected chunk {self._next_chunk}, got {c}")
         if c >= self.n_chunks:
@@ -213,53 +218,125 @@ class Simulator:
         at = np.arange(k0, k1) * D - j0
         t_int = j * self.dt_internal_s
         kin = self.kinematics_W(t_int)
-        t_clock = t_int + self.sample_offset * self.dt_sample_s
-        currents = np.asarray(self.currents_at(t_clock), dtype=float)
-        if currents.shape != (len(j), 3):
-            raise ValueError(f"currents_at returned shape {currents.shape}, expected {(len(j), 3)}")
         src = kin["source"]
         rng = np.random.Generator(
             np.random.PCG64(np.random.SeedSequence(self.seed, spawn_key=(self.loop, 2, c)))
         )
         frames = ["source_imu"] + [s.name for s in sc.sensors]
-        K = k1 - k0
-        N = len(frames)
+        K, N, J = k1 - k0, len(frames), len(j)
         acc = np.empty((K, N, 3))
         gyr = np.empty((K, N, 3))
-        mag = np.empty((K, N, 3))
+        B0 = np.empty((J, N, 3))
+        G = np.empty((J, N, 3, 3))
+        mag_draws = []
+        zero = np.zeros((J, 3))
         for i, name in enumerate(frames):
             k = kin[name]
-            B_W = self.world.field_W_T(k.position_m, src.position_m, src.rotation, currents)
-            B_S = k.rotation.inv().apply(B_W)
+            draws = self.models[i].draw(rng, K)
+            mag_draws.append(draws["mag"])
             f_S = specific_force_S(k.acceleration_mps2, k.rotation)
             w_S = angular_rate_S(k.angular_rate_radps, k.rotation)
-            acc[:, i], gyr[:, i], mag[:, i] = self.models[i].process(f_S, w_S, B_S, at, rng)
-        t_samples = np.arange(k0, k1) * self.dt_sample_s
-        names = sc.imu_names
-        for d in self.dropouts:
-            i = names.index(d.sensor)
-            gone = (t_samples >= d.start_s) & (t_samples < d.end_s)
-            acc[gone, i] = gyr[gone, i] = mag[gone, i] = np.nan
+            acc[:, i], gyr[:, i] = self.models[i].process_inertial(f_S, w_S, at, draws)
+            inv = k.rotation.inv()
+            b0_W = self.world.field_W_T(k.position_m, src.position_m, src.rotation, zero)
+            B0[:, i] = inv.apply(b0_W)
+            for coil in range(3):
+                unit = zero.copy()
+                unit[:, coil] = 1.0
+                b_W = self.world.field_W_T(k.position_m, src.position_m, src.rotation, unit)
+                G[:, i, coil] = inv.apply(b_W - b0_W)
         truth_names = ("source", "source_imu") + tuple(s.name for s in sc.sensors)
         truth_int = {n: FrameTruth.of(kin[n].rotated(self.R_G_W)) for n in truth_names}
+        return PreparedChunk(
+            k0=k0,
+            k1=k1,
+            at=at,
+            t_clock_s=t_int + self.sample_offset * self.dt_sample_s,
+            acc_mps2=acc,
+            gyr_radps=gyr,
+            B0_S_T=B0,
+            G_S_T_per_A=G,
+            mag_draws=mag_draws,
+            truth_int=truth_int,
+            mag_norm=np.full((K, N, 3), np.nan),
+            currents_a=np.zeros((J, 3)),
+        )
+
+    def advance(self, prep: PreparedChunk, upto: int) -> None:
+        """Magnetometer samples of the chunk up to (not including) relative sample ``upto``."""
+        a, b = prep.done, min(upto, prep.k1 - prep.k0)
+        if b <= a:
+            return
+        lo = 0 if a == 0 else prep.at[a - 1] + 1
+        hi = prep.at[b - 1] + 1
+        cur = np.asarray(self.currents_at(prep.t_clock_s[lo:hi]), dtype=float)
+        if cur.shape != (hi - lo, 3):
+            raise ValueError(f"currents_at returned shape {cur.shape}, expected {(hi - lo, 3)}")
+        prep.currents_a[lo:hi] = cur
+        at = prep.at[a:b] - lo
+        B = prep.B0_S_T[lo:hi] + np.einsum("jk,jikc->jic", cur, prep.G_S_T_per_A[lo:hi])
+        for i, model in enumerate(self.models):
+            walk, noise = prep.mag_draws[i]
+            draws = (None if walk is None else walk[a:b], None if noise is None else noise[a:b])
+            prep.mag_norm[a:b, i] = model.process_mag(B[:, i], at, draws)
+        prep.done = b
+
+    def finish(self, prep: PreparedChunk, keep_internal: bool = False) -> Chunk:
+        """The chunk's outputs (all its samples advanced first), with dropouts applied."""
+        self.advance(prep, prep.k1 - prep.k0)
+        acc, gyr, mag = prep.acc_mps2.copy(), prep.gyr_radps.copy(), prep.mag_norm.copy()
+        t_samples = np.arange(prep.k0, prep.k1) * self.dt_sample_s
+        self.apply_dropouts(t_samples, acc, gyr, mag)
+        at = prep.at
         truth = {
             n: FrameTruth(*(getattr(ft, f)[at] for f in FrameTruth.__dataclass_fields__))
-            for n, ft in truth_int.items()
+            for n, ft in prep.truth_int.items()
         }
         chunk = Chunk(
-            index=np.arange(k0, k1) + self.sample_offset,
+            index=np.arange(prep.k0, prep.k1) + self.sample_offset,
             t_s=t_samples + self.sample_offset * self.dt_sample_s,
             acc_mps2=acc,
             gyr_radps=gyr,
             mag_norm=mag,
-            currents_a=currents[at],
+            currents_a=prep.currents_a[at],
             truth=truth,
         )
         if keep_internal:
-            chunk.internal_t_s = t_clock
-            chunk.internal_truth = truth_int
-            chunk.internal_currents_a = currents
+            chunk.internal_t_s = prep.t_clock_s
+            chunk.internal_truth = prep.truth_int
+            chunk.internal_currents_a = prep.currents_a
         return chunk
+
+    def apply_dropouts(self, t_scenario_s: np.ndarray, *arrays: np.ndarray) -> None:
+        """NaN rows for an MTx while it is dropped out (``arrays`` are (K, N, 3), changed in place)."""
+        names = self.scenario.imu_names
+        for d in self.dropouts:
+            i = names.index(d.sensor)
+            gone = (t_scenario_s >= d.start_s) & (t_scenario_s < d.end_s)
+            for arr in arrays:
+                arr[gone, i] = np.nan
+
+    def run_chunk(self, c: int, keep_internal: bool = False) -> Chunk:
+        return self.finish(self.prepare(c), keep_internal)
+
+
+@dataclass
+class PreparedChunk:
+    """Samples [k0, k1): inertial outputs done, magnetometer pending until the currents are known."""
+
+    k0: int
+    k1: int
+    at: np.ndarray  # (K,) internal index of each sample within the chunk
+    t_clock_s: np.ndarray  # (J,) sample-clock time of each internal step
+    acc_mps2: np.ndarray  # (K, N, 3)
+    gyr_radps: np.ndarray
+    B0_S_T: np.ndarray  # (J, N, 3) field without coil currents, sensor frames
+    G_S_T_per_A: np.ndarray  # (J, N, coil, 3) field per ampere in each coil, sensor frames
+    mag_draws: list
+    truth_int: dict[str, FrameTruth]
+    mag_norm: np.ndarray  # (K, N, 3), filled by Simulator.advance
+    currents_a: np.ndarray  # (J, 3), filled by Simulator.advance
+    done: int = 0  # samples [0, done) of the chunk have their magnetometer values
 
 
 @dataclass

@@ -67,8 +67,21 @@ class _Triad:
         else:
             self.b = None
 
-    def process(self, x: np.ndarray, at: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """x: (J, 3) true signal at the internal rate; at: indices of the output samples in x."""
+    def draw(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The random numbers of n output samples (bias-walk steps, white noise), drawn up front so the
+        result does not depend on how the samples are later processed in pieces."""
+        m = self.model
+        walk = None
+        if m.bias_walk > 0:
+            walk = m.bias_walk * np.sqrt(self.dt_sample_s) * rng.standard_normal((n, 3))
+        noise = m.noise_rms * rng.standard_normal((n, 3)) if m.noise_rms > 0 else None
+        return walk, noise
+
+    def process(
+        self, x: np.ndarray, at: np.ndarray, draws: tuple[np.ndarray | None, np.ndarray | None]
+    ) -> np.ndarray:
+        """x: (J, 3) true signal at the internal rate; at: indices of the output samples in x; draws:
+        this piece's rows of ``draw``. Consecutive calls continue the filter and the bias walk."""
         m = self.model
         y = x @ self.K.T
         if self.b is not None:
@@ -77,16 +90,15 @@ class _Triad:
             y, self.zi = lfilter(self.b, self.a, y, axis=0, zi=self.zi)
         y = y[at]
         n = y.shape[0]
-        if m.bias_walk > 0:
-            steps = m.bias_walk * np.sqrt(self.dt_sample_s) * rng.standard_normal((n, 3))
+        steps, noise = draws
+        if steps is not None and n:
             walk = self.walk + np.cumsum(steps, axis=0)
-            if n:
-                self.walk = walk[-1]
+            self.walk = walk[-1]
         else:
             walk = self.walk
         y = y + self.bias0 + walk
-        if m.noise_rms > 0:
-            y = y + m.noise_rms * rng.standard_normal((n, 3))
+        if noise is not None:
+            y = y + noise
         lsb = m.lsb
         if lsb is None:
             return np.clip(y, -m.range, m.range)
@@ -111,16 +123,16 @@ class MtxModel:
         self.gyr = _Triad(profile.gyr, rng, dt_internal_s, dt_sample_s)
         self.mag = _Triad(profile.mag, rng, dt_internal_s, dt_sample_s)
 
-    def process(
-        self,
-        f_S_mps2: np.ndarray,
-        w_S_radps: np.ndarray,
-        B_S_T: np.ndarray,
-        at: np.ndarray,
-        rng: np.random.Generator,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Internal-rate truth (J, 3) each -> outputs at samples ``at``: m/s^2, rad/s, earth-field units."""
-        acc = self.acc.process(f_S_mps2, at, rng)
-        gyr = self.gyr.process(w_S_radps, at, rng)
-        mag = self.mag.process(B_S_T, at, rng) / self.earth_strength_T
-        return acc, gyr, mag
+    def draw(self, rng: np.random.Generator, n: int) -> dict[str, tuple]:
+        """Random numbers of n samples, in a fixed order: accelerometer, gyroscope, magnetometer."""
+        return {"acc": self.acc.draw(rng, n), "gyr": self.gyr.draw(rng, n), "mag": self.mag.draw(rng, n)}
+
+    def process_inertial(
+        self, f_S_mps2: np.ndarray, w_S_radps: np.ndarray, at: np.ndarray, draws: dict[str, tuple]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Internal-rate truth (J, 3) -> accelerometer (m/s^2) and gyroscope (rad/s) at samples ``at``."""
+        return self.acc.process(f_S_mps2, at, draws["acc"]), self.gyr.process(w_S_radps, at, draws["gyr"])
+
+    def process_mag(self, B_S_T: np.ndarray, at: np.ndarray, draws: tuple) -> np.ndarray:
+        """Internal-rate field (J, 3) in tesla -> magnetometer samples in units of the earth field."""
+        return self.mag.process(B_S_T, at, draws) / self.earth_strength_T
