@@ -37,6 +37,7 @@ CHUNK = 1 << 16
 def add_arguments(parser) -> None:
     parser.add_argument("file", help="raw byte capture of an Xbus Master, '-' for stdin, or an MCAP file")
     parser.add_argument("--no-frames", action="store_true", help="print only the summary line")
+    parser.add_argument("--channel", help="MCAP input: the raw channel with the Xbus Master bytes")
 
 
 def _json_float(x):
@@ -162,17 +163,33 @@ def _chunks_of(stream) -> Iterator[bytes]:
         yield data
 
 
-def _mcap_chunks(path: Path) -> Iterable[bytes]:
+def _mcap_chunks(path: Path, channel: str | None) -> Iterable[bytes]:
+    """The raw bytes of the Xbus Master channel of an MCAP recording, in recorded order."""
     try:
-        from drivers import recording  # written by the simulation/recording work
+        from drivers import recording
     except ImportError:
-        raise SystemExit(f"tracker decode: {path} is an MCAP recording, but this build has no MCAP reader "
-                         "(drivers/recording.py is missing); decode a raw byte capture instead") from None
-    reader = getattr(recording, "iter_xm_bytes", None)
-    if reader is None:
-        raise SystemExit(f"tracker decode: {path}: drivers.recording has no iter_xm_bytes(path) to read the "
-                         "Xbus Master byte channel")
-    return reader(path)
+        raise DecodeError(f"{path} is an MCAP recording, but drivers.recording (the MCAP reader) is not "
+                          "available; decode a raw byte capture instead") from None
+    rec = recording.RecordingReader(path)
+    raw = [name for name, enc in rec.channels.items() if enc == recording.RAW]
+    if channel is None:
+        channel = getattr(recording, "XM_CHANNEL", None)
+        if channel not in raw:
+            candidates = [n for n in raw if "xm" in n.lower() or "xbus" in n.lower()]
+            if len(candidates) != 1:
+                raise DecodeError(f"{path}: cannot tell which raw channel holds the Xbus Master bytes "
+                                  f"(raw channels: {', '.join(raw) or 'none'}); name it with --channel")
+            channel = candidates[0]
+    if channel not in raw:
+        raise DecodeError(f"{path}: no raw channel {channel!r} (raw channels: {', '.join(raw) or 'none'})")
+    if rec.truncated:
+        print(f"tracker decode: {path} is truncated ({rec.error}); decoding what is complete",
+              file=sys.stderr)
+    return (data for _, _, data in rec.messages(channel))
+
+
+class DecodeError(Exception):
+    pass
 
 
 def decode_stream(chunks: Iterable[bytes], out, *, frames: bool = True) -> dict:
@@ -204,10 +221,18 @@ def decode_stream(chunks: Iterable[bytes], out, *, frames: bool = True) -> dict:
 
 
 def main(args) -> int:
+    try:
+        return _main(args)
+    except DecodeError as e:
+        print(f"tracker decode: {e}", file=sys.stderr)
+        return 65  # EX_DATAERR
+
+
+def _main(args) -> int:
+    frames = not args.no_frames
     name = args.file
     if name == "-":
-        chunks: Iterable[bytes] = _chunks_of(sys.stdin.buffer)
-        decode_stream(chunks, sys.stdout, frames=not args.no_frames)
+        decode_stream(_chunks_of(sys.stdin.buffer), sys.stdout, frames=frames)
         return 0
     path = Path(name)
     try:
@@ -219,12 +244,12 @@ def main(args) -> int:
         head = fh.read(len(MCAP_MAGIC))
         if head == MCAP_MAGIC or path.suffix.lower() == ".mcap":
             fh.close()
-            decode_stream(_mcap_chunks(path), sys.stdout, frames=not args.no_frames)
+            decode_stream(_mcap_chunks(path, args.channel), sys.stdout, frames=frames)
             return 0
 
         def chunks() -> Iterator[bytes]:
             yield head
             yield from _chunks_of(fh)
 
-        decode_stream(chunks(), sys.stdout, frames=not args.no_frames)
+        decode_stream(chunks(), sys.stdout, frames=frames)
     return 0

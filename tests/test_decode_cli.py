@@ -1,0 +1,175 @@
+"""``tracker decode`` on captures of real conversations with the simulated Xbus Master."""
+
+import asyncio
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.sim_xbus import SimFaults, SimulatedXbusMaster
+from drivers.transport import Transport, open_transport
+from drivers.xbus_master import XbusMaster
+from firmware_protocol.xbus import MID, encode_frame
+from firmware_protocol.xbus_messages import Configuration, DeviceConfig, build_configuration
+from tracker.cli import main as cli_main
+from tracker.commands.decode import decode_stream
+
+DIDS = (0x00300C01, 0x00300C02, 0x00300C03)
+
+
+def source(n):
+    i = np.arange(3)[:, None]
+    acc = np.array([0.1, -0.2, 9.81]) + 0.01 * n + i
+    return acc, 0.1 * acc, 0.05 * acc
+
+
+class Tee(Transport):
+    """Records every byte the driver reads: a capture as a serial sniffer would take it."""
+
+    def __init__(self, inner: Transport):
+        self.inner = inner
+        self.url = inner.url
+        self.captured = bytearray()
+
+    async def read(self, max_bytes=4096):
+        data = await self.inner.read(max_bytes)
+        self.captured += data
+        return data
+
+    async def write(self, data):
+        await self.inner.write(data)
+
+    async def close(self):
+        await self.inner.close()
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """Start-up, 60 samples with garbage, then an unknown message answered by Error 4."""
+
+    async def main():
+        faults = SimFaults(garbage_every=10, seed=3)
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=60, faults=faults) as sim:
+            tee = Tee(await open_transport(sim.url))
+            xm = XbusMaster(tee)
+            await xm.start()
+            async for s in xm.samples():
+                if s.index == 59:
+                    break
+            await xm.stop()
+            await tee.write(encode_frame(0xFF, 0x60))
+            while MID.ERROR.to_bytes(1, "big") + b"\x01\x04" not in tee.captured:
+                await tee.read()
+            await tee.close()
+            return bytes(tee.captured), sim.stats.garbage_bytes
+
+    data, garbage = asyncio.run(asyncio.wait_for(main(), 30))
+    path = tmp_path_factory.mktemp("cap") / "xm.bin"
+    path.write_bytes(data)
+    return path, garbage
+
+
+def _lines(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines()]
+
+
+def test_decode_a_capture(capture, capsys):
+    path, garbage = capture
+    assert cli_main(["decode", str(path)]) == 0
+    out = _lines(capsys.readouterr().out)
+    frames, summary = out[:-1], out[-1]
+    assert summary["summary"] is True and summary["frames"] == len(frames)
+    assert summary["bytes_skipped"] == garbage and summary["checksum_failures"] >= 6
+    names = [f["name"] for f in frames]
+    assert names.count("Configuration") == 2 and names.count("MTData") == 60
+    cfg = [f for f in frames if f["name"] == "Configuration"][-1]
+    assert [d["did"] for d in cfg["fields"]["devices"]] == [f"0x{d:08X}" for d in DIDS]
+    assert cfg["fields"]["rate_hz"] == 120.0
+    assert cfg["fields"]["devices"][0]["fields"] == ["acc_mps2", "gyr_radps", "mag_norm"]
+    mt = [f for f in frames if f["name"] == "MTData"]
+    for k, f in enumerate(mt):
+        assert f["bid"] == 0xFF and f["mid"] == 0x32 and f["length"] == 110 and len(f["payload"]) == 220
+        assert f["fields"]["counter"] == k
+        acc = np.array([d["acc_mps2"] for d in f["fields"]["devices"]])
+        assert np.array_equal(acc, source(k)[0].astype(np.float32))
+        assert f["fields"]["devices"][2]["did"] == f"0x{DIDS[2]:08X}"
+    err = [f for f in frames if f["name"] == "Error"]
+    assert err[-1]["fields"] == {"code": 4, "meaning": "message invalid or not implemented"}
+    period = [f for f in frames if f["name"] == "SetPeriodAck"]
+    assert len(period) == 1 and "fields" not in period[0]
+
+
+def test_stdin_gives_the_same_as_the_file(capture):
+    path, _ = capture
+    a = subprocess.run([sys.executable, "-m", "tracker", "decode", str(path)], capture_output=True,
+                       check=True)
+    b = subprocess.run([sys.executable, "-m", "tracker", "decode", "-"], input=path.read_bytes(),
+                       capture_output=True, check=True)
+    assert a.stdout == b.stdout and a.stdout.count(b"\n") > 60
+
+
+def test_mtdata_before_any_configuration_and_malformed_payloads(capsys, tmp_path):
+    data = (encode_frame(0xFF, MID.MTDATA, bytes(38)) + encode_frame(0xFF, MID.CONFIGURATION, bytes(10))
+            + encode_frame(0xFF, MID.ERROR, b"\x1a") + encode_frame(0xFF, MID.DEVICE_ID, bytes(3)))
+    p = tmp_path / "x.bin"
+    p.write_bytes(data)
+    assert cli_main(["decode", str(p)]) == 0
+    out = _lines(capsys.readouterr().out)
+    assert out[0]["fields"]["note"].startswith("no Configuration seen")
+    assert "at least 98" in out[1]["error"]
+    assert out[2]["fields"]["code"] == 26 and "255 bytes" in out[2]["fields"]["meaning"]
+    assert "DeviceID" in out[3]["error"]
+    assert out[4]["frames"] == 4
+
+
+def test_configuration_that_does_not_fit_its_outputs_is_reported():
+    cfg = Configuration(1, 960, devices=(DeviceConfig(2, 10, 2, 0),))
+    data = encode_frame(0xFF, MID.CONFIGURATION, build_configuration(cfg))
+    data += encode_frame(0xFF, 0x32, bytes(12))
+
+    class Out:
+        text = ""
+
+        def write(self, s):
+            Out.text += s
+
+    decode_stream([data], Out())
+    lines = _lines(Out.text)
+    assert "10-byte block" in lines[0]["fields"]["layout_error"]
+    assert "no Configuration" in lines[1]["fields"]["note"]
+
+
+@given(st.binary(max_size=400))
+def test_random_bytes_never_crash_the_decoder_cli(data):
+    class Sink:
+        def write(self, s):
+            json.loads(s)  # every line is valid JSON
+
+    cfg = build_configuration(Configuration(1, 960, devices=(DeviceConfig(2, 36, 2, 0),)))
+    decode_stream([encode_frame(0xFF, MID.CONFIGURATION, cfg), data], Sink())
+
+
+def test_missing_file(capsys):
+    assert cli_main(["decode", "/nonexistent/capture.bin"]) == 66
+    assert "cannot open /nonexistent/capture.bin" in capsys.readouterr().err
+
+
+def test_mcap_recording(capture, tmp_path, capsys):
+    recording = pytest.importorskip("drivers.recording")
+    path, _ = capture
+    data = path.read_bytes()
+    mcap = tmp_path / "run.mcap"
+    with recording.RecordingWriter(mcap) as w:
+        for i in range(0, len(data), 333):
+            w.write_bytes("xm", i, data[i:i + 333])
+        w.write_json("status", 0, {"x": 1})
+    assert cli_main(["decode", str(path)]) == 0
+    raw_out = capsys.readouterr().out
+    assert cli_main(["decode", str(mcap)]) == 0
+    assert capsys.readouterr().out == raw_out
+    assert cli_main(["decode", str(mcap), "--channel", "nope"]) == 65
+    assert "no raw channel 'nope'" in capsys.readouterr().err
