@@ -173,3 +173,22 @@ def test_mcap_recording(capture, tmp_path, capsys):
     assert capsys.readouterr().out == raw_out
     assert cli_main(["decode", str(mcap), "--channel", "nope"]) == 65
     assert "no raw channel 'nope'" in capsys.readouterr().err
+
+
+def test_simulated_stream_from_the_command_line(capsys):
+    assert cli_main(["decode", "--simulate", "0.5", "--mtx", "2", "--no-frames"]) == 0
+    summary = _lines(capsys.readouterr().out)[-1]
+    assert summary["messages"]["MTData"] == 60 and summary["messages"]["InitBusResults"] == 1
+    assert summary["bytes_skipped"] == 0
+    assert cli_main(["decode"]) == 65
+    assert "no input" in capsys.readouterr().err
+
+
+def test_bench_decode_part_writes_its_figures(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert cli_main(["bench", "--only", "decode", "--quick", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())["decode"]
+    assert figures["mtx"] == 7 and figures["frame_bytes"] == 259
+    assert figures["decode_MBps"] > 0 and figures["decode_frames_per_s"] > 0
+    assert "decode_MBps" in capsys.readouterr().out
+    assert cli_main(["bench", "--only", "nope"]) == 2

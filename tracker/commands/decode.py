@@ -35,7 +35,12 @@ CHUNK = 1 << 16
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("file", help="raw byte capture of an Xbus Master, '-' for stdin, or an MCAP file")
+    parser.add_argument("file", nargs="?",
+                        help="raw byte capture of an Xbus Master, '-' for stdin, or an MCAP file")
+    parser.add_argument("--simulate", type=float, metavar="SECONDS",
+                        help="instead of a file: run the simulated XM on a pty, drive it with the real "
+                             "driver for SECONDS of samples (as fast as possible), decode what it sent")
+    parser.add_argument("--mtx", type=int, default=3, help="--simulate: number of MTx (default 3)")
     parser.add_argument("--no-frames", action="store_true", help="print only the summary line")
     parser.add_argument("--channel", help="MCAP input: the raw channel with the Xbus Master bytes")
 
@@ -192,6 +197,55 @@ class DecodeError(Exception):
     pass
 
 
+def _simulated_capture(seconds: float, n_mtx: int) -> bytes:
+    """The bytes a simulated XM sends to the real driver (start-up, MTData, stop), as a sniffer sees them."""
+    import asyncio
+
+    import numpy as np
+
+    from drivers.sim_xbus import SimulatedXbusMaster
+    from drivers.transport import open_transport
+    from drivers.xbus_master import XbusMaster
+
+    if not 0 < seconds <= 3600 or not 1 <= n_mtx <= 7:
+        raise DecodeError("--simulate needs 0 < SECONDS <= 3600 and 1 <= --mtx <= 7")
+    n_samples = round(seconds * 120)
+
+    def source(n: int):
+        # a slow sway: gravity tilting a little, a small rotation rate, the earth field (north, down)
+        t = n / 120
+        i = np.arange(n_mtx)[:, None]
+        tilt = 0.1 * np.sin(0.5 * t + i)
+        acc = np.hstack([9.81 * np.sin(tilt), np.zeros_like(tilt), 9.81 * np.cos(tilt)])
+        gyr = np.hstack([0.05 * np.cos(0.5 * t + i), np.zeros_like(tilt), np.zeros_like(tilt)])
+        mag = np.hstack([0.4 * np.cos(tilt), np.zeros_like(tilt), -0.9 * np.cos(tilt)])
+        return acc, gyr, mag
+
+    async def run() -> bytes:
+        dids = [0x00300001 + k for k in range(n_mtx)]
+        captured = bytearray()
+        async with SimulatedXbusMaster(dids, source, realtime=False, max_samples=n_samples) as sim:
+            transport = await open_transport(f"serial://{sim.path}?baud=921600")
+            inner_read = transport.read
+
+            async def read(max_bytes: int = 4096) -> bytes:
+                data = await inner_read(max_bytes)
+                captured.extend(data)
+                return data
+
+            transport.read = read  # type: ignore[method-assign]
+            xm = XbusMaster(transport)
+            await xm.start()
+            async for sample in xm.samples():
+                if sample.index >= n_samples - 1:
+                    break
+            await xm.stop()
+            await xm.close()
+        return bytes(captured)
+
+    return asyncio.run(run())
+
+
 def decode_stream(chunks: Iterable[bytes], out, *, frames: bool = True) -> dict:
     """Decode ``chunks`` and write JSON lines to ``out``; returns the summary."""
     decoder = FrameDecoder()
@@ -230,7 +284,14 @@ def main(args) -> int:
 
 def _main(args) -> int:
     frames = not args.no_frames
+    if args.simulate is not None:
+        if args.file is not None:
+            raise DecodeError("give a FILE or --simulate, not both")
+        decode_stream([_simulated_capture(args.simulate, args.mtx)], sys.stdout, frames=frames)
+        return 0
     name = args.file
+    if name is None:
+        raise DecodeError("no input: give a FILE, '-' for stdin, or --simulate SECONDS")
     if name == "-":
         decode_stream(_chunks_of(sys.stdin.buffer), sys.stdout, frames=frames)
         return 0
