@@ -1,0 +1,524 @@
+"""The error-state (complementary) Kalman filter of the paper, Eq. 5-21: one instance per remote sensor.
+
+Nominal state (integrated with the IMU at every sample, paper Fig. 3):
+    p      relative position of the sensor w.r.t. the source centre, global frame G, m   (Gq of Eq. 7)
+    v      relative velocity, G, m/s
+    R      R_GS, sensor-to-global orientation of the remote sensor (the paper's Theta)
+    b_a    bias of the measured relative acceleration a_net, G, m/s^2 (the paper's a_eps, see below)
+    b_w    bias of the remote gyroscope, sensor frame, rad/s (the paper's omega_eps)
+
+Error state, Eq. 9 (21) and Eq. 19 (24); "true = nominal (+) error":
+    0:3 dp, 3:6 dv, 6:9 dtheta (global: R_true = Exp(dtheta) R), 9:12 db_a, 12:15 db_w,
+    15:18 q_eps, 18:21 Psi_eps (errors of the magnetic fix), 21:24 Xi_eps (error of Xi, eq20/eq21 only).
+
+Inputs per IMU sample k (the pipeline's duty, gravity cancels, Eq. 8):
+    f_S    specific force of the remote MTx (its accelerometer, gravity included), sensor frame
+    w_S    angular rate of the remote MTx, sensor frame
+    f_M^G  specific force of the source MTx rotated to G with the source orientation: R_GM f_M
+           (NOT gravity-compensated). a_net = R_GS f_S - R_GM f_M = a_sensor - a_source: the +g of
+           both accelerometers cancels, so no gravity constant appears anywhere in this filter.
+    The measured a_net carries the bias b_a: a_net,true = R_GS f_S - f_M^G - b_a. b_a lumps the two
+    accelerometer biases and the gravity leaking through the source's orientation error, all of which
+    are slowly varying and live in G, which is why the paper puts a_eps in the velocity row directly.
+
+Time: the state refers to sample instants. ``predict`` with sample k moves the state from t_(k-1) to
+t_k, integrating with the trapezoid of samples k-1 and k (second order: exact for constant rate and
+acceleration). The first predict after construction uses sample k for both ends.
+
+Refusal: inputs that are not finite (NaN, inf), of the wrong shape, or covariances that are not
+symmetric positive definite raise :class:`FilterInputError` (a ValueError) naming the input, before
+anything in the filter changes. A gate rejection is not an error: ``update`` returns
+:class:`UpdateResult` with ``accepted=False``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tracker.fusion.options import FilterOptions
+
+# Error-state indices.
+P_IDX = slice(0, 3)
+V_IDX = slice(3, 6)
+TH_IDX = slice(6, 9)
+BA_IDX = slice(9, 12)
+BW_IDX = slice(12, 15)
+Q_IDX = slice(15, 18)
+PSI_IDX = slice(18, 21)
+XI_IDX = slice(21, 24)
+N_CORE = 15  # states with dynamics; the magnetic ones (15:) are white from sample to sample
+POSE_INDICES = np.r_[0:3, 6:9]  # (position, orientation) of the published 6x6 covariance
+
+_RENORM_STEPS = 256  # re-orthonormalise R every this many predicts (rounding drift ~1e-16 per step)
+
+
+class FilterInputError(ValueError):
+    """An input the filter refuses (not finite, wrong shape, covariance not SPD); state unchanged."""
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateResult:
+    accepted: bool
+    nis: float  # normalised innovation squared nu^T S^-1 nu
+    dof: int  # dimension of the innovation (chi-square degrees of freedom)
+    reason: str = ""  # why it was rejected; empty when accepted
+
+
+@dataclass(frozen=True, slots=True)
+class NominalState:
+    position_m: np.ndarray  # (3,) G
+    velocity_mps: np.ndarray  # (3,) G
+    R_global_sensor: np.ndarray  # (3, 3)
+    acc_bias_mps2: np.ndarray  # (3,) G, bias of a_net
+    gyr_bias_radps: np.ndarray  # (3,) sensor frame
+
+
+@dataclass(frozen=True, slots=True)
+class StepRecord:
+    """What a Rauch-Tung-Striebel smoother needs from one step (magnetic.md section 5).
+
+    ``transition`` is A_(k-1 -> k) (None for a record made before the first predict). ``prior`` and
+    ``P_prior`` are after the predict to this step, ``post`` and ``P_post`` after the update(s) at it
+    (the same objects when there was none). ``correction`` is the error state injected at this step
+    (None without update): the smoother's dx_k|k is zero after the reset, dx_k|k-1 is minus it.
+    """
+
+    step: int
+    transition: np.ndarray | None
+    prior: NominalState
+    P_prior: np.ndarray
+    post: NominalState
+    P_post: np.ndarray
+    correction: np.ndarray | None
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v x]: skew(v) @ u == cross(v, u)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def reset_jacobian(dtheta_hat: np.ndarray) -> np.ndarray:
+    """d(dtheta')/d(dtheta) of the orientation error reset (Sola 2017, Sec. 6.3, global error).
+
+    After injection R <- Exp(dth_hat) R, the error w.r.t. the new nominal is
+        Exp(dth') = Exp(dth) Exp(-dth_hat)  ->  dth' ~ dth - dth_hat + 1/2 dth_hat x dth   (BCH, 2nd order)
+    so at dth = dth_hat the Jacobian is I + 1/2 [dth_hat x].
+    """
+    return np.eye(3) + 0.5 * skew(dtheta_hat)
+
+
+def _vec3(value, name: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise FilterInputError(f"{name} must be a 3-vector, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise FilterInputError(f"{name} is not finite: {a}")
+    return a
+
+
+def _rotation_matrix(value, name: str) -> np.ndarray:
+    """A (4,) quaternion (w, x, y, z) or a (3, 3) rotation matrix -> orthonormal 3x3 matrix."""
+    a = np.asarray(value, dtype=float)
+    if not np.isfinite(a).all():
+        raise FilterInputError(f"{name} is not finite: {a.tolist()}")
+    if a.shape == (4,):
+        norm = float(np.linalg.norm(a))
+        if not 0.5 < norm < 1.5:
+            raise FilterInputError(f"{name}: quaternion norm {norm:.3g} is not near 1")
+        return Rotation.from_quat(a, scalar_first=True).as_matrix()
+    if a.shape == (3, 3):
+        if np.abs(a @ a.T - np.eye(3)).max() > 1e-6 or np.linalg.det(a) < 0:
+            raise FilterInputError(f"{name} is not a rotation matrix")
+        return Rotation.from_matrix(a).as_matrix()
+    raise FilterInputError(f"{name} must be a quaternion (4,) or a rotation matrix (3, 3), got {a.shape}")
+
+
+def _spd(value, n: int, name: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (n, n):
+        raise FilterInputError(f"{name} must be {n}x{n}, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise FilterInputError(f"{name} is not finite")
+    if np.abs(a - a.T).max() > 1e-9 * max(1.0, float(np.abs(a).max())):
+        raise FilterInputError(f"{name} is not symmetric")
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        raise FilterInputError(f"{name} is not positive definite") from None
+    return 0.5 * (a + a.T)
+
+
+class FusionFilter:
+    """Inertial dead reckoning of the source-to-sensor relation at the IMU rate, corrected by the magnetic
+    6-DOF fix (loosely coupled) and the per-IMU orientation Xi, in an error-state Kalman filter.
+
+    API: :meth:`predict` per IMU sample, :meth:`update` per magnetic fix; the nominal state and
+    :attr:`pose_covariance` (6x6: position m, orientation rad as a global rotation vector) are read
+    after either.
+    """
+
+    def __init__(
+        self,
+        rate_hz: float,
+        position_m,
+        quat_global_sensor,
+        *,
+        velocity_mps=None,
+        acc_bias_mps2=None,
+        gyr_bias_radps=None,
+        options: FilterOptions | None = None,
+    ) -> None:
+        self.options = opts = options or FilterOptions()
+        opts.validate()
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"fusion filter: rate_hz must be positive, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+        self.dt = dt = 1.0 / self.rate_hz
+        self.n = n = opts.n_states
+
+        self._p = _vec3(position_m, "initial position_m").copy()
+        self._v = np.zeros(3) if velocity_mps is None else _vec3(velocity_mps, "initial velocity_mps").copy()
+        self._R = _rotation_matrix(quat_global_sensor, "initial quat_global_sensor")
+        self._ba = np.zeros(3) if acc_bias_mps2 is None else _vec3(acc_bias_mps2, "initial acc_bias").copy()
+        self._bw = np.zeros(3) if gyr_bias_radps is None else _vec3(gyr_bias_radps, "initial gyr_bias").copy()
+
+        # Markov decay per step, Eq. 13-14: exp(-beta dt), beta = 1 / tau.
+        self._decay_a = math.exp(-dt / opts.acc_bias_tau_s)
+        self._decay_w = math.exp(-dt / opts.gyr_bias_tau_s)
+
+        # ---- Q per step (diagonal, as the paper says) ----
+        # White input noise of density sigma (unit/sqrt(Hz)) integrated over dt adds sigma^2 dt of
+        # variance to the state it drives: dv gets both accelerometers' noise (a_net is a difference);
+        # dtheta gets the gyroscope's (rotated to G by R: isotropic, so R sigma^2 I R^T = sigma^2 I).
+        # A Markov bias with stationary std s and correlation time tau: b_(k+1) = e^(-dt/tau) b_k + w,
+        # var(w) = s^2 (1 - e^(-2 dt/tau)) keeps var(b) = s^2 (exact discretisation, ~ 2 s^2 dt / tau).
+        q_core = np.zeros(N_CORE)
+        q_core[V_IDX] = (opts.acc_noise_density**2 + opts.source_acc_noise_density**2) * dt
+        q_core[TH_IDX] = opts.gyr_noise_density**2 * dt
+        q_core[BA_IDX] = opts.acc_bias_stability**2 * (1.0 - self._decay_a**2)
+        q_core[BW_IDX] = opts.gyr_bias_stability**2 * (1.0 - self._decay_w**2)
+        self._Q_core = np.diag(q_core)
+        # The magnetic error states (Eq. 15-16: A rows zero) are re-drawn every step: their "Q" is their
+        # whole covariance, i.e. the measurement noise R of the fix (and of Xi).
+        mag_var = np.zeros(n - N_CORE)
+        mag_var[0:3] = opts.mag_position_noise**2
+        mag_var[3:6] = opts.mag_orientation_noise**2
+        if opts.uses_xi:
+            mag_var[6:9] = opts.xi_noise**2
+        self._mag_cov_default = np.diag(mag_var)
+
+        # ---- A = I + dt F, Eq. 10-17; constant blocks set once, two blocks per step ----
+        # F (continuous, error = truth - nominal, global orientation error), derived from
+        #   v' = R f_S - f_M^G - b_a            ->  dv'     = -[R f_S x] dtheta - db_a    (- noise)
+        #   R' = R [(w_S - b_w) x]              ->  dtheta' = -R db_w                      (- R noise)
+        #   p' = v                              ->  dp'     = dv
+        #   b' = -beta b                        ->  db'     = -beta db
+        # Derivation of the first: R_true f = Exp(dtheta) R f ~ R f + dtheta x (R f) = R f - [R f x] dtheta.
+        # Of the second: with R_true = Exp(dtheta) R, R_true' R_true^T - ... gives, to first order,
+        # Exp(dtheta_(k+1)) = Exp(dtheta_k) R Exp(-(db_w) dt) R^T, i.e. dtheta += -R db_w dt.
+        # (The paper's Eq. 11 writes +G(a - g) x Theta_eps: the same term with its error sign convention.)
+        # The bias rows use the exact exp(-beta dt) of Eq. 13-14; the magnetic rows are zero (Eq. 15-16).
+        A = np.eye(N_CORE)
+        A[P_IDX, V_IDX] = dt * np.eye(3)
+        A[V_IDX, BA_IDX] = -dt * np.eye(3)
+        A[BA_IDX, BA_IDX] = self._decay_a * np.eye(3)
+        A[BW_IDX, BW_IDX] = self._decay_w * np.eye(3)
+        self._A_core = A
+
+        # ---- initial covariance ----
+        P = np.zeros((n, n))
+        d = np.zeros(N_CORE)
+        d[P_IDX] = opts.initial_position_std**2
+        d[V_IDX] = opts.initial_velocity_std**2
+        d[TH_IDX] = opts.initial_orientation_std**2
+        d[BA_IDX] = opts.initial_acc_bias_std**2
+        d[BW_IDX] = opts.initial_gyr_bias_std**2
+        P[:N_CORE, :N_CORE] = np.diag(d)
+        P[N_CORE:, N_CORE:] = self._mag_cov_default
+        self._P = P
+
+        self._prev_inputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._step = 0
+        self._steps_since_update: int | None = None  # None: no accepted update yet
+        self._last_nis = float("nan")
+        self._last_accepted: bool | None = None
+        self._rejected = 0
+        self._history: deque[list] | None = (
+            deque(maxlen=opts.history_max_steps) if opts.store_history else None
+        )
+
+    # ------------------------------------------------------------------------------------------------
+    # Prediction
+    # ------------------------------------------------------------------------------------------------
+    def predict(self, acc_sensor_mps2, gyr_sensor_radps, f_source_global_mps2, steps: int = 1) -> None:
+        """Advance ``steps`` samples with these IMU inputs (steps > 1 bridges a gap by holding them).
+
+        acc_sensor_mps2: remote accelerometer (specific force), sensor frame; gyr_sensor_radps: remote
+        gyroscope, sensor frame; f_source_global_mps2: R_GM f_M, the source accelerometer rotated to G.
+        """
+        f_s = _vec3(acc_sensor_mps2, "acc_sensor_mps2")
+        w_s = _vec3(gyr_sensor_radps, "gyr_sensor_radps")
+        f_m = _vec3(f_source_global_mps2, "f_source_global_mps2")
+        if not (isinstance(steps, int) and steps >= 1):
+            raise FilterInputError(f"steps must be a positive integer, got {steps!r}")
+        for _ in range(steps):
+            self._predict_one(f_s, w_s, f_m)
+
+    def _predict_one(self, f_s: np.ndarray, w_s: np.ndarray, f_m: np.ndarray) -> None:
+        dt = self.dt
+        f_prev, w_prev, fm_prev = self._prev_inputs if self._prev_inputs is not None else (f_s, w_s, f_m)
+        R0, p0, v0 = self._R, self._p, self._v
+
+        # Nominal, trapezoid between samples k-1 and k. Orientation, Eq. 1: R_k = R_(k-1) Exp(w dt) with
+        # the mean bias-corrected rate (exact for a constant rate).
+        w_mean = 0.5 * (w_prev + w_s) - self._bw
+        R1 = R0 @ Rotation.from_rotvec(w_mean * dt).as_matrix()
+        ba1 = self._decay_a * self._ba  # E[b_(k+1)] of the Markov model
+        # a_net at both ends (Eq. 8, gravity cancelled between the two accelerometers), Eq. 2-4:
+        fG0 = R0 @ f_prev
+        fG1 = R1 @ f_s
+        a0 = fG0 - fm_prev - self._ba
+        a1 = fG1 - f_m - ba1
+        v1 = v0 + (0.5 * dt) * (a0 + a1)
+        p1 = p0 + (0.5 * dt) * (v0 + v1)
+
+        # Error state: A evaluated at the interval's mean specific force and orientation.
+        A = self._A_core
+        A[V_IDX, TH_IDX] = (-0.5 * dt) * skew(fG0 + fG1)  # -dt [f_G x]
+        A[TH_IDX, BW_IDX] = (-0.5 * dt) * (R0 + R1)  # -dt R
+        P = self._P
+        Pc = P[:N_CORE, :N_CORE]
+        P_new = np.empty_like(P)
+        P_new[:N_CORE, :N_CORE] = A @ Pc @ A.T + self._Q_core
+        # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far.
+        P_new[:N_CORE, N_CORE:] = 0.0
+        P_new[N_CORE:, :N_CORE] = 0.0
+        P_new[N_CORE:, N_CORE:] = self._mag_cov_default
+        self._P = P_new
+
+        self._R, self._p, self._v = R1, p1, v1
+        self._ba = ba1
+        self._bw = self._decay_w * self._bw
+        self._prev_inputs = (f_s, w_s, f_m)
+        self._step += 1
+        if self._steps_since_update is not None:
+            self._steps_since_update += 1
+        if self._step % _RENORM_STEPS == 0:
+            self._R = Rotation.from_matrix(self._R).as_matrix()
+        if self._history is not None:
+            A_full = np.zeros((self.n, self.n))
+            A_full[:N_CORE, :N_CORE] = A
+            nominal = self.nominal
+            self._history.append([self._step, A_full, nominal, P_new, nominal, P_new, None])
+
+    # ------------------------------------------------------------------------------------------------
+    # Measurement update
+    # ------------------------------------------------------------------------------------------------
+    def update(
+        self,
+        position_m,
+        quat_global_sensor_mag=None,
+        quat_global_sensor_xi=None,
+        *,
+        cov_mag=None,
+        cov_xi=None,
+    ) -> UpdateResult:
+        """Correct with a magnetic 6-DOF fix (and Xi), by the configured measurement model.
+
+        position_m: the fix's relative position q in G (Eq. 7: Phi q'); quat_global_sensor_mag: its sensor
+        orientation Psi in G (Phi Psi'), quaternion (w, x, y, z) or matrix; quat_global_sensor_xi: the
+        remote MTx's own fused orientation Xi. eq18 needs Psi, eq20 Xi, eq21 both. cov_mag: the fix's 6x6
+        covariance over (q in m, Psi's error as a global rotation vector in rad), with its correlation;
+        cov_xi: 3x3 for Xi. Without them the configured per-axis noises apply. Errors of the fix are
+        defined as q = p_true + q_eps and Psi = Exp(Psi_eps) R_true (likewise Xi).
+        """
+        opts = self.options
+        model = opts.measurement_model
+        q_meas = _vec3(position_m, "position_m")
+        R_psi = R_xi = None
+        if model in ("eq18", "eq21"):
+            if quat_global_sensor_mag is None:
+                raise FilterInputError(f"measurement model {model} needs the magnetic orientation Psi")
+            R_psi = _rotation_matrix(quat_global_sensor_mag, "quat_global_sensor_mag")
+        if model in ("eq20", "eq21"):
+            if quat_global_sensor_xi is None:
+                raise FilterInputError(f"measurement model {model} needs the fused orientation Xi")
+            R_xi = _rotation_matrix(quat_global_sensor_xi, "quat_global_sensor_xi")
+        C_mag = self._mag_cov_default[0:6, 0:6] if cov_mag is None else _spd(cov_mag, 6, "cov_mag")
+        C_xi = None
+        if opts.uses_xi:
+            C_xi = self._mag_cov_default[6:9, 6:9] if cov_xi is None else _spd(cov_xi, 3, "cov_xi")
+
+        n = self.n
+        # The measurement errors of this fix are fresh white states (Eq. 15-16): their block of P is
+        # their covariance, uncorrelated with the rest (also if two updates share a sample).
+        P = self._P.copy()
+        P[:N_CORE, N_CORE:] = 0.0
+        P[N_CORE:, :N_CORE] = 0.0
+        P[N_CORE:, N_CORE:] = 0.0
+        P[15:21, 15:21] = C_mag
+        if C_xi is not None:
+            P[21:24, 21:24] = C_xi
+
+        # Innovation z = measurement - prediction, and H with z = H dx + (Eq. 6's v: zero here, the
+        # measurement noise lives in the white states). Orientation residual as a global rotation vector:
+        #   Psi R^T = Exp(Psi_eps) Exp(dtheta) R R^T  ->  Log(Psi R^T) ~ dtheta + Psi_eps.
+        z = np.empty(6)
+        H = np.zeros((6, n))
+        z[0:3] = q_meas - self._p
+        H[0:3, P_IDX] = np.eye(3)  # Eq. 18, 20, 21 first row: p_eps + q_eps
+        H[0:3, Q_IDX] = np.eye(3)
+        H[3:6, TH_IDX] = np.eye(3)
+        if model == "eq18":  # Theta_eps + Psi_eps
+            z[3:6] = Rotation.from_matrix(R_psi @ self._R.T).as_rotvec()
+            H[3:6, PSI_IDX] = np.eye(3)
+        elif model == "eq20":  # Theta_eps + Xi_eps
+            z[3:6] = Rotation.from_matrix(R_xi @ self._R.T).as_rotvec()
+            H[3:6, XI_IDX] = np.eye(3)
+        else:
+            # Eq. 21: one orientation measurement, the weighted sum of Psi and Xi, the weights "assigned
+            # by the values of R" (paper): the information-weighted mean in the tangent space at R,
+            #   m = W_psi z_psi + W_xi z_xi,  W_psi = C_xi (C_psi + C_xi)^-1,  W_xi = C_psi (C_psi + C_xi)^-1
+            # (W_psi + W_xi = I), so  m = dtheta + W_psi Psi_eps + W_xi Xi_eps: Eq. 21's row with the
+            # weights written out. The filter's S then holds exactly the variance of this mean.
+            C_psi = C_mag[3:6, 3:6]
+            inv_sum = np.linalg.inv(C_psi + C_xi)
+            W_psi = C_xi @ inv_sum
+            W_xi = C_psi @ inv_sum
+            z_psi = Rotation.from_matrix(R_psi @ self._R.T).as_rotvec()
+            z_xi = Rotation.from_matrix(R_xi @ self._R.T).as_rotvec()
+            z[3:6] = W_psi @ z_psi + W_xi @ z_xi
+            H[3:6, PSI_IDX] = W_psi
+            H[3:6, XI_IDX] = W_xi
+        return self._kalman_update(P, z, H)
+
+    def _kalman_update(self, P: np.ndarray, z: np.ndarray, H: np.ndarray) -> UpdateResult:
+        dof = z.size
+        PHt = P @ H.T
+        S = H @ PHt
+        S = 0.5 * (S + S.T)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise FilterInputError("innovation covariance S is not positive definite") from None
+        # NIS = z^T S^-1 z via the Cholesky factor: |L^-1 z|^2.
+        y = np.linalg.solve(L, z)
+        nis = float(y @ y)
+        self._last_nis = nis
+        gate = self.options.gate_chi2
+        if gate is not None and nis > gate:
+            self._last_accepted = False
+            self._rejected += 1
+            return UpdateResult(False, nis, dof, f"chi-square gate: NIS {nis:.3g} > {gate:g}")
+
+        K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1 (S symmetric)
+        dx = K @ z
+        # Joseph form (R of Eq. 6 is zero: the noise is in the states), kept symmetric:
+        #   P+ = (I - K H) P (I - K H)^T
+        IKH = np.eye(self.n) - K @ H
+        P_post = IKH @ P @ IKH.T
+        P_post = 0.5 * (P_post + P_post.T)
+
+        # Injection into the nominal state, then reset of the error mean to zero.
+        self._p = self._p + dx[P_IDX]
+        self._v = self._v + dx[V_IDX]
+        dth = dx[TH_IDX]
+        self._R = Rotation.from_rotvec(dth).as_matrix() @ self._R
+        self._ba = self._ba + dx[BA_IDX]
+        self._bw = self._bw + dx[BW_IDX]
+        # Reset: the other states reset with identity, the orientation with reset_jacobian. P <- G P G^T.
+        G = np.eye(self.n)
+        G[TH_IDX, TH_IDX] = reset_jacobian(dth)
+        P_post = G @ P_post @ G.T
+        self._P = 0.5 * (P_post + P_post.T)
+        # The magnetic states' posterior is discarded at the next predict (white, Eq. 15-16).
+
+        self._last_accepted = True
+        self._steps_since_update = 0
+        if self._history is not None:
+            nominal = self.nominal
+            if self._history and self._history[-1][0] == self._step:
+                rec = self._history[-1]
+                rec[4], rec[5] = nominal, self._P
+                rec[6] = dx if rec[6] is None else rec[6] + dx
+            else:  # an update before any predict: no transition into this step
+                self._history.append([self._step, None, nominal, P, nominal, self._P, dx])
+        return UpdateResult(True, nis, dof)
+
+    # ------------------------------------------------------------------------------------------------
+    # Read-out
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def position_m(self) -> np.ndarray:
+        return self._p.copy()
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self._v.copy()
+
+    @property
+    def R_global_sensor(self) -> np.ndarray:
+        return self._R.copy()
+
+    @property
+    def quat_global_sensor(self) -> np.ndarray:
+        """(w, x, y, z), sensor-to-global."""
+        return Rotation.from_matrix(self._R).as_quat(scalar_first=True)
+
+    @property
+    def acc_bias_mps2(self) -> np.ndarray:
+        return self._ba.copy()
+
+    @property
+    def gyr_bias_radps(self) -> np.ndarray:
+        return self._bw.copy()
+
+    @property
+    def nominal(self) -> NominalState:
+        return NominalState(self._p.copy(), self._v.copy(), self._R.copy(), self._ba.copy(), self._bw.copy())
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """The full error-state covariance (n x n), a copy."""
+        return self._P.copy()
+
+    @property
+    def pose_covariance(self) -> np.ndarray:
+        """6x6 over (position m, orientation error rad as a global rotation vector): the Pose's."""
+        return self._P[np.ix_(POSE_INDICES, POSE_INDICES)]
+
+    @property
+    def step(self) -> int:
+        """Predicts done since construction."""
+        return self._step
+
+    @property
+    def steps_since_update(self) -> int | None:
+        """Samples since the last accepted update; None before the first."""
+        return self._steps_since_update
+
+    @property
+    def last_nis(self) -> float:
+        """NIS of the last update tried (accepted or not); NaN before any."""
+        return self._last_nis
+
+    @property
+    def last_accepted(self) -> bool | None:
+        return self._last_accepted
+
+    @property
+    def rejected_updates(self) -> int:
+        return self._rejected
+
+    @property
+    def history(self) -> tuple[StepRecord, ...]:
+        """The stored steps, oldest first (empty unless ``options.store_history``)."""
+        if self._history is None:
+            return ()
+        return tuple(StepRecord(*rec) for rec in self._history)
