@@ -1,0 +1,35 @@
+"""``tracker eval-magnetic`` writes the table and the plot, and its numbers sit on the bound."""
+
+import csv
+import json
+
+import pytest
+
+from tracker.cli import main
+from tracker.commands.eval_magnetic import evaluate
+
+
+def test_eval_writes_table_and_plot(tmp_path):
+    code = main(["eval-magnetic", "--out", str(tmp_path), "--profile", "datasheet", "--poses", "3",
+                 "--distances", "20", "40"])
+    assert code == 0
+    doc = json.loads((tmp_path / "magnetic_datasheet.json").read_text())
+    assert [r["distance_cm"] for r in doc["rows"]] == [20, 40]
+    with open(tmp_path / "magnetic_datasheet.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 and float(rows[1]["position_crb_mm"]) > float(rows[0]["position_crb_mm"])
+    assert (tmp_path / "magnetic_datasheet.png").stat().st_size > 10_000
+    assert main(["eval-magnetic", "--out", str(tmp_path), "--distances", "0"]) == 2
+
+
+@pytest.mark.slow
+def test_single_fix_rms_within_30_percent_of_the_bound():
+    """Static sensor, paper profile, the whole chain from samples (lag, noise) to the fix."""
+    result = evaluate("paper", poses=40, seed=1, distances_cm=(20, 44))
+    for row in result["rows"]:
+        assert row["fixes"] == 40
+        assert 0.7 < row["position_ratio"] < 1.3, row
+        assert 0.7 < row["orientation_ratio"] < 1.3, row
+        # the loop model's own error is far below the dipole model's bias at 20 cm
+        if row["distance_cm"] == 20:
+            assert row["position_rms_mm"] < 0.2 * row["dipole_bias_position_rms_mm"]
