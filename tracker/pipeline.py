@@ -1,0 +1,400 @@
+"""The pure pipeline: decoded Xbus Master samples and coil-board events in, Poses out.
+
+No clocks, files or sockets: the output depends only on the sequence of inputs, so live, replay and
+simulation give the same poses bit for bit from the same bytes. Time is the sample index.
+
+Per sample k:
+1. every MTx's orientation (VQF) is updated, its magnetometer gated off while a coil is on (the
+   schedule armed on the board says when) and during a hold-off after;
+2. each remote segment's fusion filter predicts one step (or the gap's steps) with the sensor's
+   specific force and rate and the source's specific force in G (paper Eq. 8);
+3. each segment's pulse demodulator takes the sample; a finished pulse cycle gives a magnetic fix,
+   which corrects the filter *at the sample it refers to*: the filter is restored to its snapshot
+   there, updated, and re-propagated with the logged inputs to k (the demodulator needs the
+   post-pulse baseline, so a fix is ready ~0.2 s after its cycle: applying it "now" would compare
+   a 0.2 s old position with the current one);
+4. a Pose per initialised segment.
+
+Lever arm. The source MTx sits ``source_imu_offset_m`` (source frame) from the coil centre. The
+filter tracks p' = p_sensor - p_source_imu, for which a_net = R_GS f_S - R_GM f_M holds exactly
+(gravity cancels; no angular acceleration is needed). The coil-centre-relative position, which the
+magnetic fix measures and the Pose reports, is p = p' + R_GM r, and its velocity v = v' + w_G x (R_GM r).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
+from tracker.coil_model import CoilSet
+from tracker.fusion.filter import FilterInputError, FusionFilter
+from tracker.fusion.options import FilterOptions
+from tracker.magnetic.calibration import coil_set_from_options
+from tracker.magnetic.demodulation import PulseDemodulator, PulseField
+from tracker.magnetic.options import MagneticOptions
+from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
+from tracker.orientation import OrientationEstimator, OrientationOptions
+from tracker.pose import Pose, PoseFlags
+
+FixTime = Literal["end", "middle"]
+FixCovariance = Literal["constant", "solver"]
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """How samples become poses; the fusion method is the choice of these fields.
+
+    ``method="paper"`` is Roetenberg et al. 2007: a 6-DOF fix per cycle taken as static, compared with
+    the inertial estimate at the end of the pulse series, constant measurement noise R.
+    """
+
+    rate_hz: float = 120.0
+    source_imu_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.07)
+    # Which instant a cycle's fix is taken to describe: "end" of B3 (the paper) or the "middle" of
+    # the pulses (magnetic.md sec. 3, first remedy).
+    fix_time: FixTime = "end"
+    # "constant": the configured R of FilterOptions (the paper); "solver": the fix's own 6x6
+    # covariance from the solver's Jacobian (grows as r^4).
+    fix_covariance: FixCovariance = "constant"
+    stale_after_s: float = 1.5  # since the last accepted fix longer than this -> PREDICTION_ONLY
+    history_s: float = 1.5  # how far back a late fix may still be applied (filter snapshots kept)
+    max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
+    filter: FilterOptions = field(default_factory=FilterOptions)
+    magnetic: MagneticOptions = field(default_factory=MagneticOptions)
+    orientation: OrientationOptions = field(default_factory=OrientationOptions)
+
+
+@dataclass(slots=True)
+class _Logged:
+    """What sample k left behind, for re-propagation and for fixes that refer back to k."""
+
+    index: int
+    steps: int  # predict steps taken to reach k (1, or the gap + 1)
+    f_sensor: np.ndarray
+    w_sensor: np.ndarray
+    f_source_G: np.ndarray
+    R_global_source: np.ndarray
+    quat_xi: np.ndarray  # the segment MTx's own fused orientation at k
+    snapshot: FusionFilter | None  # the filter after its predict to k
+
+
+@dataclass
+class SegmentStats:
+    fixes: int = 0
+    fixes_failed: int = 0
+    updates_accepted: int = 0
+    updates_rejected: int = 0
+    late_fixes: int = 0  # referred to a sample older than history_s: dropped
+    filter_errors: int = 0
+    last_fix: MagneticFix | None = None
+
+
+class _Segment:
+    def __init__(self, name: str, row: int, opts: PipelineOptions, coils: CoilSet) -> None:
+        self.name, self.row = name, row
+        self.orientation = OrientationEstimator(opts.rate_hz, opts.orientation)
+        self.demod = PulseDemodulator(opts.magnetic)
+        self.filter: FusionFilter | None = None
+        self.log: deque[_Logged] = deque(maxlen=max(2, int(opts.history_s * opts.rate_hz)))
+        self.last_index: int | None = None
+        self.last_update_index: int | None = None
+        self.last_nis = float("nan")
+        self.flags = PoseFlags.NONE  # sticky quality flags until the next cycle
+        self.stats = SegmentStats()
+
+
+class Pipeline:
+    """One source MTx and any number of remote MTx, identified by their device IDs."""
+
+    def __init__(self, source_did: int, segments: Mapping[int, str], options: PipelineOptions | None = None):
+        self.options = options or PipelineOptions()
+        o = self.options
+        o.filter.validate()
+        o.magnetic.validate()
+        o.orientation.validate()
+        if source_did in segments:
+            raise ValueError(f"pipeline: source DID {source_did:08X} is also listed as a segment")
+        self.source_did = source_did
+        self.segment_names = dict(segments)
+        self.coils = coil_set_from_options(o.magnetic)
+        self._r_lever = np.asarray(o.source_imu_offset_m, dtype=float)
+        self._dids: tuple[int, ...] | None = None
+        self._source_row = -1
+        self._source_orientation = OrientationEstimator(o.rate_hz, o.orientation)
+        self._segments: list[_Segment] = []
+        self._armed: ScheduleArmed | None = None
+        self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
+        self._failed_coils: set[int] = set()
+        self.last_index: int | None = None
+        self.samples = 0
+        self.gaps = 0
+
+    # ---- inputs --------------------------------------------------------------------------------------
+    def feed(self, item) -> list[Pose]:
+        """Any input record, in arrival order: BusSample, PulseEvent, ScheduleArmed or CoilFault."""
+        if isinstance(item, BusSample):
+            return self.on_sample(item)
+        if isinstance(item, PulseEvent):
+            self.on_pulse(item)
+        elif isinstance(item, ScheduleArmed):
+            self.on_armed(item)
+        elif isinstance(item, CoilFault):
+            self.on_fault(item)
+        return []
+
+    def run(self, items: Iterable) -> Iterable[Pose]:
+        for item in items:
+            yield from self.feed(item)
+
+    def on_armed(self, armed: ScheduleArmed) -> None:
+        self._armed = armed
+        for seg in self._segments:
+            seg.demod.arm(armed)
+
+    def on_fault(self, fault: CoilFault) -> None:
+        if fault.kind == CoilFaultKind.OPEN_COIL and fault.coil is not None:
+            self._failed_coils.add(fault.coil)
+            for seg in self._segments:
+                seg.demod.coil_failed(fault.coil)
+
+    def on_pulse(self, event: PulseEvent) -> None:
+        self._coil_windows.append((event.start_index, event.end_index))
+        for seg in self._segments:
+            for f in self._fields_ready(seg, seg.demod.add_pulse(event)):
+                self._apply_fix(seg, f)
+
+    # ---- the sample path -----------------------------------------------------------------------------
+    def on_sample(self, s: BusSample) -> list[Pose]:
+        if self.last_index is not None and s.index <= self.last_index:
+            return []  # the clock only goes forward (the driver drops duplicates too)
+        if self._dids != s.dids:
+            self._bind(s.dids)
+        self.samples += 1
+        steps = 1 if self.last_index is None else s.index - self.last_index
+        if steps > 1:
+            self.gaps += 1
+        self.last_index = s.index
+        o = self.options
+        mag_valid = not self._coil_on(s.index)
+
+        src = self._source_row
+        f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
+        source_ok = bool(np.isfinite(f_m).all() and np.isfinite(w_m).all())
+        if source_ok:
+            for _ in range(min(steps, o.max_gap_samples)):
+                q_gm = self._source_orientation.update(w_m, f_m, mag_m, mag_valid)
+            R_gm = Rotation.from_quat(q_gm, scalar_first=True).as_matrix()
+            self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
+        poses = []
+        for seg in self._segments:
+            pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
+            if pose is not None:
+                poses.append(pose)
+        return poses
+
+    def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
+        o = self.options
+        f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
+        sensor_ok = bool(np.isfinite(f_s).all() and np.isfinite(w_s).all())
+        flags = PoseFlags.NONE
+        if s.gap or steps > 1:
+            flags |= PoseFlags.GAP
+        if not sensor_ok:
+            seg.flags |= PoseFlags.SENSOR_LOST
+            return None
+        seg.flags &= ~PoseFlags.SENSOR_LOST
+        seg_steps = steps if seg.last_index is None else s.index - seg.last_index
+        seg.last_index = s.index
+        for _ in range(min(seg_steps, o.max_gap_samples)):
+            q_xi = seg.orientation.update(w_s, f_s, mag_s, mag_valid)
+        if not source_ok:
+            seg.flags |= PoseFlags.SOURCE_LOST
+            return None
+        seg.flags &= ~PoseFlags.SOURCE_LOST
+        f_mG = self._R_gm @ s.acc_mps2[self._source_row]
+        if seg.filter is not None:
+            if seg_steps > o.max_gap_samples:
+                seg.filter = None  # too long in the dark: start again from the next fix
+                seg.log.clear()
+            else:
+                try:
+                    seg.filter.predict(f_s, w_s, f_mG, steps=seg_steps)
+                except FilterInputError:
+                    seg.stats.filter_errors += 1
+        seg.log.append(
+            _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
+                    copy.copy(seg.filter) if seg.filter is not None else None)
+        )
+        for f in self._fields_ready(seg, seg.demod.add_sample(s.index, w_s, mag_s)):
+            self._apply_fix(seg, f)
+        if seg.filter is None:
+            return None
+        return self._pose(seg, s, flags)
+
+    # ---- magnetic fixes --------------------------------------------------------------------------------
+    def _fields_ready(self, seg: _Segment, fields: list[PulseField]) -> list[list[PulseField]]:
+        """Group the demodulator's output by cycle (it emits whole cycles at once)."""
+        by_cycle: dict[int, list[PulseField]] = {}
+        for f in fields:
+            by_cycle.setdefault(f.cycle, []).append(f)
+        return [by_cycle[c] for c in sorted(by_cycle)]
+
+    def _ref_index(self, fields: list[PulseField]) -> int:
+        rate = self.options.rate_hz
+        if self.options.fix_time == "middle":
+            ok = [f for f in fields if f.ok] or fields
+            return int(round(np.mean([f.time_s for f in ok]) * rate))
+        # PulseField.time_s is a pulse's middle; the series ends half a pulse after the last middle.
+        pulse_s = self._armed.schedule.pulse_s if self._armed is not None else 0.0
+        return int(np.ceil((max(f.time_s for f in fields) + 0.5 * pulse_s) * rate - 1e-9))
+
+    def _entry(self, seg: _Segment, index: int) -> _Logged | None:
+        for e in reversed(seg.log):
+            if e.index <= index:
+                return e if index - e.index < 8 else None
+        return None
+
+    def _apply_fix(self, seg: _Segment, fields: list[PulseField]) -> None:
+        o = self.options
+        ref = self._ref_index(fields)
+        entry = self._entry(seg, ref)
+        if entry is None:
+            seg.stats.late_fixes += 1
+            return
+        R_gm = entry.R_global_source
+        lever_G = R_gm @ self._r_lever
+        prediction = None
+        if entry.snapshot is not None:
+            p_centre = entry.snapshot.position_m + lever_G
+            cov = entry.snapshot.pose_covariance[:3, :3]
+            prediction = Prediction(R_gm.T @ p_centre, R_gm.T @ cov @ R_gm)
+        fix = solve_fields(fields, self.coils, o.magnetic, prediction)
+        seg.stats.last_fix = fix
+        if not fix.ok:
+            seg.stats.fixes_failed += 1
+            seg.flags |= PoseFlags.MAGNETIC_MISSING
+            return
+        seg.stats.fixes += 1
+        seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+        q_G, R_gs_mag, cov_G = fix_to_global(fix, Rotation.from_matrix(R_gm))
+        position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
+        cov_mag = cov_G if o.fix_covariance == "solver" else None
+        if entry.snapshot is None:
+            if seg.filter is None:
+                self._initialise(seg, entry, position_meas, R_gs_mag)
+            return
+        filt = copy.copy(entry.snapshot)
+        try:
+            result = filt.update(position_meas, R_gs_mag.as_quat(scalar_first=True), entry.quat_xi,
+                                 cov_mag=cov_mag)
+        except FilterInputError:
+            seg.stats.filter_errors += 1
+            return
+        seg.last_nis = result.nis
+        if not result.accepted:
+            seg.stats.updates_rejected += 1
+            seg.flags |= PoseFlags.UPDATE_REJECTED
+            return
+        seg.stats.updates_accepted += 1
+        seg.flags &= ~PoseFlags.UPDATE_REJECTED
+        seg.last_update_index = entry.index
+        self._repropagate(seg, entry, filt)
+
+    def _initialise(self, seg: _Segment, entry: _Logged, position_meas: np.ndarray, R_gs_mag) -> None:
+        """Start the segment's filter at the first fix, oriented by the segment's own Xi."""
+        filt = FusionFilter(self.options.rate_hz, position_meas, entry.quat_xi, options=self.options.filter)
+        seg.last_update_index = entry.index
+        self._repropagate(seg, entry, filt)
+
+    def _repropagate(self, seg: _Segment, entry: _Logged, filt: FusionFilter) -> None:
+        """Carry the corrected filter from ``entry`` forward to now with the logged inputs."""
+        started = False
+        for e in seg.log:
+            if e is entry:
+                started = True
+                e.snapshot = copy.copy(filt)
+                continue
+            if not started:
+                continue
+            try:
+                filt.predict(e.f_sensor, e.w_sensor, e.f_source_G, steps=e.steps)
+            except FilterInputError:
+                seg.stats.filter_errors += 1
+            e.snapshot = copy.copy(filt)
+        seg.filter = filt
+
+    # ---- output ----------------------------------------------------------------------------------------
+    def _pose(self, seg: _Segment, s: BusSample, flags: PoseFlags) -> Pose:
+        o = self.options
+        filt = seg.filter
+        R_gm = self._R_gm
+        lever_G = R_gm @ self._r_lever
+        p = filt.position_m + lever_G
+        w_G = R_gm @ self._w_m
+        v = filt.velocity_mps + np.cross(w_G, lever_G)
+        since = (s.index - seg.last_update_index) / o.rate_hz if seg.last_update_index is not None else np.inf
+        flags |= seg.flags
+        if since > o.stale_after_s:
+            flags |= PoseFlags.PREDICTION_ONLY
+        return Pose(
+            segment=seg.name,
+            index=s.index,
+            time_s=s.index / o.rate_hz,
+            position_m=p,
+            position_source_m=R_gm.T @ p,
+            velocity_mps=v,
+            quat_global_sensor=filt.quat_global_sensor,
+            quat_global_source=self._q_gm.copy(),
+            covariance=filt.pose_covariance,
+            since_magnetic_s=float(since),
+            innovation_nis=seg.last_nis,
+            flags=flags,
+            host_time_ns=s.host_time_ns,
+        )
+
+    # ---- helpers -------------------------------------------------------------------------------------
+    def _bind(self, dids: tuple[int, ...]) -> None:
+        """Map device IDs to bus rows (on the first sample, and again if the bus changes)."""
+        if self.source_did not in dids:
+            raise ValueError(f"pipeline: the source MTx {self.source_did:08X} is not on the bus {_hex(dids)}")
+        self._source_row = dids.index(self.source_did)
+        old = {seg.name: seg for seg in self._segments}
+        segs = []
+        for did, name in self.segment_names.items():
+            if did not in dids:
+                continue  # configured but absent: it shows as lost in the status
+            seg = old.get(name) or _Segment(name, 0, self.options, self.coils)
+            seg.row = dids.index(did)
+            if self._armed is not None and seg.name not in old:
+                seg.demod.arm(self._armed)
+            segs.append(seg)
+        self._segments = segs
+        self._dids = dids
+
+    def _coil_on(self, index: int) -> bool:
+        """Whether a coil is on at sample ``index``: from the armed schedule, or the pulses seen."""
+        if self._armed is not None:
+            sch = self._armed.schedule
+            rel = index - self._armed.start_index
+            if rel >= 0:
+                in_cycle = rel % sch.period_samples
+                for slot in range(len(sch.order)):
+                    start = slot * sch.slot_samples
+                    if start <= in_cycle < start + sch.pulse_samples + 1:
+                        return True
+            return False
+        return any(a <= index < b + 1 for a, b in self._coil_windows)
+
+    def segment_stats(self) -> dict[str, SegmentStats]:
+        return {seg.name: seg.stats for seg in self._segments}
+
+
+def _hex(dids) -> str:
+    return "[" + ", ".join(f"{d:08X}" for d in dids) + "]"
