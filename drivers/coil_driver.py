@@ -97,16 +97,16 @@ def configure_message(
     schedule: PulseSchedule, *, keepalive_s: float, status_period_s: float, sync_source: P.SyncSource
 ) -> P.Configure:
     """The CONFIGURE for ``schedule``; ScheduleError for what the protocol cannot express."""
-    try:
-        schedule.validate()
-        slot, period = schedule.slot_samples, schedule.period_samples
-    except ValueError as e:
-        raise ScheduleError(str(e)) from None
     if schedule.pulse_s >= schedule.period_s:
         raise ScheduleError(
             f"pulse schedule: a pulse of {schedule.pulse_s * 1e3:g} ms is not shorter than the cycle of "
             f"{schedule.period_s * 1e3:g} ms"
         )
+    try:
+        schedule.validate()
+        slot, period = schedule.slot_samples, schedule.period_samples
+    except ValueError as e:
+        raise ScheduleError(str(e)) from None
     rate_mhz = round(schedule.rate_hz * 1000)
     if abs(rate_mhz - schedule.rate_hz * 1000) > 1e-6 or not 1_000 <= rate_mhz <= 2_000_000:
         raise ScheduleError(f"pulse schedule: rate {schedule.rate_hz:g} Hz must be a whole mHz in 1..2000 Hz")
@@ -195,6 +195,7 @@ class CoilDriver:
         self.index_offset = 0
         self.failed_coils: set[int] = set()
         self._ref: tuple[int, int] | None = None  # (ref_count, ref_index)
+        self._phase: int | None = None  # start index of the last arm: re-arms keep its phase
         self._decoder = P.FrameDecoder()
         self._seq_in = P.SeqTracker()
         self._seq_out = 0
@@ -302,10 +303,10 @@ class CoilDriver:
         now_est = ref_index + _signed32(status.sync_count - ref_count)
         if start_index is None:
             start_index = now_est + max(1, math.ceil(self.lead_s * self.schedule.rate_hz))
-            if self.armed is not None:  # keep the phase of the pulses the tracker already knows
+            if self._phase is not None:  # keep the phase of the pulses the tracker already knows
                 period = self.schedule.period_samples
-                behind = start_index - self.armed.start_index
-                start_index = self.armed.start_index + -(-behind // period) * period
+                behind = start_index - self._phase
+                start_index = self._phase + -(-behind // period) * period
         if start_index < 0:
             raise ValueError(f"arm: start_index {start_index} is negative")
         msg = P.Arm(
@@ -318,6 +319,7 @@ class CoilDriver:
         self.index_offset = 0
         await self._command(msg)
         self.armed = ScheduleArmed(start_index=start_index, schedule=self.schedule)
+        self._phase = start_index
         self._events.put_nowait(self.armed)
         return self.armed
 
@@ -370,6 +372,7 @@ class CoilDriver:
         if result.offset_samples:
             self.index_offset += result.offset_samples
             self.armed = ScheduleArmed(self.armed.start_index + result.offset_samples, self.schedule)
+            self._phase = self.armed.start_index
             self._events.put_nowait(self.armed)
         return True
 
@@ -522,7 +525,7 @@ class CoilDriver:
                 self.failed_coils.add(coil)
             if kind == CoilFaultKind.BROWN_OUT:
                 self._ref = None  # the board's count restarted: the mapping is gone until the next arm
-                self.armed = None
+                self.armed = None  # (the phase is kept for the re-arm)
             idx = self.index_of(msg.count)
             self._events.put_nowait(
                 CoilFault(kind, -1 if idx is None else idx, coil, _fault_detail(kind, coil, msg.value))
@@ -552,7 +555,7 @@ class AlignmentResult:
     offset_samples: int
     score: float  # mean rise of |field - baseline| (earth-field units) at the matched pulse starts
     runner_up_offset: int
-    margin_sigma: float  # (best - runner-up) / standard error of a mean rise
+    margin_sigma: float  # paired t statistic (over cycles) of the best offset's rises over the runner-up's
     n_pulses: int
     confident: bool
 
@@ -575,9 +578,10 @@ def check_alignment(
     there), so the largest rise of |B - baseline| is from sample s to s + 1. Baseline: the per-axis
     running median over one cycle (the earth field in the sensor frame; pulses fill less than half of
     a cycle, so the median ignores them). For every candidate offset d the score is the mean rise
-    r[s + d] over all scheduled pulse starts s; the best d wins, and the margin to the runner-up
-    (other than d +- 1) in units of the standard error of a mean rise says whether it is unambiguous
-    (schedules with evenly spaced pulses are ambiguous by a slot: the coils are not told apart).
+    r[s + d] over all scheduled pulse starts s; the best d wins. It is confident when its rises exceed
+    those of the runner-up (other than d +- 1), compared cycle by cycle, with a paired t statistic of
+    at least ``min_margin_sigma``. Schedules with evenly spaced pulses are ambiguous by a slot (the
+    coils are not told apart): then the runner-up is as good and the result is not confident.
 
     ``index`` (n,) are XM sample indices (gaps allowed), ``mag_norm`` (n, 3) the source MTx's field.
     """
@@ -592,6 +596,11 @@ def check_alignment(
     if np.any(np.diff(idx) <= 0):
         raise ValueError("check_alignment: index must be strictly increasing")
     period, slot = schedule.period_samples, schedule.slot_samples
+    if 2 * len(schedule.order) * schedule.pulse_samples >= period:
+        raise ValueError(
+            f"check_alignment: pulses fill {len(schedule.order) * schedule.pulse_samples} of {period} "
+            "samples of a cycle; the running-median baseline needs them to fill less than half"
+        )
     if max_offset is None:
         max_offset = period // 2
     # on a dense grid (gaps NaN), so index arithmetic is array arithmetic
@@ -603,11 +612,8 @@ def check_alignment(
     baseline = median_filter(filled, size=(period | 1, 1), mode="nearest")
     dev = np.linalg.norm(grid - baseline, axis=1)
     rise = dev[1:] - dev[:-1]  # rise[k]: from sample i0 + k to i0 + k + 1, NaN across gaps
-    finite = rise[np.isfinite(rise)]
-    if finite.size < 2:
+    if not np.isfinite(rise).any():
         raise ValueError("check_alignment: no consecutive samples")
-    mad = np.median(np.abs(finite - np.median(finite)))
-    sigma = max(1.4826 * mad, 1e-6 * max(1.0, float(np.nanmax(np.abs(finite)))))
 
     first_cycle = math.floor((i0 - max_offset - start_index) / period) - 1
     last_cycle = math.ceil((i0 + n + max_offset - start_index) / period) + 1
@@ -617,16 +623,13 @@ def check_alignment(
     starts = (start_index + cycles[:, None] * period + np.arange(len(schedule.order))[None, :] * slot).ravel()
 
     offsets = np.arange(-max_offset, max_offset + 1)
-    scores = np.full(offsets.size, -np.inf)
-    counts = np.zeros(offsets.size, dtype=int)
-    for j, d in enumerate(offsets):
-        k = starts + d - i0
-        k = k[(k >= 0) & (k < rise.size)]
-        r = rise[k]
-        r = r[np.isfinite(r)]
-        if r.size:
-            scores[j] = r.mean()
-            counts[j] = r.size
+    # per candidate offset, the rise at every scheduled start (NaN outside the data or across a gap)
+    k = starts[None, :] + offsets[:, None] - i0
+    inside = (k >= 0) & (k < rise.size)
+    r = np.where(inside, rise[np.clip(k, 0, rise.size - 1)], np.nan)
+    counts = np.isfinite(r).sum(axis=1)
+    with np.errstate(invalid="ignore"):
+        scores = np.where(counts > 0, np.nansum(r, axis=1) / np.maximum(counts, 1), -np.inf)
     if not np.isfinite(scores).any():
         raise ValueError(
             f"check_alignment: no scheduled pulse start (from {start_index}) lies in samples "
@@ -637,9 +640,17 @@ def check_alignment(
     others[max(0, best - 1) : best + 2] = -np.inf
     second = int(np.argmax(others))
     n_used = int(counts[best])
-    margin = (scores[best] - others[second]) / (sigma / math.sqrt(max(n_used, 1)))
-    if not np.isfinite(margin):
-        margin = float("inf") if np.isfinite(scores[best]) else 0.0
+    # paired comparison, cycle by cycle: are the best offset's rises consistently above the runner-up's?
+    # (a t statistic over cycles; a shift that only permutes the coils gives equal cycle sums)
+    per_cycle = r.reshape(offsets.size, cycles.size, len(schedule.order)).sum(axis=2)  # NaN if incomplete
+    diff = per_cycle[best] - per_cycle[second]
+    diff = diff[np.isfinite(diff)]
+    if diff.size >= 2 and np.isfinite(scores[second]):
+        sd = float(np.std(diff, ddof=1))
+        mean = float(diff.mean())
+        margin = mean / (sd / math.sqrt(diff.size)) if sd > 0 else (math.inf if mean > 0 else 0.0)
+    else:
+        margin = 0.0
     return AlignmentResult(
         offset_samples=int(offsets[best]),
         score=float(scores[best]),

@@ -86,6 +86,7 @@ class SimulatedCoilBoard:
         self._t_on_list: list[float] = []
         self.frames_sent = 0
         self.commands_seen = 0
+        self.retransmissions_answered = 0
         # fault injection
         self._open_coils: set[int] = set()
         self._lost_sync = False
@@ -396,6 +397,7 @@ class SimulatedCoilBoard:
         self.commands_seen += 1
         if frame.seq == self._last_cmd_seq and self._last_reply is not None:
             self._last_cmd_t = self._clock()
+            self.retransmissions_answered += 1
             self._send(self._last_reply)  # a retransmission: answer again, do not execute again
             return
         msg = frame.message
