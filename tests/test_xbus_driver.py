@@ -427,3 +427,22 @@ def test_realtime_stream_is_paced():
     spread_ns = samples[-1].host_time_ns - samples[0].host_time_ns
     # 23 periods of 1/120 s: paced, not dumped at once (a loose bound: this is not a timing test)
     assert spread_ns > 0.5 * 23 / RATE_HZ * 1e9
+
+
+def test_unwrap_drops_stale_frames_and_re_anchors_a_restarted_counter():
+    class Null:
+        url = "null://"
+
+    xm = XbusMaster(Null())
+    seq = [65534, 65535, 0, 0, 65535, 3, 1, 2, 4, 4000, 4001, 4002, 4003]
+    got = [xm._unwrap(c) for c in seq]
+    assert got[:9] == [(65534, 0), (65535, 0), (65536, 0), None, None, (65539, 2), None, None, (65540, 0)]
+    # 4000.. is a forward jump (3995 instants lost), not a restart
+    assert got[9:] == [(69536, 3995), (69537, 0), (69538, 0), (69539, 0)]
+    c = xm.counters()
+    assert c["duplicates"] == 1 and c["backwards"] == 3 and c["gaps"] == 2 + 3995 and c["restarts"] == 0
+    # the counter starts again from 0 (the XM was reset behind our back): after three frames in
+    # sequence the index carries on from where it was instead of dropping everything from now on
+    got = [xm._unwrap(c) for c in (10, 11, 12, 13)]
+    assert got == [None, None, (69540, 0), (69541, 0)]
+    assert xm.counters()["restarts"] == 1
