@@ -316,3 +316,51 @@ def test_reset_jacobian_matches_numerical():
     G = reset_jacobian(dth_hat)
     assert np.abs(J - G).max() < 2e-3  # exact up to third-order BCH terms, |dth_hat|^2 / 12
     assert np.abs(J - np.eye(3)).max() > 0.03  # and the term matters at this size
+
+
+def test_exp_so3_equals_scipy():
+    from tracker.fusion.filter import exp_so3
+
+    rng = np.random.default_rng(5)
+    for phi in [
+        np.zeros(3),
+        np.array([1e-6, -2e-6, 3e-7]),
+        np.array([5e-5, 0.0, 5e-5]),
+        *rng.normal(0, 1.0, (20, 3)),
+    ]:
+        np.testing.assert_allclose(exp_so3(phi), Rotation.from_rotvec(phi).as_matrix(), atol=1e-15, rtol=0)
+
+
+def test_update_linear_position_only_closed_form():
+    """A position-only measurement through the general entry: per-axis scalar fusion again, and the
+    same numbers as the fix update would give for position with the orientation left alone."""
+    opts = FilterOptions()
+    flt = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0], options=opts)
+    H = np.zeros((3, 15))
+    H[:, 0:3] = np.eye(3)
+    r = 0.004**2
+    result = flt.update_linear([0.002, -0.001, 0.0], H, r * np.eye(3))
+    prior = opts.initial_position_std**2
+    gain = prior / (prior + r)
+    np.testing.assert_allclose(flt.position_m, [0.3 + gain * 0.002, -gain * 0.001, 0.2], atol=1e-15)
+    np.testing.assert_allclose(np.diag(flt.pose_covariance)[:3], prior * r / (prior + r), rtol=1e-12)
+    assert result.accepted and result.nis == pytest.approx((0.002**2 + 0.001**2) / (prior + r))
+    with pytest.raises(FilterInputError, match="H_core"):
+        flt.update_linear([0.0, 0.0, 0.0], np.zeros((3, 14)), np.eye(3))
+
+
+def test_pose_record():
+    from tracker.pose import PoseFlags
+
+    q_src = Rotation.from_euler("Z", 90, degrees=True)
+    flt = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0])
+    pose = flt.pose("upper_arm", 240, quat(q_src))
+    assert pose.flags & PoseFlags.PREDICTION_ONLY and pose.since_magnetic_s == math.inf
+    assert pose.time_s == 2.0 and pose.covariance.shape == (6, 6)
+    np.testing.assert_allclose(pose.position_source_m, [0.0, -0.3, 0.2], atol=1e-15)
+    flt.predict([0, 0, 9.81], [0, 0, 0], [0, 0, 9.81], steps=12)
+    flt.update([0.3, 0.0, 0.2], [1, 0, 0, 0], [1, 0, 0, 0])
+    flt.predict([0, 0, 9.81], [0, 0, 0], [0, 0, 9.81], steps=6)
+    pose = flt.pose("upper_arm", 258, quat(q_src))
+    assert pose.flags == PoseFlags.NONE and pose.since_magnetic_s == pytest.approx(0.05)
+    assert pose.innovation_nis == flt.last_nis

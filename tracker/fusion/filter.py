@@ -41,6 +41,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tracker.fusion.options import FilterOptions
+from tracker.pose import Pose, PoseFlags
 
 # Error-state indices.
 P_IDX = slice(0, 3)
@@ -101,6 +102,32 @@ def skew(v: np.ndarray) -> np.ndarray:
     """[v x]: skew(v) @ u == cross(v, u)."""
     x, y, z = float(v[0]), float(v[1]), float(v[2])
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector phi (Rodrigues), for the per-sample hot path only.
+
+    R = I + a [phi x] + b [phi x]^2 with a = sin(t) / t, b = (1 - cos t) / t^2, t = |phi|; Taylor
+    series below t = 1e-4 (a = 1 - t^2/6, b = 1/2 - t^2/24, error < 1e-17). It equals scipy's
+    Rotation.from_rotvec(phi).as_matrix() to rounding (tested) at a quarter of its cost, which the
+    daemon pays once per sensor per sample.
+    """
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 def reset_jacobian(dtheta_hat: np.ndarray) -> np.ndarray:
@@ -278,7 +305,7 @@ class FusionFilter:
         # Nominal, trapezoid between samples k-1 and k. Orientation, Eq. 1: R_k = R_(k-1) Exp(w dt) with
         # the mean bias-corrected rate (exact for a constant rate).
         w_mean = 0.5 * (w_prev + w_s) - self._bw
-        R1 = R0 @ Rotation.from_rotvec(w_mean * dt).as_matrix()
+        R1 = R0 @ exp_so3(w_mean * dt)
         ba1 = self._decay_a * self._ba  # E[b_(k+1)] of the Markov model
         # a_net at both ends (Eq. 8, gravity cancelled between the two accelerometers), Eq. 2-4:
         fG0 = R0 @ f_prev
@@ -398,10 +425,33 @@ class FusionFilter:
             H[3:6, XI_IDX] = W_xi
         return self._kalman_update(P, z, H)
 
-    def _kalman_update(self, P: np.ndarray, z: np.ndarray, H: np.ndarray) -> UpdateResult:
+    def update_linear(self, z, H_core, R) -> UpdateResult:
+        """A general linearised measurement of the core states: z = H_core dx[:15] + v, v ~ N(0, R).
+
+        For measurements other than the loosely coupled fix (a position alone, or one pulse's field
+        vector of a tightly coupled scheme, linearised by the caller around the current nominal state).
+        z (m,), H_core (m, 15), R (m, m) SPD. The same gate, Joseph form, injection and reset apply.
+        """
+        z_a = np.asarray(z, dtype=float)
+        if z_a.ndim != 1 or not np.isfinite(z_a).all():
+            raise FilterInputError(f"z must be a finite vector, got {z_a!r}")
+        m = z_a.size
+        H_a = np.asarray(H_core, dtype=float)
+        if H_a.shape != (m, N_CORE) or not np.isfinite(H_a).all():
+            raise FilterInputError(f"H_core must be a finite ({m}, {N_CORE}) matrix, got shape {H_a.shape}")
+        R_a = _spd(R, m, "R")
+        H = np.zeros((m, self.n))
+        H[:, :N_CORE] = H_a
+        return self._kalman_update(self._P.copy(), z_a, H, R_a)
+
+    def _kalman_update(
+        self, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray | None = None
+    ) -> UpdateResult:
         dof = z.size
         PHt = P @ H.T
         S = H @ PHt
+        if R is not None:
+            S = S + R
         S = 0.5 * (S + S.T)
         try:
             L = np.linalg.cholesky(S)
@@ -419,10 +469,12 @@ class FusionFilter:
 
         K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1 (S symmetric)
         dx = K @ z
-        # Joseph form (R of Eq. 6 is zero: the noise is in the states), kept symmetric:
-        #   P+ = (I - K H) P (I - K H)^T
+        # Joseph form, kept symmetric: P+ = (I - K H) P (I - K H)^T + K R K^T (R of Eq. 6 is zero for
+        # the magnetic fix, whose noise lives in the white states; update_linear passes its own R).
         IKH = np.eye(self.n) - K @ H
         P_post = IKH @ P @ IKH.T
+        if R is not None:
+            P_post += K @ R @ K.T
         P_post = 0.5 * (P_post + P_post.T)
 
         # Injection into the nominal state, then reset of the error mean to zero.
@@ -492,6 +544,45 @@ class FusionFilter:
     def pose_covariance(self) -> np.ndarray:
         """6x6 over (position m, orientation error rad as a global rotation vector): the Pose's."""
         return self._P[np.ix_(POSE_INDICES, POSE_INDICES)]
+
+    def pose(
+        self,
+        segment: str,
+        index: int,
+        quat_global_source,
+        *,
+        flags: PoseFlags = PoseFlags.NONE,
+        host_time_ns: int = 0,
+    ) -> Pose:
+        """The current estimate as the tracker's output record for sample ``index``.
+
+        quat_global_source: the source orientation Phi (w, x, y, z) at this sample, for the position in
+        the source frame (Phi^T p). Adds PREDICTION_ONLY before the first accepted update and
+        UPDATE_REJECTED after a gate rejection; the caller adds the others (gaps, missing fixes ...).
+        """
+        R_gm = _rotation_matrix(quat_global_source, "quat_global_source")
+        if self._steps_since_update is None:
+            flags |= PoseFlags.PREDICTION_ONLY
+            since = float("inf")
+        else:
+            since = self._steps_since_update / self.rate_hz
+        if self._last_accepted is False:
+            flags |= PoseFlags.UPDATE_REJECTED
+        return Pose(
+            segment=segment,
+            index=int(index),
+            time_s=int(index) / self.rate_hz,
+            position_m=self._p.copy(),
+            position_source_m=R_gm.T @ self._p,
+            velocity_mps=self._v.copy(),
+            quat_global_sensor=self.quat_global_sensor,
+            quat_global_source=Rotation.from_matrix(R_gm).as_quat(scalar_first=True),
+            covariance=self.pose_covariance,
+            since_magnetic_s=since,
+            innovation_nis=self._last_nis,
+            flags=flags,
+            host_time_ns=host_time_ns,
+        )
 
     @property
     def step(self) -> int:
