@@ -31,6 +31,12 @@ from mcap.writer import CompressionType, Writer
 
 RAW = "raw"
 JSON = "json"
+# the channels this project writes (drivers/RECORDING_FORMAT.md)
+XM_CHANNEL = "xbus_master"  # raw: bytes from the Xbus Master
+COIL_CHANNEL = "coil_board"  # raw: bytes from the coil driver board
+COIL_HOST_CHANNEL = "coil_host"  # raw: bytes the host sent to the coil board
+TRUTH_CHANNEL = "truth"  # json: ground truth per sample (simulated recordings)
+PULSES_CHANNEL = "pulses"  # json: the pulse schedule and each finished pulse, decoded
 FORMAT_VERSION = "1"
 METADATA_NAME = "recording"  # the MCAP metadata record holding the writer's metadata
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
