@@ -182,3 +182,11 @@ def test_broad_matches_vqf(broad_dir, tmp_path):
         assert trial["ours"]["total_deg"] < 5.0
         assert trial["ours"]["inclination_deg"] < 1.5
     assert payload["mean_total_deg"]["ours"] < 2.5
+
+
+def test_paper_schedule_gate_shape():
+    from tracker.evaluation.broad import paper_coil_on
+
+    on = paper_coil_on(72, RATE_HZ)  # one 600 ms cycle at 120 Hz: 3 pulses of 60 ms = 3 x 8 samples
+    assert on.sum() == 24
+    assert on[0:8].all() and not on[8:12].any() and on[12:20].all() and on[24:32].all() and not on[32:].any()

@@ -16,13 +16,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--data", type=Path, default=DEFAULT_BROAD_DIR, help="BROAD folder (holds data_mat/)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
+    parser.add_argument(
+        "--gate-paper-schedule",
+        action="store_true",
+        help="ignore the magnetometer as if the paper's coils fired (3 x 60 ms per 600 ms, plus the "
+        "hold-off): what the gating costs; the 0.1 deg check then does not apply",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     from tracker.evaluation.broad import TOLERANCE_DEG, evaluate
 
     try:
-        results = evaluate(args.data)
+        results = evaluate(args.data, gate_paper_schedule=args.gate_paper_schedule)
     except (FileNotFoundError, ValueError) as exc:
         print(f"eval-orientation: {exc}", file=sys.stderr)
         return 2
@@ -40,14 +46,18 @@ def main(args: argparse.Namespace) -> int:
     mean_ours = sum(r.ours.total_deg for r in results) / n
     mean_vqf = sum(r.vqf.total_deg for r in results) / n
     worst = max(r.max_difference_deg for r in results)
-    ok = worst <= TOLERANCE_DEG
+    ok = worst <= TOLERANCE_DEG or args.gate_paper_schedule
     print(f"mean total RMSE: ours {mean_ours:.3f} deg, vqf {mean_vqf:.3f} deg over {n} trials (deg)")
-    verdict = "within" if ok else "OUTSIDE"
-    print(f"largest difference ours - vqf: {worst:.2e} deg ({verdict} {TOLERANCE_DEG} deg)")
+    if args.gate_paper_schedule:
+        verdict = f"gated as under the coils: the {TOLERANCE_DEG} deg check does not apply"
+    else:
+        verdict = f"{'within' if ok else 'OUTSIDE'} {TOLERANCE_DEG} deg"
+    print(f"largest difference ours - vqf: {worst:.2e} deg ({verdict})")
     if args.json is not None:
         payload = {
             "metric": "BROAD RMSE over movement samples, deg (total, heading, inclination)",
             "tolerance_deg": TOLERANCE_DEG,
+            "gate_paper_schedule": args.gate_paper_schedule,
             "trials": [r.as_dict() for r in results],
             "mean_total_deg": {"ours": mean_ours, "vqf": mean_vqf},
             "within_tolerance": ok,

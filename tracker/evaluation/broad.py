@@ -108,7 +108,17 @@ def load_trial(path: Path) -> dict[str, np.ndarray]:
     return data
 
 
-def evaluate_trial(path: Path, options: OrientationOptions | None = None) -> TrialResult:
+def paper_coil_on(n: int, rate_hz: float) -> np.ndarray:
+    """(n,) True while one of the paper's pulses is on: 60 ms each, 100 ms apart, every 600 ms (Fig. 2),
+    for measuring what the gating costs on real data (the coils are not in BROAD, only their gaps)."""
+    t = np.arange(n) / rate_hz
+    phase = np.mod(t, 0.600)
+    return (np.mod(phase, 0.100) < 0.060) & (phase < 0.300)
+
+
+def evaluate_trial(
+    path: Path, options: OrientationOptions | None = None, *, gate_paper_schedule: bool = False
+) -> TrialResult:
     data = load_trial(path)
     rate_hz = float(np.asarray(data["sampling_rate"]).ravel()[0])
     gyr = np.ascontiguousarray(data["imu_gyr"], dtype=float)
@@ -117,7 +127,8 @@ def evaluate_trial(path: Path, options: OrientationOptions | None = None) -> Tri
     ref = np.asarray(data["opt_quat"], dtype=float)
     movement = np.asarray(data["movement"]).ravel()
 
-    ours_global = estimate(gyr, acc, mag, rate_hz, options=options)
+    mag_valid = ~paper_coil_on(gyr.shape[0], rate_hz) if gate_paper_schedule else None
+    ours_global = estimate(gyr, acc, mag, rate_hz, mag_valid=mag_valid, options=options)
     ours = broad_errors(quat_enu_from_global(ours_global), ref, movement)
     plain = VQF(1.0 / rate_hz).updateBatch(gyr, acc, mag)["quat9D"]  # ENU already
     reference = broad_errors(plain, ref, movement)
@@ -133,6 +144,11 @@ def trial_files(broad_dir: Path) -> list[Path]:
 
 
 def evaluate(
-    broad_dir: Path = DEFAULT_BROAD_DIR, options: OrientationOptions | None = None
+    broad_dir: Path = DEFAULT_BROAD_DIR,
+    options: OrientationOptions | None = None,
+    *,
+    gate_paper_schedule: bool = False,
 ) -> list[TrialResult]:
-    return [evaluate_trial(p, options) for p in trial_files(broad_dir)]
+    return [
+        evaluate_trial(p, options, gate_paper_schedule=gate_paper_schedule) for p in trial_files(broad_dir)
+    ]
