@@ -575,9 +575,10 @@ def check_alignment(
     The source MTx sits on the coils: each pulse changes its field by far more than the earth field,
     possibly up to clipping. The one feature that does not depend on the magnetometer's bandwidth or
     on clipping is the switch-on: the coil is switched on at the sample instant s (current still 0
-    there), so the largest rise of |B - baseline| is from sample s to s + 1. Baseline: the per-axis
-    running median over one cycle (the earth field in the sensor frame; pulses fill less than half of
-    a cycle, so the median ignores them). For every candidate offset d the score is the mean rise
+    there), so the largest step away from the baseline is from sample s to s + 1. Baseline: the earth field
+    in the sensor frame, first the per-axis running median over one cycle (pulses fill less than half
+    of a cycle, so the median ignores them), then, refined, a linear interpolation between the samples
+    that the first pass finds clear of pulses. For every candidate offset d the score is the mean rise
     r[s + d] over all scheduled pulse starts s; the best d wins. It is confident when its rises exceed
     those of the runner-up (other than d +- 1), compared cycle by cycle, with a paired t statistic of
     at least ``min_margin_sigma``. Schedules with evenly spaced pulses are ambiguous by a slot (the
@@ -609,32 +610,54 @@ def check_alignment(
     grid = np.full((n, 3), np.nan)
     grid[idx - i0] = mag
     filled = np.where(np.isnan(grid), np.nanmedian(mag, axis=0), grid)
-    baseline = median_filter(filled, size=(period | 1, 1), mode="nearest")
-    dev = np.linalg.norm(grid - baseline, axis=1)
-    rise = dev[1:] - dev[:-1]  # rise[k]: from sample i0 + k to i0 + k + 1, NaN across gaps
-    if not np.isfinite(rise).any():
-        raise ValueError("check_alignment: no consecutive samples")
-
     first_cycle = math.floor((i0 - max_offset - start_index) / period) - 1
     last_cycle = math.ceil((i0 + n + max_offset - start_index) / period) + 1
     cycles = np.arange(max(0, first_cycle), last_cycle + 1)
     if n_cycles is not None:
         cycles = cycles[cycles < n_cycles]
     starts = (start_index + cycles[:, None] * period + np.arange(len(schedule.order))[None, :] * slot).ravel()
-
     offsets = np.arange(-max_offset, max_offset + 1)
-    # per candidate offset, the rise at every scheduled start (NaN outside the data or across a gap)
-    k = starts[None, :] + offsets[:, None] - i0
-    inside = (k >= 0) & (k < rise.size)
-    r = np.where(inside, rise[np.clip(k, 0, rise.size - 1)], np.nan)
-    counts = np.isfinite(r).sum(axis=1)
-    with np.errstate(invalid="ignore"):
-        scores = np.where(counts > 0, np.nansum(r, axis=1) / np.maximum(counts, 1), -np.inf)
+
+    def score(baseline: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # rise[k], from sample i0 + k to i0 + k + 1 (NaN across gaps): the size of the step, counted
+        # positive unless it brings the field back toward the baseline (a switch-off). Not the change
+        # of |B - baseline| itself: a saturated sensor sits in a corner of its range, so the next
+        # coil's switch-on, while the previous one's field still decays, barely changes that norm.
+        dev = np.linalg.norm(grid - baseline, axis=1)
+        step = np.linalg.norm(grid[1:] - grid[:-1], axis=1)
+        rise = np.where(dev[1:] - dev[:-1] > -0.5 * step, step, -step)
+        # per candidate offset, the rise at every scheduled start (NaN outside the data or across a gap)
+        k = starts[None, :] + offsets[:, None] - i0
+        inside = (k >= 0) & (k < rise.size)
+        r = np.where(inside, rise[np.clip(k, 0, rise.size - 1)], np.nan)
+        counts = np.isfinite(r).sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            scores = np.where(counts > 0, np.nansum(r, axis=1) / np.maximum(counts, 1), -np.inf)
+        return r, counts, scores
+
+    # pass 1: baseline = running median over one cycle (the pulses fill less than half of it)
+    r, counts, scores = score(median_filter(filled, size=(period | 1, 1), mode="nearest"))
     if not np.isfinite(scores).any():
         raise ValueError(
             f"check_alignment: no scheduled pulse start (from {start_index}) lies in samples "
             f"{i0}..{i0 + n - 1}"
         )
+    # pass 2: the median lags a turning earth field by up to a few percent of it, as much as a weak
+    # coil's field; so interpolate the baseline linearly between the samples that pass 1 says are off
+    # (clear of every pulse by 3 samples before and the magnetometer's decay after), and score again
+    d1 = int(offsets[int(np.argmax(scores))])
+    off = np.isfinite(grid[:, 0])
+    for s0 in starts + d1 - i0:
+        off[max(0, s0 - 3) : max(0, s0 + schedule.pulse_samples + 6)] = False
+    # and clear of a saturated magnetometer's slow recovery: deviation within 4x the typical off level
+    dev1 = np.linalg.norm(grid - median_filter(filled, size=(period | 1, 1), mode="nearest"), axis=1)
+    if off.any():
+        off &= dev1 <= 4 * np.median(dev1[off]) + 1e-12
+    if off.sum() >= 2:
+        where = np.flatnonzero(off)
+        at = np.arange(n)
+        baseline = np.stack([np.interp(at, where, grid[where, a]) for a in range(3)], axis=1)
+        r, counts, scores = score(baseline)
     best = int(np.argmax(scores))
     others = scores.copy()
     others[max(0, best - 1) : best + 2] = -np.inf

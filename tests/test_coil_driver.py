@@ -412,7 +412,7 @@ async def _fire_misaligned(error: int, cycles: int = 20):
         await rig.settle()
 
 
-@pytest.mark.parametrize("gain, error", [(25.0, 3), (25.0, -4), (0.6, 2), (25.0, 0)])
+@pytest.mark.parametrize("gain, error", [(25.0, 3), (25.0, -4), (0.6, 2), (0.05, 2), (25.0, 0)])
 def test_alignment_check_detects_and_corrects_a_wrong_offset(gain, error):
     async def scenario():
         gen = _fire_misaligned(error)
