@@ -247,8 +247,9 @@ class FusionFilter:
         #   p' = v                              ->  dp'     = dv
         #   b' = -beta b                        ->  db'     = -beta db
         # Derivation of the first: R_true f = Exp(dtheta) R f ~ R f + dtheta x (R f) = R f - [R f x] dtheta.
-        # Of the second: with R_true = Exp(dtheta) R, R_true' R_true^T - ... gives, to first order,
-        # Exp(dtheta_(k+1)) = Exp(dtheta_k) R Exp(-(db_w) dt) R^T, i.e. dtheta += -R db_w dt.
+        # Of the second: the nominal turns by (w_m - b_w) dt, the truth by (w_m - b_w - db_w) dt, so
+        #   Exp(dth_(k+1)) = R_true' R' ^T = Exp(dth_k) R Exp(-db_w dt) R^T = Exp(dth_k) Exp(-R db_w dt),
+        # i.e. dtheta += -R db_w dt to first order (the gyroscope noise enters the same way).
         # (The paper's Eq. 11 writes +G(a - g) x Theta_eps: the same term with its error sign convention.)
         # The bias rows use the exact exp(-beta dt) of Eq. 13-14; the magnetic rows are zero (Eq. 15-16).
         A = np.eye(N_CORE)
@@ -322,7 +323,8 @@ class FusionFilter:
         P = self._P
         Pc = P[:N_CORE, :N_CORE]
         P_new = np.empty_like(P)
-        P_new[:N_CORE, :N_CORE] = A @ Pc @ A.T + self._Q_core
+        core = A @ Pc @ A.T + self._Q_core
+        P_new[:N_CORE, :N_CORE] = 0.5 * (core + core.T)  # exactly symmetric despite rounding
         # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far.
         P_new[:N_CORE, N_CORE:] = 0.0
         P_new[N_CORE:, :N_CORE] = 0.0
