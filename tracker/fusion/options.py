@@ -4,6 +4,12 @@ Defaults come from the MTx datasheet figures (reference/magnetic.md section 4) a
 own accuracies (Table I, Sec. IV); each line says which. All standard deviations are per axis.
 
 The TOML table ``[filter]`` of the daemon's configuration maps onto this dataclass field by field.
+
+Tuning note (measured on the analytic motion of tests/test_fusion_motion.py with exactly this noise, 60 s,
+fixes every 600 ms): RMS 3-D position error 22 mm with these defaults against 9 mm for the fixes alone;
+8 mm with no bias states and no gyroscope noise. Between fixes the inertial drift is set mostly by the
+bias stabilities and the tilt uncertainty (1 deg of tilt = 0.17 m/s^2), so the filter beats the magnetic
+fix only when those are small against the fix noise: tune them to the sensors, not to the datasheet.
 """
 
 from __future__ import annotations
