@@ -227,3 +227,20 @@ def test_a_coil_fault_marks_its_pulses():
     demod.coil_failed(0)
     out = _stream(rec, demod)
     assert {f.coil: bool(f.flags & PulseFlags.COIL_FAILED) for f in out} == {0: True, 1: False, 2: False}
+
+
+def test_gyro_noise_is_not_integrated_for_a_still_sensor_and_is_in_the_covariance_when_turning():
+    opts = MagneticOptions(mag_noise_T=6e-9)
+    z2_still, z2_turn = [], []
+    for seed in range(25):
+        for omega, out in ((None, z2_still), (np.radians([30.0, 0.0, 20.0]), z2_turn)):
+            rng = np.random.default_rng(seed)
+            rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, mag_noise_T=6e-9, gyr_noise_radps=0.011,
+                                          omega_sensor_radps=omega, rng=rng)
+            rec.gyr_radps[:] += np.radians([0.5, -0.7, 0.3])  # a gyro bias
+            for f in demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts):
+                rot = rec.R_source_sensor[int(np.flatnonzero(rec.index == f.index)[0])]
+                d = f.field_T - _truth_sensor(Q, rot, f.coil)
+                out.append(d @ np.linalg.solve(f.cov_T2, d) / 3.0)
+    assert np.mean(z2_still) == pytest.approx(1.0, abs=0.35)  # the magnetometer noise alone
+    assert 0.3 < np.mean(z2_turn) < 2.0  # the gyro's random walk is accounted for

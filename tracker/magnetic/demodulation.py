@@ -233,12 +233,16 @@ def demodulate_cycle(
 
     # rotation compensation into the frame of the sample nearest the cycle's middle
     ref_pos = int(np.argmin(np.abs(t - cycle_time)))
-    if options.rotation_compensation:
+    # still sensor: the RMS rate over the cycle (noise 0.019 rad/s and bias included) below rest_rate
+    compensate = options.rotation_compensation and bool(
+        np.sqrt(np.mean(np.sum(gyr[finite_gyr] ** 2, axis=1))) > options.rest_rate_radps
+    ) if finite_gyr.any() else False
+    if compensate:
         q_rot = _rotations_to_ref(idx, gyr, ref_pos, rate)
     else:
         q_rot = np.broadcast_to(np.eye(3), (n, 3, 3))
     y = np.einsum("nij,nj->ni", q_rot, mag_clean) * options.earth_field_T
-    if options.rotation_compensation and options.mag_lag_tau_s > 0 and n > 1:
+    if compensate and options.mag_lag_tau_s > 0 and n > 1:
         y = y - _rotation_lag_term(t, gyr, mag_clean * options.earth_field_T, q_rot, options.mag_lag_tau_s)
 
     pulse_flags = []
@@ -309,7 +313,11 @@ def demodulate_cycle(
     if drift:
         span = (post_start + options.baseline_post_s) - (first_on - options.baseline_pre_s)
         change = float(np.linalg.norm(beta[1]) * span)
-    max_rms_T = options.baseline_max_rms_sigma * options.mag_noise_T
+    noise2 = options.mag_noise_T**2
+    if compensate:  # the gyro's random walk scatters the rotated baseline too (bridge variance at most n/4)
+        n_span = (post_start + options.baseline_post_s - first_on + options.baseline_pre_s) * rate
+        noise2 += float(beta[0] @ beta[0]) * (options.gyr_noise_radps / rate) ** 2 * n_span / 4.0
+    max_rms_T = options.baseline_max_rms_sigma * np.sqrt(noise2)
     if change > options.baseline_max_change_T or base_rms > max_rms_T:
         common_unstable = PulseFlags.BASELINE_UNSTABLE
     else:
@@ -326,6 +334,15 @@ def demodulate_cycle(
             continue
         a_cyc = beta[col]
         cov_cyc = np.eye(3) * var[col]
+        if compensate and options.gyr_noise_radps > 0:
+            # the gyro's random walk between the baseline and this pulse turns the earth field b by an
+            # angle error of variance ~ (sigma_g dt)^2 n_bridge, n_bridge = steps from the nearer
+            # end of the window (a Brownian bridge: n_a n_b / (n_a + n_b)); its effect is b x dtheta
+            n_a = max((t_mid[j] - (first_on - options.baseline_pre_s)) * rate, 0.0)
+            n_b = max((post_start + options.baseline_post_s - t_mid[j]) * rate, 0.0)
+            var_theta = (options.gyr_noise_radps / rate) ** 2 * (n_a * n_b / max(n_a + n_b, 1.0))
+            b_vec = beta[0]
+            cov_cyc = cov_cyc + var_theta * (float(b_vec @ b_vec) * np.eye(3) - np.outer(b_vec, b_vec))
         pos = int(np.argmin(np.abs(t - t_mid[j])))
         q_i = q_rot[pos]  # sensor(at pulse) -> sensor(at ref)
         a_pulse = q_i.T @ a_cyc

@@ -45,6 +45,15 @@ class MagneticOptions:
     """Fit a linear drift of the baseline over the cycle (residual gyro bias, slow disturbances)."""
     rotation_compensation: bool = True
     """Turn every sample into the sensor frame at the pulse's reference instant with the gyroscope."""
+    rest_rate_radps: float = 0.035
+    """When the RMS gyroscope rate over the cycle is below this (2 deg/s: above the MTx's bias and
+    noise), the sensor
+    is taken as still and not rotation-compensated: integrating a still sensor's gyro only adds its
+    noise's random walk (0.63 deg/s per sample -> about 0.02 deg over a cycle, 20 nT of earth field,
+    more than the magnetometer's own noise per pulse) and its bias."""
+    gyr_noise_radps: float = 0.011
+    """Gyroscope white noise per sample (0.63 deg/s): the random walk it integrates to over the cycle is
+    added to the pulse covariance when the rotation is compensated (the part across the earth field)."""
     baseline_max_change_T: float = 1.0e-6
     """Baseline drift across the cycle larger than this -> baseline unstable (T)."""
     baseline_max_rms_sigma: float = 5.0
@@ -87,6 +96,8 @@ class MagneticOptions:
             "baseline_post_s": self.baseline_post_s > 0,
             "decay_s": self.decay_s >= 0,
             "min_baseline_samples": self.min_baseline_samples >= 1,
+            "rest_rate_radps": self.rest_rate_radps >= 0,
+            "gyr_noise_radps": self.gyr_noise_radps >= 0,
             "coil_model": self.coil_model in ("loop", "dipole"),
             "coil_turns": self.coil_turns > 0,
             "coil_radius_m": self.coil_radius_m > 0,
