@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import drivers.usb_transport  # noqa: F401  (registers the usb:// scheme of the coil board)
 from drivers.samples import CoilFault, CoilFaultKind, PulseEvent, PulseSchedule, ScheduleArmed
 from drivers.transport import Transport, TransportClosed, TransportError
 from firmware_protocol import coil as P

@@ -6,11 +6,18 @@ the sample clock matters and about real time where the board's own clock does (k
 
 from __future__ import annotations
 
+import array
 import asyncio
 import contextlib
+import errno
+import os
+import select
+import tty
 
 import numpy as np
 import pytest
+import usb.backend
+import usb.core
 
 from drivers.coil_driver import (
     CoilBoardError,
@@ -466,3 +473,177 @@ def test_alignment_check_reports_ambiguity_and_bad_input():
         check_alignment(np.array([3, 2, 1, 4]), np.zeros((4, 3)), even, 0)
     with pytest.raises(ValueError, match="no scheduled pulse start"):
         check_alignment(np.arange(100), np.zeros((100, 3)), PulseSchedule(), 10_000, max_offset=5)
+
+
+# ------------------------------------------------------------------------------------------- USB
+class _Desc:
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+class PtyUsbBackend(usb.backend.IBackend):
+    """A pyusb backend with one coil board whose bulk endpoints are a pty (the simulated board).
+
+    Real bytes through pyusb's core and our transport; only libusb and the wire are replaced.
+    ``deny`` makes opening fail as it does without the udev rule (EACCES)."""
+
+    def __init__(self, tty_path: str | None, serial: str = "C0110001", deny: bool = False) -> None:
+        self.tty_path, self.serial, self.deny = tty_path, serial, deny
+        self.fd = None
+
+    def enumerate_devices(self):
+        yield "board"
+
+    def get_device_descriptor(self, dev):
+        return _Desc(
+            bLength=18, bDescriptorType=1, bcdUSB=0x0200, bDeviceClass=0, bDeviceSubClass=0,
+            bDeviceProtocol=0, bMaxPacketSize0=64, idVendor=0x1209, idProduct=0xC011, bcdDevice=0x0100,
+            iManufacturer=0,
+            iProduct=0, iSerialNumber=3, bNumConfigurations=1, address=7, bus=1, port_number=2,
+            port_numbers=(2,), speed=2,
+        )
+
+    def get_configuration_descriptor(self, dev, config):
+        return _Desc(bLength=9, bDescriptorType=2, wTotalLength=32, bNumInterfaces=1, bConfigurationValue=1,
+                     iConfiguration=0, bmAttributes=0x80, bMaxPower=50, extra_descriptors=[])
+
+    def get_interface_descriptor(self, dev, intf, alt, config):
+        return _Desc(bLength=9, bDescriptorType=4, bInterfaceNumber=0, bAlternateSetting=0, bNumEndpoints=2,
+                     bInterfaceClass=0xFF, bInterfaceSubClass=0, bInterfaceProtocol=0, iInterface=0,
+                     extra_descriptors=[])
+
+    def get_endpoint_descriptor(self, dev, ep, intf, alt, config):
+        return _Desc(bLength=7, bDescriptorType=5, bEndpointAddress=(0x81, 0x01)[ep], bmAttributes=2,
+                     wMaxPacketSize=64, bInterval=0, bRefresh=0, bSynchAddress=0, extra_descriptors=[])
+
+    def open_device(self, dev):
+        if self.deny:
+            raise usb.core.USBError("Access denied (insufficient permissions)", -3, errno.EACCES)
+        if self.tty_path is not None:  # None: descriptors only
+            self.fd = os.open(self.tty_path, os.O_RDWR | os.O_NOCTTY)
+            tty.setraw(self.fd)
+        return "handle"
+
+    def close_device(self, handle):
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def get_configuration(self, handle):
+        return 1
+
+    def set_configuration(self, handle, value):
+        pass
+
+    def claim_interface(self, handle, intf):
+        pass
+
+    def release_interface(self, handle, intf):
+        pass
+
+    def is_kernel_driver_active(self, handle, intf):
+        return False
+
+    def ctrl_transfer(self, handle, bmRequestType, bRequest, wValue, wIndex, data, timeout):
+        assert bRequest == 6 and wValue >> 8 == 3  # GET_DESCRIPTOR(STRING) only
+        if wValue & 0xFF == 0:
+            blob = bytes([4, 3, 0x09, 0x04])  # LANGID en-US
+        else:
+            text = self.serial.encode("utf-16-le")
+            blob = bytes([2 + len(text), 3]) + text
+        n = min(len(data), len(blob))
+        data[:n] = array.array("B", blob[:n])
+        return n
+
+    def bulk_write(self, handle, ep, intf, data, timeout):
+        return os.write(self.fd, bytes(data))
+
+    def bulk_read(self, handle, ep, intf, buff, timeout):
+        ready, _, _ = select.select([self.fd], [], [], timeout / 1000)
+        if not ready:
+            raise usb.core.USBTimeoutError("Operation timed out", -7, errno.ETIMEDOUT)
+        data = os.read(self.fd, len(buff))
+        buff[: len(data)] = array.array("B", data)
+        return len(data)
+
+
+def test_usb_url_parsing():
+    from drivers.usb_transport import parse_usb_url
+
+    assert parse_usb_url("usb://1209:C011?serial=C0110001") == (0x1209, 0xC011, "C0110001", None)
+    assert parse_usb_url("usb://1209:c011?interface=2") == (0x1209, 0xC011, None, 2)
+    assert parse_usb_url("usb://") == (0x1209, 0xC011, None, None)
+    from drivers.transport import TransportError
+
+    for bad, why in [
+        ("usb://12:C011", "4 hex digits"),
+        ("usb://1209:C011?baud=9600", "unknown option 'baud'"),
+        ("usb://1209:C011?interface=x", "not a number"),
+    ]:
+        with pytest.raises(TransportError, match=why):
+            parse_usb_url(bad)
+
+
+def test_usb_scheme_is_registered_and_errors_are_clear():
+    import drivers.usb_transport as U
+    from drivers.transport import TransportError, registered_schemes
+
+    assert "usb" in registered_schemes()
+
+    async def absent():
+        with pytest.raises(TransportError, match=r"no USB device 1209:C011 with serial 0BADBEEF found"):
+            await U.open_usb("usb://1209:C011?serial=0BADBEEF", backend=PtyUsbBackend(None))
+        with pytest.raises(TransportError, match=r"no USB device 1209:C0FF found: is the coil board plugged"):
+            await U.open_usb("usb://1209:C0FF", backend=PtyUsbBackend(None))
+
+    async def denied():
+        with pytest.raises(TransportError, match=r"permission denied .*systemd/99-wearable-tracker.rules"):
+            await U.open_usb("usb://1209:C011", backend=PtyUsbBackend(None, deny=True))
+
+    run(absent())
+    run(denied())
+
+
+def test_usb_without_libusb_names_the_fix():
+    import usb.backend.libusb1
+
+    if usb.backend.libusb1.get_backend() is not None:
+        pytest.skip("libusb is installed here")
+    from drivers.transport import TransportError, open_transport
+
+    async def scenario():
+        with pytest.raises(TransportError, match="no libusb backend for pyusb: install libusb"):
+            await open_transport("usb://1209:C011")
+
+    run(scenario())
+
+
+def test_driver_over_usb_bulk_endpoints():
+    """The whole stack over pyusb: the 100-cycle schedule shortened to 5 cycles."""
+    import drivers.usb_transport as U
+
+    async def scenario():
+        board = SimulatedCoilBoard()
+        path = await board.start()
+        transport = await U.open_usb("usb://1209:C011?serial=C0110001", backend=PtyUsbBackend(path))
+        events = []
+        async with CoilDriver(transport, PulseSchedule()) as drv:
+            info = await drv.open()
+            quiet = await drv.read_status()
+            await drv.arm(reference=(quiet.sync_count + 1, N0), start_index=N0 + 10, n_cycles=5)
+
+            async def collect():
+                async for ev in drv.events():
+                    events.append(ev)
+
+            task = asyncio.create_task(collect())
+            await ticks(board, N0, N0 + 10 + 72 * 5 + 20, pause=0.002)
+            await asyncio.sleep(0.1)
+        await asyncio.wait_for(task, 2)
+        await board.stop()
+        return info, events
+
+    info, events = run(scenario())
+    pulses = [e for e in events if isinstance(e, PulseEvent)]
+    assert info.serial == 0xC0110001 and len(pulses) == 15
+    assert [p.start_index for p in pulses] == [N0 + 10 + 72 * c + 12 * j for c in range(5) for j in range(3)]
