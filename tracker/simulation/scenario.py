@@ -210,7 +210,8 @@ class _Reader:
     def only(self, t: dict, where: str, allowed: set[str]) -> None:
         extra = sorted(set(t) - allowed)
         if extra:
-            raise self.fail(f"{where}.{extra[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            key = f"{where}.{extra[0]}" if where else extra[0]
+            raise self.fail(key, f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
     def get(self, t: dict, key: str, where: str, kind: type | tuple, default: Any = ...) -> Any:
         full = f"{where}.{key}" if where else key
@@ -262,7 +263,7 @@ def parse_scenario(doc: dict, file: str = "<scenario>", text: str = "") -> Scena
     r = _Reader(file)
     r.only(
         doc,
-        "(top level)",
+        "",
         {
             "scenario",
             "units",

@@ -1,0 +1,70 @@
+"""The live sample source of the simulated Xbus Master: incremental, looping, and equal to generate()."""
+
+import numpy as np
+from sim_helpers import scenario_doc
+
+from tracker.simulation.generate import generate
+from tracker.simulation.live import LiveSource
+from tracker.simulation.scenario import parse_scenario
+
+
+def small():
+    doc = scenario_doc(
+        [
+            {
+                "name": "b",
+                "parent": "src",
+                "position": [0.3, 0.1, 0.1],
+                "periodic": [
+                    {"quantity": "orientation", "axis": 1, "amplitude": 20, "frequency_hz": 0.8},
+                    {"quantity": "position", "axis": "z", "amplitude": 0.05, "frequency_hz": 0.5},
+                ],
+            }
+        ],
+        [{"name": "s", "body": "b"}],
+        duration=2.5,
+        extra={"pulses": {"start_s": 0.5}},
+    )
+    return parse_scenario(doc, "small.toml")
+
+
+def test_live_equals_generate_bit_for_bit_and_loops():
+    sc = small()
+    src = LiveSource(sc, seed=9, profile="paper")
+    L = src.samples_per_loop
+    assert L == 300 and src.dids == sc.dids
+    out = [src(n) for n in range(2 * L + 10)]
+    acc = np.array([o[0] for o in out])
+    gyr = np.array([o[1] for o in out])
+    mag = np.array([o[2] for o in out])
+    r0 = generate(sc, seed=9, profile="paper", keep_internal=False)
+    assert np.array_equal(acc[:L], r0.acc_mps2) and np.array_equal(gyr[:L], r0.gyr_radps)
+    assert np.array_equal(mag[:L], r0.mag_norm)
+    # the second repetition is another run (its own variation and errors), not a copy
+    r1 = generate(sc, seed=9, profile="paper", keep_internal=False, loop=1)
+    assert np.array_equal(acc[L : 2 * L], r1.acc_mps2)
+    assert not np.array_equal(acc[L : 2 * L], acc[:L])
+    # without a board the schedule runs on across the seam (cycle of 72 samples from sample 60)
+    np.testing.assert_array_equal(LiveSource(sc, seed=9)(L + 12)[2], mag[L + 12])
+
+
+def test_live_uses_the_board_currents_as_they_come():
+    """The board decides its pulses tick by tick: the source must ask for currents per sample."""
+    sc = small()
+    fired = []
+
+    def currents_at(t):
+        fired.append(np.max(t))
+        out = np.zeros((len(t), 3))
+        out[(t >= 1.0) & (t < 1.06), 2] = 1.5  # one Z pulse at 1.0 s
+        return out
+
+    src = LiveSource(sc, seed=1, profile="noiseless", currents_at=currents_at)
+    quiet = LiveSource(sc, seed=1, profile="noiseless", currents_at=lambda t: np.zeros((len(t), 3)))
+    assert np.array_equal(src(119)[2], quiet(119)[2])
+    assert max(fired) <= 119 / 120 + 1e-12  # never asked about the future
+    during = src(124)[2][1]
+    assert np.linalg.norm(during - quiet(124)[2][1]) > 0.01
+    assert max(fired) <= 124 / 120 + 1e-12
+    # going back replays the same numbers
+    assert np.array_equal(src(124)[2][1], during)
