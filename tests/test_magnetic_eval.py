@@ -33,3 +33,14 @@ def test_single_fix_rms_within_30_percent_of_the_bound():
         # the loop model's own error is far below the dipole model's bias at 20 cm
         if row["distance_cm"] == 20:
             assert row["position_rms_mm"] < 0.2 * row["dipole_bias_position_rms_mm"]
+
+
+@pytest.mark.slow
+def test_arm_abduction_magnetic_only_on_the_simulation():
+    """Paper profile: the cycles without motion near the paper's 7.2 mm; moving ones pay 2 |v| dt."""
+    from tracker.commands.eval_magnetic import evaluate_scenario
+
+    r = evaluate_scenario("arm_abduction", "paper", seed=0)["sensors"]["upper_arm"]
+    assert r["fixes"] >= 30 and r["still_cycles"] >= 10
+    assert 2.0 < r["position_rms_still_mm"] < 12.0
+    assert r["position_rms_moving_mm"] > r["position_rms_still_mm"]

@@ -51,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--distances", type=float, nargs="+", default=list(DISTANCES_CM), metavar="CM",
                         help="distances in cm (default 10 15 20 25 30 38 44 50 60 70 80)")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
+    parser.add_argument("--scenario", default=None, metavar="NAME",
+                        help="also run magnetic-only fixes along a simulated scenario (e.g. arm_abduction)")
 
 
 def _rms(values) -> float:
@@ -130,6 +132,71 @@ def evaluate(profile: str = "paper", poses: int = 40, seed: int = 0,
     }
 
 
+def evaluate_scenario(name: str, profile: str = "paper", seed: int = 0) -> dict:
+    """Magnetic-only fixes along a simulated scenario (tracker.simulation), every cycle, against the
+    truth at the cycle's reference sample. The hemisphere comes from a good prediction (truth + 2 cm,
+    sigma 3 cm), as the fusion filter would give it. Motion within a cycle is not compensated here
+    (reference/magnetic.md sec. 3): it is reported beside the error."""
+    from tracker.magnetic.demodulation import PulseDemodulator
+    from tracker.simulation.generate import generate
+
+    res = generate(name, seed=seed, profile=profile)
+    mag = res.profile.mag
+    opts = MagneticOptions(
+        mag_noise_T=max(mag.noise_rms, 1e-9),
+        earth_field_T=res.scenario.earth.strength_T,
+        mag_lag_tau_s=1.0 / (2 * np.pi * mag.bandwidth_hz) if mag.bandwidth_hz else 0.0,
+    )
+    sc = res.scenario
+    coils = CoilSet(sc.coils.turns, sc.coils.radius_m, model="loop")  # nominal: what the tracker knows
+    out = {"scenario": name, "profile": profile, "seed": seed, "sensors": {}}
+    for sname in res.sensor_names:
+        row = res.imu_names.index(sname)
+        demod = PulseDemodulator(opts)
+        demod.arm(res.schedule)
+        pulses = sorted(res.pulses, key=lambda e: e.end_index)
+        fields = []
+        for k, idx in enumerate(res.index):
+            fields += demod.add_sample(idx, res.gyr_radps[k, row], res.mag_norm[k, row])
+            while pulses and pulses[0].end_index <= idx:
+                fields += demod.add_pulse(pulses.pop(0))
+        fields += demod.flush()
+        q_src = res.relative_position_source_m(sname)
+        r_rel = res.truth["source"].rotation.inv() * res.truth[sname].rotation
+        speed = np.linalg.norm(np.gradient(q_src, axis=0) * res.rate_hz, axis=1)
+        e_q, e_cf, e_a, still, flagged = [], [], [], [], 0
+        for c in sorted({f.cycle for f in fields}):
+            fc = [f for f in fields if f.cycle == c]
+            mid = int(np.flatnonzero(res.index == fc[len(fc) // 2].index)[0])
+            pred = Prediction(q_src[mid] + 0.02, cov_m2=np.eye(3) * 0.03**2)
+            fix = solve_fields(fc, coils, opts, pred)
+            if not fix.ok:
+                flagged += 1
+                continue
+            pos = int(np.flatnonzero(res.index == fix.index)[0])
+            e_q.append(np.linalg.norm(fix.q_source_m - q_src[pos]))
+            e_cf.append(np.linalg.norm(fix.extra["q_closed_form"] - q_src[pos]))
+            e_a.append(np.linalg.norm((fix.R_source_sensor * r_rel[pos].inv()).as_rotvec()))
+            lo, hi = max(pos - 40, 0), pos + 40
+            still.append(bool(speed[lo:hi].max() < 0.01))
+        still_arr = np.array(still, dtype=bool)
+        d = np.linalg.norm(q_src, axis=1)
+        out["sensors"][sname] = {
+            "fixes": len(e_q),
+            "flagged": flagged,
+            "distance_cm": [float(d.min() * 100), float(d.max() * 100)],
+            "position_rms_mm": _rms(e_q) * 1e3,
+            "position_median_mm": float(np.median(e_q) * 1e3) if e_q else float("nan"),
+            "closed_form_position_rms_mm": _rms(e_cf) * 1e3,
+            "orientation_rms_deg": float(np.degrees(_rms(e_a))),
+            "still_cycles": int(still_arr.sum()),
+            "position_rms_still_mm": _rms(np.array(e_q)[still_arr]) * 1e3 if e_q else float("nan"),
+            "position_rms_moving_mm": _rms(np.array(e_q)[~still_arr]) * 1e3 if e_q else float("nan"),
+            "relative_speed_p90_mps": float(np.percentile(speed, 90)),
+        }
+    return out
+
+
 def _plot(result: dict, path: Path) -> None:
     import matplotlib
 
@@ -192,4 +259,13 @@ def main(args: argparse.Namespace) -> int:
     print(f"38-50 cm: position RMS {p['position_rms_mm']:.2f} mm (closed form "
           f"{p['closed_form_position_rms_mm']:.2f} mm; paper 7.2 mm), orientation "
           f"{p['orientation_rms_deg']:.2f} deg; written to {out}/{stem}.*")
+    if args.scenario:
+        scen = evaluate_scenario(args.scenario, args.profile, args.seed)
+        (out / f"{stem}_{args.scenario}.json").write_text(json.dumps(scen, indent=2) + "\n")
+        for sname, r in scen["sensors"].items():
+            print(f"{args.scenario} / {sname}: {r['fixes']} fixes ({r['flagged']} flagged), "
+                  f"{r['distance_cm'][0]:.0f}-{r['distance_cm'][1]:.0f} cm: position RMS "
+                  f"{r['position_rms_mm']:.1f} mm (median {r['position_median_mm']:.1f}; still cycles "
+                  f"{r['position_rms_still_mm']:.1f} mm, moving {r['position_rms_moving_mm']:.1f} mm), "
+                  f"orientation RMS {r['orientation_rms_deg']:.1f} deg")
     return 0
