@@ -32,7 +32,10 @@ settled, so we assume the demodulator averages n = 4 samples (those 25-60 ms aft
 sigma_sample = sigma_pulse * sqrt(n) = 2.98 * 2 = 6.0 nT per sample (the 16-bit quantisation, LSB
 2.29 nT, adds 0.66 nT RMS: 6.04 nT in all). Open points: the CRB is a lower bound (a closed-form fix
 is not efficient, so the real error will be somewhat higher), and the n that the demodulator really
-uses sets the effective noise; the lead re-checks this figure against the magnetic solver. It is
+uses sets the effective noise; the lead re-checks this figure against the magnetic solver.
+Check (Monte Carlo, 3000 fixes, r uniform in 38-50 cm, random directions and orientations, exact loop
+fields + 3.0 nT per axis per pulse, the dipole closed form of tracker.magnetic.solver with the right
+hemisphere): 7.7 mm RMS, 5.9 mm median (the 1-2 mm loop-vs-dipole bias included); with 50 nT: 136 mm. It is
 6.0 / 50 = 1/8.3 of the datasheet noise: the paper's pulse measurement must have averaged much more
 than 8 samples at 120 Hz (the MTx samples its ADC internally at higher rates), or had less noise.
 
