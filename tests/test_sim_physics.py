@@ -261,3 +261,33 @@ def test_simulator_chunks_do_not_change_the_result():
     for x, y in zip(ca, cb, strict=True):
         assert np.array_equal(x.mag_norm, y.mag_norm)
         assert np.array_equal(x.acc_mps2, y.acc_mps2)
+
+
+def test_magnet_and_soft_iron_sphere_fields():
+    e_T = 48.9e-6
+    c = [0.5, 0.0, 1.0]  # W: half a metre north of the source, at its height
+    sensor_at = [0.5, 0.0, 1.2]  # 20 cm above the object
+    doc = scenario_doc(
+        [{"name": "b", "parent": "world", "position": sensor_at}],
+        [{"name": "s", "body": "b"}],
+        duration=0.9,  # before the first pulse: earth field only (+ the disturbance)
+        extra={"earth": {"declination_deg": 0.0}},
+    )
+    clean = run(doc).mag_norm[10, 1] * e_T
+    m = [0.0, 0.0, 0.05]  # A m^2, pointing up: on its axis B = mu0 2 m / (4 pi d^3)
+    doc["disturbance"] = [{"kind": "magnet", "center": c, "moment_Am2": m}]
+    with_magnet = run(doc).mag_norm[10, 1] * e_T
+    expected = MU0_T_M_PER_A * 2 * 0.05 / (4 * math.pi * 0.2**3)
+    np.testing.assert_allclose(with_magnet - clean, [0, 0, expected], rtol=1e-9, atol=1e-15)
+    # a soft-iron sphere (radius 5 cm) magnetised by the earth field B0: m = 4 pi a^3 / mu0 K B0
+    a, mu = 0.05, 1000.0
+    doc["disturbance"] = [{"kind": "ferromagnetic", "center": c, "radius": a, "relative_permeability": mu}]
+    with_iron = run(doc).mag_norm[10, 1] * e_T
+    B0 = clean  # the sensor is level and the source far: the sensor frame is G here
+    K = (mu - 1) / (mu + 2)
+    d = np.array([0, 0, 0.2])
+    m_ind = 4 * math.pi * a**3 / MU0_T_M_PER_A * K * B0
+    u = d / np.linalg.norm(d)
+    dip = MU0_T_M_PER_A / (4 * math.pi * 0.2**3) * (3 * u * (u @ m_ind) - m_ind)
+    np.testing.assert_allclose(with_iron - clean, dip, rtol=1e-6, atol=1e-12)
+    assert np.linalg.norm(with_iron - clean) > 1e-6  # a compass-sized disturbance: microtesla at 20 cm
