@@ -63,6 +63,7 @@ class SimulatedCoilBoard:
         link_path: str | Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         sync_sources: int = 0b11,
+        tap: Callable[[bytes], None] | None = None,
     ) -> None:
         self.serial = serial
         self.firmware = firmware
@@ -73,6 +74,7 @@ class SimulatedCoilBoard:
         self.battery_mv = round(battery_v * 1000)
         self.temperature_cc = round(temperature_c * 100)
         self.sync_sources = sync_sources
+        self.tap = tap  # sees every byte the board sends (a recorder's channel of the board's stream)
         self._clock = clock
         self._link = Path(link_path) if link_path else None
         self._master: int | None = None
@@ -502,6 +504,8 @@ class SimulatedCoilBoard:
             mid = len(frame) // 2
             frame = frame[:mid] + bytes([frame[mid] ^ 0x5A or 0x01]) + frame[mid + 1 :]
         self.frames_sent += 1
+        if self.tap is not None:
+            self.tap(frame)
         self._out += frame
         self._flush()
 

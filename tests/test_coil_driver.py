@@ -121,7 +121,7 @@ def test_sixty_seconds_give_exactly_100_cycles_at_the_implied_indices():
 
 def test_arm_from_now_index_and_phase_kept_on_rearm():
     async def scenario():
-        async with Rig() as rig:
+        async with Rig(lead_s=1.0) as rig:  # 120 samples = 80 ms of this ticker for GET_STATUS + ARM
             await rig.driver.open()
             ticker = asyncio.create_task(ticks(rig.board, N0, N0 + 3000, pause=0.004))
             await asyncio.sleep(0.05)
@@ -137,7 +137,7 @@ def test_arm_from_now_index_and_phase_kept_on_rearm():
             return first, second, now
 
     first, second, now = run(scenario())
-    assert now + 30 <= first.start_index <= now + 40  # lead 0.25 s = 30 samples, plus the round trip
+    assert first.start_index == now + 120  # the lead, from the board's count taken to be `now`
     assert second.start_index > first.start_index
     assert (second.start_index - first.start_index) % 72 == 0
 
