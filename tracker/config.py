@@ -243,7 +243,7 @@ _CHUNK = re.compile(r"[A-Za-z0-9_\-.]+")
 RESERVED_SEGMENTS = ("source", "status", "config", "devices", "alive")
 
 
-def _check_chunk(what: str, text: str) -> None:
+def check_key_chunk(what: str, text: str) -> None:
     if not _CHUNK.fullmatch(text):
         raise ValueError(
             f"{what} {text!r} must be letters, digits, '_', '-' or '.' (it becomes a zenoh key chunk)"
@@ -282,7 +282,7 @@ class DevicesConfig:
             raise ValueError("segments is empty: name the segment of at least one remote MTx")
         names = list(self.segments.values())
         for name in names:
-            _check_chunk("segment name", name)
+            check_key_chunk("segment name", name)
             if name in RESERVED_SEGMENTS:
                 raise ValueError(f"segment name {name!r} is reserved (it is a key of its own)")
         if len(set(names)) != len(names):
@@ -358,7 +358,7 @@ class ZenohConfig:
     def __post_init__(self):
         if not self.prefix or any(not _CHUNK.fullmatch(c) for c in self.prefix.split("/")):
             raise ValueError(f"prefix {self.prefix!r} must be '/'-separated chunks of letters, digits, _ - .")
-        _check_chunk("subject", self.subject)
+        check_key_chunk("subject", self.subject)
         for what, endpoints in (("listen", self.listen), ("connect", self.connect)):
             for ep in endpoints:
                 if not re.fullmatch(r"(tcp|udp|tls|quic|ws|unixsock-stream)/.+", ep):

@@ -1,0 +1,131 @@
+"""``tracker sub``: subscribe to poses and print them: a live table on a terminal, JSON lines when piped."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import sys
+import time
+
+import numpy as np
+import zenoh
+from scipy.spatial.transform import Rotation
+
+from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading
+
+NAME = "sub"
+HELP = "subscribe to poses on zenoh and print them (live table on a terminal, JSON lines when piped)"
+EX_UNAVAILABLE = 69
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("keyexpr", nargs="?", default=DEFAULT_KEYEXPR, help=f"default {DEFAULT_KEYEXPR}")
+    parser.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (default tcp/127.0.0.1:7447)"
+    )
+    parser.add_argument(
+        "--mode", choices=("peer", "client"), default="peer", help="peer waits for the daemon"
+    )
+    parser.add_argument("--count", type=int, default=0, metavar="N", help="exit after N poses")
+    parser.add_argument(
+        "--timeout", type=float, default=0.0, metavar="S", help="give up after S seconds (exit 1)"
+    )
+    parser.add_argument("--json", action="store_true", help="JSON lines even on a terminal")
+
+
+def _table(latest: dict[str, Reading], counts: dict[str, int], elapsed_s: float) -> str:
+    lines = [
+        "\x1b[H\x1b[2J"
+        f"{'key':36} {'time_s':>10} {'x_m':>8} {'y_m':>8} {'z_m':>8} {'yaw':>7} {'pitch':>7} {'roll':>7}"
+        f" {'sd_mm':>6} {'Hz':>6}  flags"
+    ]
+    for key in sorted(latest):
+        r = latest[key]
+        w, x, y, z = r.quat_global_sensor
+        try:
+            ypr = Rotation.from_quat([x, y, z, w]).as_euler("ZYX", degrees=True)
+        except ValueError:  # a zero quaternion from a lost sensor
+            ypr = (np.nan, np.nan, np.nan)
+        sd_mm = 1e3 * np.sqrt(np.trace(r.covariance[:3, :3]))
+        flags = ",".join(f.name for f in type(r.pose.flags) if f and f & r.pose.flags) if r.pose else ""
+        rate = counts[key] / elapsed_s if elapsed_s > 0 else 0.0
+        p = r.position_m
+        lines.append(
+            f"{key[-36:]:36} {r.time_s:10.3f} {p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f} "
+            f"{ypr[0]:7.1f} {ypr[1]:7.1f} {ypr[2]:7.1f} {sd_mm:6.1f} {rate:6.1f}  {flags}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _finite(v):
+    if isinstance(v, float):
+        return v if np.isfinite(v) else None
+    if isinstance(v, list):
+        return [_finite(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    return v
+
+
+def _json_line(d: dict) -> str:
+    """Strict JSON (a lost sensor's NaN becomes null)."""
+    try:
+        return json.dumps(d, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        return json.dumps(_finite(d), separators=(",", ":"), allow_nan=False)
+
+
+def main(args: argparse.Namespace) -> int:
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    try:
+        client = PoseClient(connect, args.mode)
+    except zenoh.ZError as exc:
+        print(
+            f"tracker sub: cannot reach zenoh at {', '.join(connect)} ({args.mode} mode): {exc}",
+            file=sys.stderr,
+        )
+        return EX_UNAVAILABLE
+    as_table = sys.stdout.isatty() and not args.json
+    q = client.subscribe_queue(args.keyexpr)
+    start = time.monotonic()
+    deadline = start + args.timeout if args.timeout > 0 else None
+    latest: dict[str, Reading] = {}
+    counts: dict[str, int] = {}
+    n = 0
+    last_draw = 0.0
+    out = sys.stdout
+    try:
+        while not args.count or n < args.count:
+            wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))
+            try:
+                r = q.get(timeout=wait)
+            except queue.Empty:
+                if deadline is not None and time.monotonic() >= deadline:
+                    print(
+                        f"tracker sub: timeout: {n} of {args.count or 'any'} poses received", file=sys.stderr
+                    )
+                    return 1
+                continue
+            n += 1
+            if as_table:
+                latest[r.key] = r
+                counts[r.key] = counts.get(r.key, 0) + 1
+                now = time.monotonic()
+                if now - last_draw > 0.1:
+                    out.write(_table(latest, counts, now - start))
+                    out.flush()
+                    last_draw = now
+            else:
+                out.write(_json_line(r.to_json_dict()) + "\n")
+                out.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        client.close()
+        if client.decode_errors:
+            print(
+                f"tracker sub: {client.decode_errors} undecodable samples ({client.last_error})",
+                file=sys.stderr,
+            )
+    return 0
