@@ -19,8 +19,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
-
 from drivers import recording as R
 from drivers.recording import RecordingWriter
 from firmware_protocol import coil as C
@@ -294,7 +292,3 @@ def write_recording(res: SimResult, path: str | Path, command: str = "") -> None
             else:
                 w.write_json(ch, t, obj)
 
-
-def _as_float32(a: np.ndarray) -> np.ndarray:
-    """What the MTData float32 fields carry."""
-    return a.astype(np.float32).astype(float)
