@@ -81,8 +81,8 @@ def _err(text: str) -> str:
         ),
         ('[devices]\nsource_did = "00300101"\n', "config.toml: devices: source_did 00300101 is also listed"),
         (
-            "[devices]\nexpected_mtx = 2\n",
-            "config.toml: devices: expected_mtx 2 is less than the source plus 2",
+            "[devices]\nexpected_mtx = 1\n",
+            "config.toml: devices: expected_mtx 1 is less than the source plus 1",
         ),
         ("[devices]\nbaud = 12345\n", "config.toml: devices: baud 12345 is not one the Xbus Master supports"),
         (
@@ -110,6 +110,22 @@ def _err(text: str) -> str:
             "config.toml: recording.rotate_mb: expected a finite number, got inf",
         ),
         ("[devices\nbaud = 1\n", "config.toml: invalid TOML: "),
+        (
+            "[magnetic]\nrate_hz = 100.0\n",
+            "config.toml: magnetic.rate_hz: 100.0 differs from devices.rate_hz = 120.0: set it once",
+        ),
+        (
+            "[filter]\nacc_noise_density = -1.0\n",
+            "config.toml: filter: filter options: acc_noise_density must",
+        ),
+        (
+            '[filter]\nmeasurement_model = "eq19"\n',
+            'config.toml: filter.measurement_model: expected one of "eq18"',
+        ),
+        ("[filter]\ngain = 1.0\n", "config.toml: filter.gain: unknown key"),
+        ('[magnetic]\ncalibration_file = ""\n', "config.toml: magnetic.calibration_file: expected a path"),
+        ('[simulation]\nscenario = "moonwalk"\n', "config.toml: simulation.scenario: "),
+        ('[simulation]\nprofile = "loud"\n', "config.toml: simulation.profile: unknown noise profile 'loud'"),
         ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
     ],
 )
@@ -133,7 +149,8 @@ def test_embedded_default_is_the_shipped_file_and_loads():
     assert cfg.simulated and cfg.source == C.EMBEDDED_DEFAULT
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",) and not cfg.zenoh.multicast_scouting
     assert (cfg.zenoh.mode, cfg.zenoh.prefix, cfg.zenoh.subject) == ("router", "wearable", "demo")
-    assert cfg.simulation.loop
+    assert cfg.simulation.loop and cfg.simulation.scenario == "arm_walking"
+    assert cfg.magnetic.rate_hz == cfg.devices.rate_hz and cfg.magnetic.coil_rise_tau_s == cfg.coil.rise_tau_s
     assert cfg.schedule.period_samples == 72 and cfg.schedule.slot_samples == 12
     # the shipped file spells out every default: the dataclass defaults agree with it
     assert cfg == C.Config()
@@ -160,7 +177,8 @@ def test_dump_reads_back_to_the_same_configuration(path):
 
 def test_dids_accept_label_hex_and_toml_integers():
     cfg = loads(
-        '[devices]\nsource_did = 0x00300100\n[devices.segments]\n"0x00300101" = "a"\n"300102" = "b"\n'
+        '[devices]\nexpected_mtx = 3\nsource_did = 0x00300100\n'
+        '[devices.segments]\n"0x00300101" = "a"\n"300102" = "b"\n'
     )
     assert cfg.devices.source_did == 0x00300100
     assert dict(cfg.devices.segments) == {0x00300101: "a", 0x00300102: "b"}

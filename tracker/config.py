@@ -21,7 +21,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any, Literal
 
 from drivers.samples import COIL_NAMES, PulseSchedule
@@ -112,6 +112,10 @@ def _convert(hint: Any, value: Any, *, file: str, key: str) -> Any:
         if isinstance(value, str):
             return value
         raise bad("a string")
+    if isinstance(hint, type) and issubclass(hint, PurePath):
+        if isinstance(value, str) and value:
+            return hint(value)
+        raise bad("a path (a non-empty string)")
     if isinstance(hint, type) and hasattr(hint, "from_config"):
         # a type that parses itself (e.g. DeviceId from "00300101"): it raises ValueError on bad input
         try:
@@ -187,7 +191,10 @@ def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "") -> An
         if name not in kwargs and required:
             raise ConfigError(file, _join(key_prefix, name), "missing (this key is required)")
     try:
-        return cls(**kwargs)
+        obj = cls(**kwargs)
+        if callable(getattr(obj, "validate", None)):  # option classes that check themselves on demand
+            obj.validate()
+        return obj
     except (ValueError, TypeError) as exc:
         raise ConfigError(file, key_prefix, str(exc)) from None
 
@@ -200,6 +207,8 @@ def to_table(obj: Any) -> Any:
         return {f.name: to_table(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
     if isinstance(obj, enum.Enum):
         return obj.name.lower()
+    if isinstance(obj, PurePath):
+        return str(obj)
     if isinstance(obj, dict):
         return {str(to_table(k)): to_table(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -263,11 +272,9 @@ class DevicesConfig:
 
     transport: str = "sim://"  # sim://, serial:///dev/ttyUSB0, rfcomm://AA:BB:..., tcp://host:port, ...
     baud: int = 115200
-    expected_mtx: int = 3  # MTx on the bus, the source's included
+    expected_mtx: int = 2  # MTx on the bus, the source's included
     source_did: DeviceId = DeviceId(0x00300100)
-    segments: dict[DeviceId, str] = field(
-        default_factory=lambda: {DeviceId(0x00300101): "upper_arm", DeviceId(0x00300102): "forearm"}
-    )
+    segments: dict[DeviceId, str] = field(default_factory=lambda: {DeviceId(0x00300101): "upper_arm"})
     rate_hz: float = 120.0
 
     def __post_init__(self):
@@ -391,9 +398,9 @@ class LoggingConfig:
 class SimulationConfig:
     """Used only when devices are simulated (sim://): what the simulated body does."""
 
-    scenario: str = "walk"
+    scenario: str = "arm_walking"  # a name in config/scenarios or a path (relative to the config file)
     seed: int = 0
-    profile: str = "default"
+    profile: str = "paper"  # noise profile of the simulated MTx: paper, datasheet, noiseless
     loop: bool = True
 
 
@@ -453,6 +460,8 @@ def _cross_check(cfg: Config, file: str) -> None:
     cal = cfg.coil.calibration_file
     if cal is not None and not Path(cal).is_file():
         raise ConfigError(file, "coil.calibration_file", f"no such file: {cal}")
+    if cfg.simulated:
+        _check_simulation(cfg, file)
     sim_dev, sim_coil = cfg.devices.transport.startswith("sim:"), cfg.coil.transport.startswith("sim:")
     if sim_dev != sim_coil:
         raise ConfigError(
@@ -461,6 +470,23 @@ def _cross_check(cfg: Config, file: str) -> None:
             "simulated and real devices cannot be mixed (devices.transport and coil.transport must both "
             "be sim:// or both real)",
         )
+
+
+def _check_simulation(cfg: Config, file: str) -> None:
+    try:
+        from tracker.simulation.profiles import PROFILES
+        from tracker.simulation.scenario import find_scenario
+    except ImportError:  # pragma: no cover - the simulation is part of the tree
+        return
+    try:
+        find_scenario(cfg.simulation.scenario)
+    except (ValueError, OSError) as exc:
+        raise ConfigError(file, "simulation.scenario", str(exc)) from None
+    if cfg.simulation.profile not in PROFILES:
+        raise ConfigError(
+            file, "simulation.profile", f"unknown noise profile {cfg.simulation.profile!r}: choose one of "
+            f"{', '.join(PROFILES)}",
+        )  # fmt: skip
 
 
 def _resolve(path: str, base: Path | None) -> str:
@@ -480,9 +506,48 @@ def config_from_dict(table: dict, *, file: str = EMBEDDED_DEFAULT, base_dir: Pat
     if coil.calibration_file is not None:
         coil = dataclasses.replace(coil, calibration_file=_resolve(coil.calibration_file, base_dir))
     rec = dataclasses.replace(cfg.recording, directory=_resolve(cfg.recording.directory, base_dir))
-    cfg = dataclasses.replace(cfg, coil=coil, recording=rec, source=file)
+    sim = cfg.simulation
+    if sim.scenario.endswith(".toml") or "/" in sim.scenario:  # a file, not a name in config/scenarios
+        sim = dataclasses.replace(sim, scenario=_resolve(sim.scenario, base_dir))
+    cfg = dataclasses.replace(cfg, coil=coil, recording=rec, simulation=sim, source=file)
+    cfg = _derive_magnetic(cfg, sections.get("magnetic", {}), file)
     _cross_check(cfg, file)
     return cfg
+
+
+# MagneticOptions fields that repeat a value of another section: taken from there unless given, and
+# refused when given differently (one physical quantity, one place).
+_MAGNETIC_FROM = {
+    "rate_hz": ("devices.rate_hz", lambda c: c.devices.rate_hz),
+    "coil_rise_tau_s": ("coil.rise_tau_s", lambda c: c.coil.rise_tau_s),
+    "nominal_current_a": ("coil.schedule.current_a", lambda c: c.coil.schedule.current_a),
+    "calibration_file": (
+        "coil.calibration_file",
+        lambda c: None if c.coil.calibration_file is None else Path(c.coil.calibration_file),
+    ),
+}
+
+
+def _derive_magnetic(cfg: Config, given: dict, file: str) -> Config:
+    mag = cfg.magnetic
+    if not dataclasses.is_dataclass(mag):
+        return cfg
+    names = {f.name for f in dataclasses.fields(mag)}
+    updates = {}
+    for name, (other, get) in _MAGNETIC_FROM.items():
+        if name not in names:
+            continue
+        value = get(cfg)
+        if name in given:
+            if getattr(mag, name) != value:
+                raise ConfigError(
+                    file, f"magnetic.{name}",
+                    f"{to_table(getattr(mag, name))!r} differs from {other} = {to_table(value)!r}: "
+                    f"set it once, in {other}",
+                )  # fmt: skip
+        else:
+            updates[name] = value
+    return dataclasses.replace(cfg, magnetic=dataclasses.replace(mag, **updates)) if updates else cfg
 
 
 def default_text() -> str:
@@ -562,7 +627,10 @@ def config_to_dict(cfg: Config) -> dict:
             return {k: strip(x) for k, x in v.items() if x is not None}
         return v
 
-    return strip({name: to_table(getattr(cfg, name)) for name in _SECTIONS})
+    out = strip({name: to_table(getattr(cfg, name)) for name in _SECTIONS})
+    for name in _MAGNETIC_FROM:  # derived from the other sections: written there only
+        out["magnetic"].pop(name, None)
+    return out
 
 
 def dumps(cfg: Config) -> str:
