@@ -1,0 +1,160 @@
+"""Rejecting what does not fit: chi-square gates, a magnetic-disturbance monitor, an earth-field check.
+
+Why: a fix or pulse distorted by metal near the sensor or the source is not noise the filter knows of;
+taking it bends the state. The joint chi-square test of the innovation (nu^T S^-1 nu against the 99 %
+quantile for its degrees of freedom, magnetic.md section 5) rejects single outliers; a run of them
+means a disturbance, which the pose quality must show (PoseFlags.MAGNETIC_DISTURBANCE) while the
+filter keeps predicting. The earth field seen in the pulse-off samples checks the compass separately
+(PoseFlags.COMPASS_DISTURBED): its norm and dip angle are site constants.
+
+Frames: global G is X north, Y west, Z up; R_GS maps sensor-frame vectors into G.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
+
+DEFAULT_GATE_PROBABILITY = 0.99
+
+
+@lru_cache(maxsize=64)
+def chi2_gate(dof: int, probability: float = DEFAULT_GATE_PROBABILITY) -> float:
+    """The NIS threshold for ``dof`` degrees of freedom: chi2.ppf(probability, dof).
+
+    99 %: 6.63 (1 dof), 11.34 (3), 16.81 (6). A consistent filter rejects 1 - probability of its
+    good updates.
+    """
+    if not (isinstance(dof, int) and dof >= 1):
+        raise ValueError(f"chi2_gate: dof must be a positive integer, got {dof!r}")
+    if not (0.0 < probability < 1.0):
+        raise ValueError(f"chi2_gate: probability must be in (0, 1), got {probability!r}")
+    return float(chi2.ppf(probability, dof))
+
+
+def nis(innovation, S) -> float:
+    """Normalised innovation squared nu^T S^-1 nu, via the Cholesky factor of S (|L^-1 nu|^2).
+
+    Raises ValueError if the shapes disagree or S is not positive definite.
+    """
+    nu = np.asarray(innovation, dtype=float).reshape(-1)
+    S_a = np.asarray(S, dtype=float)
+    if S_a.shape != (nu.size, nu.size):
+        raise ValueError(f"nis: S must be {nu.size}x{nu.size} for a {nu.size}-vector, got {S_a.shape}")
+    if not (np.isfinite(nu).all() and np.isfinite(S_a).all()):
+        raise ValueError("nis: innovation or S not finite")
+    try:
+        L = np.linalg.cholesky(0.5 * (S_a + S_a.T))
+    except np.linalg.LinAlgError:
+        raise ValueError("nis: S is not positive definite") from None
+    y = np.linalg.solve(L, nu)
+    return float(y @ y)
+
+
+class DisturbanceMonitor:
+    """Raises a "magnetic disturbance" flag on ``reject_count`` rejections among the last ``window``
+    updates; clears it after ``clear_after`` consecutive accepted updates.
+
+    One gate rejection in a hundred is what a 99 % gate does to clean data; several close together
+    are not chance (with window 5 and 3 rejections: P = 1e-5 for a consistent filter). The flag is
+    raised only by a rejection, so the old rejections still inside the window cannot re-raise it
+    after it cleared.
+    """
+
+    def __init__(self, reject_count: int = 3, window: int = 5, clear_after: int = 3) -> None:
+        for name, value in (("reject_count", reject_count), ("window", window), ("clear_after", clear_after)):
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"DisturbanceMonitor: {name} must be a positive integer, got {value!r}")
+        if reject_count > window:
+            raise ValueError(f"DisturbanceMonitor: reject_count {reject_count} exceeds window {window}")
+        self.reject_count, self.window, self.clear_after = reject_count, window, clear_after
+        self._recent: deque[bool] = deque(maxlen=window)  # True = rejected
+        self._run_accepted = 0
+        self.disturbed = False
+        self.accepted = 0  # updates accepted in total
+        self.rejected = 0  # updates rejected in total
+        self.raised = 0  # times the flag went up
+        self.rejected_while_disturbed = 0
+
+    def record(self, accepted: bool) -> bool:
+        """Count one update's outcome; returns whether the disturbance flag is up afterwards."""
+        accepted = bool(accepted)
+        self._recent.append(not accepted)
+        if accepted:
+            self.accepted += 1
+            self._run_accepted += 1
+            if self.disturbed and self._run_accepted >= self.clear_after:
+                self.disturbed = False
+        else:
+            self.rejected += 1
+            self._run_accepted = 0
+            if self.disturbed:
+                self.rejected_while_disturbed += 1
+            elif sum(self._recent) >= self.reject_count:
+                self.disturbed = True
+                self.raised += 1
+        return self.disturbed
+
+    def reset(self) -> None:
+        """Forget the recent history (e.g. when the segment's filter restarts); totals are kept."""
+        self._recent.clear()
+        self._run_accepted = 0
+        self.disturbed = False
+
+
+def field_norm_and_dip(field_sensor_T, R_global_sensor) -> tuple[float, float]:
+    """|h| (T) and the dip angle (deg, positive below the horizon) of a sensor-frame field.
+
+    h = R_GS h_S in G (Z up): dip = atan2(-h_z, |h_xy|). Needs only the tilt of R_GS, not its heading.
+    """
+    h_s = np.asarray(field_sensor_T, dtype=float).reshape(-1)
+    R = np.asarray(R_global_sensor, dtype=float)
+    if h_s.shape != (3,) or R.shape != (3, 3):
+        raise ValueError(f"field_norm_and_dip: need a 3-vector and a 3x3 matrix, got {h_s.shape}, {R.shape}")
+    h = R @ h_s
+    return float(np.linalg.norm(h)), math.degrees(math.atan2(-h[2], math.hypot(h[0], h[1])))
+
+
+def compass_disturbed(
+    baseline_field_T,
+    R_global_sensor,
+    expected_norm_T: float,
+    expected_dip_deg: float,
+    norm_tolerance_frac: float = 0.05,
+    dip_tolerance_deg: float = 4.0,
+) -> bool:
+    """Whether the pulse-off baseline field (sensor frame, T) is not the site's earth field.
+
+    True when | |h| - expected_norm_T | > norm_tolerance_frac * expected_norm_T or the dip differs from
+    expected_dip_deg by more than dip_tolerance_deg (Enschede 2006: 48.9 uT, 67.3 deg). A baseline
+    that is not finite counts as disturbed: it cannot vouch for the compass. The dip needs R_GS's tilt,
+    which the accelerometers give without the magnetometer, so the check is not circular. Bad
+    configuration (non-positive norm or tolerances, a non-rotation R_GS) raises ValueError.
+    """
+    if not (math.isfinite(expected_norm_T) and expected_norm_T > 0):
+        raise ValueError(f"compass_disturbed: expected_norm_T must be positive, got {expected_norm_T!r}")
+    if not (math.isfinite(expected_dip_deg) and -90.0 <= expected_dip_deg <= 90.0):
+        raise ValueError(
+            f"compass_disturbed: expected_dip_deg must be in [-90, 90], got {expected_dip_deg!r}"
+        )
+    if not (norm_tolerance_frac > 0 and dip_tolerance_deg > 0):
+        raise ValueError(
+            "compass_disturbed: tolerances must be positive, "
+            f"got {norm_tolerance_frac!r}, {dip_tolerance_deg!r}"
+        )
+    R = np.asarray(R_global_sensor, dtype=float)
+    if R.shape != (3, 3) or not np.isfinite(R).all() or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
+        raise ValueError("compass_disturbed: R_global_sensor must be a finite 3x3 rotation matrix")
+    h_s = np.asarray(baseline_field_T, dtype=float).reshape(-1)
+    if h_s.shape != (3,):
+        raise ValueError(f"compass_disturbed: baseline_field_T must be a 3-vector, got shape {h_s.shape}")
+    if not np.isfinite(h_s).all():
+        return True
+    norm, dip = field_norm_and_dip(h_s, R)
+    if abs(norm - expected_norm_T) > norm_tolerance_frac * expected_norm_T:
+        return True
+    return abs(dip - expected_dip_deg) > dip_tolerance_deg
