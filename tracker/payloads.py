@@ -412,3 +412,30 @@ def decode_pose(data: bytes | bytearray | memoryview, encoding: str) -> Pose | R
     if encoding.startswith("application/cdr"):
         return decode_pose_cdr(data)
     raise PayloadError(f"pose payload of unknown encoding {encoding!r}")
+
+
+def _benchmark(n: int = 20000) -> dict[str, float]:
+    """Microseconds per call of each encoder and decoder on one pose (``python -m tracker.payloads``)."""
+    import timeit
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=4)
+    pose = Pose(
+        "upper_arm", 123456, 123456 / 120, rng.normal(size=3), rng.normal(size=3), rng.normal(size=3),
+        q / np.linalg.norm(q), np.array([1.0, 0, 0, 0]), np.diag(rng.uniform(1e-5, 1e-3, 6)), 0.3, 2.1,
+    )  # fmt: skip
+    cdr = CdrPoseEncoder("wearable_source", 1_700_000_000 * _NS)
+    j, c = encode_pose_json(pose), cdr.encode(pose)
+    cases = {
+        f"encode_pose_json ({'orjson' if orjson else 'stdlib'})": lambda: encode_pose_json(pose),
+        "encode_pose_json_stdlib": lambda: encode_pose_json_stdlib(pose),
+        "CdrPoseEncoder.encode": lambda: cdr.encode(pose),
+        "decode_pose_json": lambda: decode_pose_json(j),
+        "decode_pose_cdr": lambda: decode_pose_cdr(c),
+    }
+    return {name: min(timeit.repeat(f, number=n, repeat=5)) / n * 1e6 for name, f in cases.items()}
+
+
+if __name__ == "__main__":
+    for name, us in _benchmark().items():
+        print(f"{name:36} {us:6.2f} us")
