@@ -123,6 +123,9 @@ def main(args: argparse.Namespace) -> int:
         pass
     finally:
         client.close()
+        if as_table and latest:  # the last state, not the one from up to 0.1 s before
+            out.write(_table(latest, counts, time.monotonic() - start))
+            out.flush()
         if client.decode_errors:
             print(
                 f"tracker sub: {client.decode_errors} undecodable samples ({client.last_error})",
