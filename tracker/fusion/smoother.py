@@ -20,11 +20,14 @@ nominal exactly as the filter injects: p + dp, v + dv, Exp(dtheta) R, b_a + db_a
 
 Bounded memory: :class:`ChunkedSmoother` keeps at most ``window + lag`` records; each full buffer is
 smoothed backwards from its end, its first ``window`` steps are emitted and dropped, the last ``lag``
-stay as the next buffer's start. A step is emitted with at least ``lag`` steps of future behind it; the
-truncation's error decays with the distance to the buffer's end (for a few update intervals of lag it
-is far below the smoothed covariance; tests/test_fusion_smoother.py measures it). Cost per step: one
-15x15 solve and four 15x15 products, times (window + lag) / window for the overlap; memory about
-(window + lag) x 14 kB for 24 states. ``flush()`` smooths the tail exactly (the true end).
+stay as the next buffer's start. A step is emitted with at least ``lag`` steps of future behind it, and
+the truncation's error decays with the lag. The bias states carry information over seconds (tau_a =
+10 s), so the lag must be seconds too: on the run of tests/test_fusion_smoother.py (default
+FilterOptions, fixes every 0.6 s, window 240) the worst position difference to the whole-recording
+pass is 3.0 / 1.2 / 0.52 / 0.26 mm at a lag of 0.6 / 1.8 / 3.6 / 6 s, against a smoothed sigma of
+3.4 mm: use about 6 s (720 steps) for replay. Cost per step: one 15x15 solve and four 15x15 products
+(about 45 us in CPython), times (window + lag) / window for the overlap; memory about (window + lag)
+x 14 kB for 24 states (13 MB at 240 + 720). ``flush()`` smooths the tail exactly (the true end).
 """
 
 from __future__ import annotations
