@@ -55,6 +55,36 @@ def nis(innovation, S) -> float:
     return float(y @ y)
 
 
+def joint_gate(
+    nis_values,
+    dofs,
+    probability: float = DEFAULT_GATE_PROBABILITY,
+    per_update_probability: float | None = 0.999,
+) -> bool:
+    """Whether a group of sequential updates (e.g. one cycle's three pulses) passes as a whole.
+
+    Why: one pulse's 3-vector can partly be explained by a position or orientation error, so a field
+    distorted by metal passes a per-pulse gate now and then, and one such pulse bends the state. The
+    stacked measurement cannot hide so easily. Its joint NIS needs no stacking: applied sequentially
+    to a consistent filter, the innovations are independent (the prediction-error decomposition), so
+    sum(nis_i) is chi-square with sum(dof_i) degrees of freedom. The test: the sum under
+    chi2_gate(sum dofs, probability) and, against one gross outlier diluted by good ones, every nis_i
+    under chi2_gate(dof_i, per_update_probability) (None: no per-update test). False alarms of a
+    consistent filter: about 1 % + n x 0.1 %.
+    """
+    values = [float(v) for v in nis_values]
+    dof_list = [int(d) for d in dofs]
+    if len(values) != len(dof_list) or not values:
+        raise ValueError(f"joint_gate: need one dof per NIS value, got {len(values)} and {len(dof_list)}")
+    if not all(math.isfinite(v) and v >= 0 for v in values):
+        return False
+    if per_update_probability is not None and any(
+        v > chi2_gate(d, per_update_probability) for v, d in zip(values, dof_list, strict=True)
+    ):
+        return False
+    return sum(values) <= chi2_gate(sum(dof_list), probability)
+
+
 class DisturbanceMonitor:
     """Raises a "magnetic disturbance" flag on ``reject_count`` rejections among the last ``window``
     updates; clears it after ``clear_after`` consecutive accepted updates.
