@@ -122,8 +122,9 @@ def test_compass_check_flags_norm_and_dip_distortions():
     assert field_norm_and_dip(R.T @ h, R)[1] == pytest.approx(DIP_DEG - 6.0, abs=1e-9)
     assert compass_disturbed(R.T @ h, R, EARTH_T, DIP_DEG)
     assert not compass_disturbed(R.T @ h, R, EARTH_T, DIP_DEG, dip_tolerance_deg=7.0)
-    # a magnet's 10 uT along west: norm +2 %, but the dip moves by ~2.5 deg... and a 20 uT one beyond
+    # a magnet's 20 uT from the west: norm +8 %; a 10 uT one: norm +2 %, dip -2.6 deg, both inside
     assert compass_disturbed(R.T @ (H_G + [0, 20e-6, 0]), R, EARTH_T, DIP_DEG)
+    assert not compass_disturbed(R.T @ (H_G + [0, 10e-6, 0]), R, EARTH_T, DIP_DEG)
     assert compass_disturbed(np.full(3, np.nan), R, EARTH_T, DIP_DEG)
 
 
