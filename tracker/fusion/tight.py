@@ -42,7 +42,16 @@ from typing import NamedTuple
 import numpy as np
 
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import N_CORE, P_IDX, TH_IDX, FilterInputError, NominalState, UpdateResult, skew
+from tracker.fusion.filter import (
+    N_CORE,
+    P_IDX,
+    TH_IDX,
+    FilterInputError,
+    FusionFilter,
+    NominalState,
+    UpdateResult,
+    skew,
+)
 from tracker.fusion.gating import nis
 from tracker.magnetic.demodulation import PulseField
 from tracker.magnetic.options import MagneticOptions
@@ -171,7 +180,7 @@ def pulse_measurement(
 
 
 def apply_pulse(
-    filt,
+    filt: FusionFilter,
     field: PulseField,
     R_global_source,
     r_lever_source_m,
