@@ -22,13 +22,11 @@ from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from drivers.samples import BusSample
 from drivers.transport import Transport, open_transport, with_query
+from drivers.xbus_stream import AssemblyCounters, SampleAssembler
 from firmware_protocol.xbus import BID_MASTER, MID, Frame, FrameDecoder, encode_frame, error_meaning
 from firmware_protocol.xbus_messages import (
-    FIXED_SCALE,
     Configuration,
     OutputMode,
     OutputSettings,
@@ -83,19 +81,11 @@ class XbusCounters:
     bytes_skipped: int = 0
     checksum_failures: int = 0
     length_errors: int = 0
-    samples: int = 0  # BusSamples delivered
-    gaps: int = 0  # sampling instants missing (sum of the gaps)
-    gap_events: int = 0  # counter jumps
-    duplicates: int = 0
-    backwards: int = 0  # stale frames (counter went back), dropped
-    restarts: int = 0  # the counter restarted (persistently backwards) and the index was re-anchored
-    bad_mtdata: int = 0  # MTData of the wrong length for the configuration
     device_errors: int = 0
     other_frames: int = 0  # frames no step was waiting for (MTData while configuring, stray acks)
 
 
 _CONFIG, _MEASUREMENT, _CLOSED = "config", "measurement", "closed"
-_RESTART_AFTER = 3  # consecutive "backwards" frames, themselves in sequence, that mean the counter restarted
 
 
 class XbusMaster:
@@ -132,7 +122,8 @@ class XbusMaster:
         self._counters = XbusCounters()
         self.state = _CONFIG
         self.info: BusInfo | None = None
-        self._reset_unwrap()
+        self._sample_counters = AssemblyCounters()
+        self._assembler: SampleAssembler | None = None
 
     # ------------------------------------------------------------------ status
 
@@ -141,7 +132,7 @@ class XbusMaster:
         d = self._decoder
         c.frames, c.bytes_in, c.bytes_skipped = d.frames, d.bytes_in, d.bytes_skipped
         c.checksum_failures, c.length_errors = d.checksum_failures, d.length_errors
-        return asdict(c)
+        return asdict(c) | asdict(self._sample_counters)
 
     # ------------------------------------------------------------------ frame I/O
 
@@ -246,8 +237,7 @@ class XbusMaster:
             raise XbusError(f"ReqConfiguration: {e}") from None
         await self._request("GoToMeasurement", BID_MASTER, MID.GOTO_MEASUREMENT)
         self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout)
-        self._prepare(layout)
-        self._reset_unwrap()
+        self._assembler = SampleAssembler(layout, tuple(dids), self.rate_hz, self._sample_counters)
         self.state = _MEASUREMENT
         return self.info
 
@@ -284,85 +274,6 @@ class XbusMaster:
 
     # ------------------------------------------------------------------ measurement
 
-    def _prepare(self, layout: XMLayout) -> None:
-        """Index arrays that pick acc/gyr/mag out of the flat tuple one ``unpack`` gives; devices that
-        lack a field point at a trailing NaN."""
-        n = len(layout.blocks)
-        nan_at = sum(b.n_values for b in layout.blocks) + 1
-        idx = {name: np.full((n, 3), nan_at, dtype=np.intp) for name in ("acc_mps2", "gyr_radps", "mag_norm")}
-        scale = {name: np.ones((n, 3)) for name in idx}
-        for i, (b, start) in enumerate(zip(layout.blocks, layout.starts, strict=True)):
-            for name in idx:
-                if name in b.offsets:
-                    k, _ = b.offsets[name]
-                    idx[name][i] = start + k + np.arange(3)
-                    if b.fixed:
-                        scale[name][i] = FIXED_SCALE
-        self._idx = idx
-        self._scale = scale if any(b.fixed for b in layout.blocks) else None
-        self._struct = layout.struct
-        self._payload_size = layout.size
-        self._nan_at = nan_at
-
-    def _reset_unwrap(self) -> None:
-        self._last_counter: int | None = None
-        self._last_index = 0
-        self._stale_run = 0
-        self._stale_last: int | None = None
-
-    def _unwrap(self, counter: int) -> tuple[int, int] | None:
-        """(index, gap) for a new counter value, or None to drop the frame."""
-        c = self._counters
-        if self._last_counter is None:
-            self._last_counter, self._last_index = counter, counter
-            return counter, 0
-        d = (counter - self._last_counter) & 0xFFFF
-        if d == 0:
-            c.duplicates += 1
-            return None
-        if d >= 0x8000:
-            c.backwards += 1
-            # a counter that keeps running from its new value has restarted (XM reset): re-anchor
-            if self._stale_last is not None and ((counter - self._stale_last) & 0xFFFF) == 1:
-                self._stale_run += 1
-            else:
-                self._stale_run = 1
-            self._stale_last = counter
-            if self._stale_run < _RESTART_AFTER:
-                return None
-            c.restarts += 1
-            d = 1
-        self._stale_run = 0
-        self._stale_last = None
-        self._last_counter = counter
-        self._last_index += d
-        if d > 1:
-            c.gaps += d - 1
-            c.gap_events += 1
-        return self._last_index, d - 1
-
-    def _sample(self, payload: bytes, t_ns: int) -> BusSample | None:
-        if len(payload) != self._payload_size:
-            self._counters.bad_mtdata += 1
-            return None
-        values = self._struct.unpack(payload)
-        r = self._unwrap(values[0])
-        if r is None:
-            return None
-        flat = np.empty(len(values) + 1)
-        flat[:-1] = values
-        flat[-1] = np.nan
-        idx = self._idx
-        acc, gyr, mag = flat[idx["acc_mps2"]], flat[idx["gyr_radps"]], flat[idx["mag_norm"]]
-        if self._scale is not None:
-            acc *= self._scale["acc_mps2"]
-            gyr *= self._scale["gyr_radps"]
-            mag *= self._scale["mag_norm"]
-        self._counters.samples += 1
-        assert self.info is not None
-        return BusSample(index=r[0], counter=values[0], dids=self.info.dids, acc_mps2=acc, gyr_radps=gyr,
-                         mag_norm=mag, host_time_ns=t_ns, gap=r[1])
-
     async def samples(self) -> AsyncIterator[BusSample]:
         """Bus samples until ``stop()``; raises XbusDeviceError on a device Error, XbusTimeout when no
         MTData comes for ``data_timeout_s``, TransportClosed when the link goes away."""
@@ -375,7 +286,8 @@ class XbusMaster:
             except TimeoutError:
                 raise XbusTimeout("measurement", f"no MTData for {self.data_timeout_s:g} s") from None
             if frame.mid == MID.MTDATA and frame.bid == BID_MASTER:
-                s = self._sample(frame.data, t_ns)
+                assert self._assembler is not None
+                s = self._assembler.sample(frame.data, t_ns)
                 if s is not None:
                     yield s
             elif frame.mid == MID.ERROR:

@@ -9,6 +9,7 @@ import pytest
 from drivers.sim_xbus import SimFaults, SimulatedXbusMaster
 from drivers.transport import TransportClosed, open_transport
 from drivers.xbus_master import XbusDeviceError, XbusError, XbusMaster, XbusTimeout
+from drivers.xbus_stream import AssemblyCounters, CounterUnwrapper
 from firmware_protocol.xbus import MID, FrameDecoder, encode_frame
 from firmware_protocol.xbus_messages import OutputMode, OutputSettings, parse_error
 
@@ -430,19 +431,16 @@ def test_realtime_stream_is_paced():
 
 
 def test_unwrap_drops_stale_frames_and_re_anchors_a_restarted_counter():
-    class Null:
-        url = "null://"
-
-    xm = XbusMaster(Null())
+    c = AssemblyCounters()
+    unwrapper = CounterUnwrapper(RATE_HZ, c)
     seq = [65534, 65535, 0, 0, 65535, 3, 1, 2, 4, 4000, 4001, 4002, 4003]
-    got = [xm._unwrap(c) for c in seq]
+    got = [unwrapper.unwrap(k) for k in seq]
     assert got[:9] == [(65534, 0), (65535, 0), (65536, 0), None, None, (65539, 2), None, None, (65540, 0)]
     # 4000.. is a forward jump (3995 instants lost), not a restart
     assert got[9:] == [(69536, 3995), (69537, 0), (69538, 0), (69539, 0)]
-    c = xm.counters()
-    assert c["duplicates"] == 1 and c["backwards"] == 3 and c["gaps"] == 2 + 3995 and c["restarts"] == 0
+    assert c.duplicates == 1 and c.backwards == 3 and c.gaps == 2 + 3995 and c.restarts == 0
     # the counter starts again from 0 (the XM was reset behind our back): after three frames in
     # sequence the index carries on from where it was instead of dropping everything from now on
-    got = [xm._unwrap(c) for c in (10, 11, 12, 13)]
+    got = [unwrapper.unwrap(k) for k in (10, 11, 12, 13)]
     assert got == [None, None, (69540, 0), (69541, 0)]
-    assert xm.counters()["restarts"] == 1
+    assert c.restarts == 1

@@ -43,6 +43,14 @@ from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solv
 from tracker.orientation import OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
 
+# VQF tuned for the MTx on the body (measured with /tmp-free `tracker eval`, see README): the MTx's gyro
+# bias (about 1 deg/s per axis, 1.7 deg/s in norm) exceeds VQF's 2 deg/s rest threshold half of the
+# time, so rest is never detected and the heading drifts; a wider rest threshold and a larger initial
+# bias uncertainty with a shorter forgetting time let VQF learn the bias in the first seconds.
+TRACKER_ORIENTATION = OrientationOptions(
+    vqf_params={"restThGyr": 5.0, "biasSigmaInit": 3.0, "biasForgettingTime": 20.0}
+)
+
 FixTime = Literal["end", "middle"]
 FixCovariance = Literal["constant", "solver"]
 
@@ -68,7 +76,7 @@ class PipelineOptions:
     max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
     filter: FilterOptions = field(default_factory=FilterOptions)
     magnetic: MagneticOptions = field(default_factory=MagneticOptions)
-    orientation: OrientationOptions = field(default_factory=OrientationOptions)
+    orientation: OrientationOptions = field(default_factory=lambda: TRACKER_ORIENTATION)
 
 
 @dataclass(slots=True)
@@ -135,6 +143,9 @@ class Pipeline:
         self.last_index: int | None = None
         self.samples = 0
         self.gaps = 0
+        # (segment, index, q_global) of every usable fix, for evaluation (off in the daemon)
+        self.keep_fixes = False
+        self.fix_log: list[tuple[str, int, np.ndarray]] = []
 
     # ---- inputs --------------------------------------------------------------------------------------
     def feed(self, item) -> list[Pose]:
@@ -232,7 +243,10 @@ class Pipeline:
             _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
                     copy.copy(seg.filter) if seg.filter is not None else None)
         )
-        for f in self._fields_ready(seg, seg.demod.add_sample(s.index, w_s, mag_s)):
+        # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
+        # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
+        w_corr = w_s - seg.orientation.gyr_bias_radps
+        for f in self._fields_ready(seg, seg.demod.add_sample(s.index, w_corr, mag_s)):
             self._apply_fix(seg, f)
         if seg.filter is None:
             return None
@@ -284,6 +298,8 @@ class Pipeline:
         seg.stats.fixes += 1
         seg.flags &= ~PoseFlags.MAGNETIC_MISSING
         q_G, R_gs_mag, cov_G = fix_to_global(fix, Rotation.from_matrix(R_gm))
+        if self.keep_fixes:
+            self.fix_log.append((seg.name, ref, q_G))
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
         cov_mag = cov_G if o.fix_covariance == "solver" else None
         if entry.snapshot is None:

@@ -233,10 +233,18 @@ def demodulate_cycle(
 
     # rotation compensation into the frame of the sample nearest the cycle's middle
     ref_pos = int(np.argmin(np.abs(t - cycle_time)))
-    # still sensor: the RMS rate over the cycle (noise 0.019 rad/s and bias included) below rest_rate
-    compensate = options.rotation_compensation and bool(
-        np.sqrt(np.mean(np.sum(gyr[finite_gyr] ** 2, axis=1))) > options.rest_rate_radps
-    ) if finite_gyr.any() else False
+    # Still sensor: integrating its gyro only adds the gyro's random walk to the baseline. "Still" is
+    # judged on the rotation itself, not the rate: the largest angle the sensor turns away from the
+    # reference sample over the window, against rest_angle_sigma times that random walk. (A rate
+    # threshold lets a slow turn through: 1 deg/s over a 0.6 s cycle turns a 49 uT earth field by
+    # ~0.5 uT, a hundred times the paper profile's pulse noise.)
+    compensate = False
+    if options.rotation_compensation and finite_gyr.any():
+        dt = 1.0 / rate
+        cum = np.cumsum(np.where(finite_gyr[:, None], gyr, 0.0), axis=0) * dt
+        angle = float(np.max(np.linalg.norm(cum - cum[ref_pos], axis=1)))
+        walk = options.gyr_noise_radps * dt * np.sqrt(max(n, 1))
+        compensate = angle > max(options.rest_angle_sigma * walk, options.rest_angle_rad)
     if compensate:
         q_rot = _rotations_to_ref(idx, gyr, ref_pos, rate)
     else:

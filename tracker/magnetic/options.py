@@ -45,12 +45,14 @@ class MagneticOptions:
     """Fit a linear drift of the baseline over the cycle (residual gyro bias, slow disturbances)."""
     rotation_compensation: bool = True
     """Turn every sample into the sensor frame at the pulse's reference instant with the gyroscope."""
-    rest_rate_radps: float = 0.035
-    """When the RMS gyroscope rate over the cycle is below this (2 deg/s: above the MTx's bias and
-    noise), the sensor
-    is taken as still and not rotation-compensated: integrating a still sensor's gyro only adds its
-    noise's random walk (0.63 deg/s per sample -> about 0.02 deg over a cycle, 20 nT of earth field,
-    more than the magnetometer's own noise per pulse) and its bias."""
+    rest_angle_sigma: float = 3.0
+    """The sensor is taken as still, and not rotation-compensated, when the largest angle it turns away
+    from the cycle's reference sample stays below this many standard deviations of the gyroscope's
+    random walk over the window (integrating a still sensor's gyro only adds that walk: 0.63 deg/s
+    per sample -> about 0.02 deg over a cycle, 20 nT of earth field, more than the paper profile's
+    noise per pulse)."""
+    rest_angle_rad: float = 1e-4
+    """...and below this angle (rad) in any case: 0.1 mrad turns a 49 uT field by 5 nT."""
     gyr_noise_radps: float = 0.011
     """Gyroscope white noise per sample (0.63 deg/s): the random walk it integrates to over the cycle is
     added to the pulse covariance when the rotation is compensated (the part across the earth field)."""
@@ -96,7 +98,8 @@ class MagneticOptions:
             "baseline_post_s": self.baseline_post_s > 0,
             "decay_s": self.decay_s >= 0,
             "min_baseline_samples": self.min_baseline_samples >= 1,
-            "rest_rate_radps": self.rest_rate_radps >= 0,
+            "rest_angle_sigma": self.rest_angle_sigma >= 0,
+            "rest_angle_rad": self.rest_angle_rad >= 0,
             "gyr_noise_radps": self.gyr_noise_radps >= 0,
             "coil_model": self.coil_model in ("loop", "dipole"),
             "coil_turns": self.coil_turns > 0,

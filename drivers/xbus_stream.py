@@ -1,0 +1,195 @@
+"""Xbus Master bytes to BusSamples, with no I/O: the part of the XM driver that replay needs too.
+
+:class:`SampleAssembler` turns MTData payloads into :class:`BusSample`s for one layout: it unwraps
+the 16-bit sample counter into an index that runs on past 65535, reports gaps, drops duplicates and
+stale frames (never reorders), and re-anchors when the counter restarts (an XM reset).
+:class:`XbusSampleStream` adds the frame decoder and learns the layout from the Configuration replies
+(MID 0x0D) in the stream itself, so a recording or a tapped live stream decodes on its own.
+
+The live driver (:class:`drivers.xbus_master.XbusMaster`) uses the same assembler, so the samples the
+daemon sees and the samples a replay sees come from one piece of code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.samples import BusSample
+from firmware_protocol.xbus import BID_MASTER, MID, FrameDecoder
+from firmware_protocol.xbus_messages import FIXED_SCALE, Configuration, XMLayout, parse_configuration
+
+# consecutive "backwards" frames, themselves in sequence, that mean the counter restarted
+RESTART_AFTER = 3
+
+
+@dataclass(slots=True)
+class AssemblyCounters:
+    samples: int = 0  # BusSamples delivered
+    gaps: int = 0  # sampling instants missing (sum of the gaps)
+    gap_events: int = 0  # counter jumps
+    duplicates: int = 0
+    backwards: int = 0  # stale frames (counter went back), dropped
+    restarts: int = 0  # the counter restarted (persistently backwards) and the index was re-anchored
+    bad_mtdata: int = 0  # MTData of the wrong length for the configuration
+
+
+class CounterUnwrapper:
+    """The XM's 16-bit sample counter -> an index that runs on past 65535 (see the module docstring)."""
+
+    def __init__(self, rate_hz: float, counters: AssemblyCounters | None = None) -> None:
+        self.rate_hz = float(rate_hz)
+        self.counters = counters if counters is not None else AssemblyCounters()
+        self.reset()
+
+    def reset(self) -> None:
+        self._last_counter: int | None = None
+        self._last_index = 0
+        self._last_t_ns = 0
+        self._stale_run = 0
+        self._stale_last: int | None = None
+
+    def unwrap(self, counter: int, t_ns: int = 0) -> tuple[int, int] | None:
+        """(index, gap) for a new counter value, or None to drop the frame."""
+        c = self.counters
+        if self._last_counter is None:
+            self._last_counter, self._last_index, self._last_t_ns = counter, counter, t_ns
+            return counter, 0
+        d = (counter - self._last_counter) & 0xFFFF
+        if d == 0:
+            c.duplicates += 1
+            return None
+        if d >= 0x8000:
+            c.backwards += 1
+            # a counter that keeps running from its new value has restarted (XM reset): re-anchor
+            if self._stale_last is not None and ((counter - self._stale_last) & 0xFFFF) == 1:
+                self._stale_run += 1
+            else:
+                self._stale_run = 1
+            self._stale_last = counter
+            if self._stale_run < RESTART_AFTER:
+                return None
+            c.restarts += 1
+            # The index goes on; the host clock (recorded with the bytes, so replay agrees) tells how
+            # long the outage was. RESTART_AFTER - 1 samples of the new run were dropped above.
+            elapsed = (t_ns - self._last_t_ns) * self.rate_hz / 1e9 if t_ns and self._last_t_ns else 1.0
+            d = max(1, int(round(elapsed)))
+        self._stale_run = 0
+        self._stale_last = None
+        self._last_counter = counter
+        self._last_index += d
+        self._last_t_ns = t_ns
+        if d > 1:
+            c.gaps += d - 1
+            c.gap_events += 1
+        return self._last_index, d - 1
+
+
+class SampleAssembler:
+    """MTData payloads of one XM layout -> BusSamples (see the module docstring)."""
+
+    def __init__(self, layout: XMLayout, dids: tuple[int, ...], rate_hz: float,
+                 counters: AssemblyCounters | None = None) -> None:
+        self.dids = tuple(dids)
+        self.rate_hz = float(rate_hz)
+        self.counters = counters if counters is not None else AssemblyCounters()
+        self.unwrapper = CounterUnwrapper(rate_hz, self.counters)
+        self.set_layout(layout, dids)
+
+    def set_layout(self, layout: XMLayout, dids: tuple[int, ...]) -> None:
+        """Index arrays that pick acc/gyr/mag out of the flat tuple one ``unpack`` gives; devices that
+        lack a field point at a trailing NaN."""
+        self.dids = tuple(dids)
+        n = len(layout.blocks)
+        nan_at = sum(b.n_values for b in layout.blocks) + 1
+        idx = {name: np.full((n, 3), nan_at, dtype=np.intp) for name in ("acc_mps2", "gyr_radps", "mag_norm")}
+        scale = {name: np.ones((n, 3)) for name in idx}
+        for i, (b, start) in enumerate(zip(layout.blocks, layout.starts, strict=True)):
+            for name in idx:
+                if name in b.offsets:
+                    k, _ = b.offsets[name]
+                    idx[name][i] = start + k + np.arange(3)
+                    if b.fixed:
+                        scale[name][i] = FIXED_SCALE
+        self._idx = idx
+        self._scale = scale if any(b.fixed for b in layout.blocks) else None
+        self._struct = layout.struct
+        self._payload_size = layout.size
+
+    def reset_unwrap(self) -> None:
+        self.unwrapper.reset()
+
+    def sample(self, payload: bytes, t_ns: int) -> BusSample | None:
+        if len(payload) != self._payload_size:
+            self.counters.bad_mtdata += 1
+            return None
+        values = self._struct.unpack(payload)
+        r = self.unwrapper.unwrap(values[0], t_ns)
+        if r is None:
+            return None
+        flat = np.empty(len(values) + 1)
+        flat[:-1] = values
+        flat[-1] = np.nan
+        idx = self._idx
+        acc, gyr, mag = flat[idx["acc_mps2"]], flat[idx["gyr_radps"]], flat[idx["mag_norm"]]
+        if self._scale is not None:
+            acc *= self._scale["acc_mps2"]
+            gyr *= self._scale["gyr_radps"]
+            mag *= self._scale["mag_norm"]
+        self.counters.samples += 1
+        return BusSample(index=r[0], counter=values[0], dids=self.dids, acc_mps2=acc, gyr_radps=gyr,
+                         mag_norm=mag, host_time_ns=t_ns, gap=r[1])
+
+
+class XbusSampleStream:
+    """Raw bytes from an XM (any chunking) -> BusSamples, learning the layout from the stream.
+
+    MTData before the first Configuration is counted as ``unconfigured`` and dropped. A new
+    Configuration with other devices or block lengths replaces the layout; the index keeps running.
+    Never raises on input.
+    """
+
+    def __init__(self, configuration: Configuration | None = None) -> None:
+        self.decoder = FrameDecoder()
+        self.counters = AssemblyCounters()
+        self.unconfigured = 0
+        self.bad_configuration = 0
+        self.configuration: Configuration | None = None
+        self._assembler: SampleAssembler | None = None
+        if configuration is not None:
+            self._configure(configuration)
+
+    def _configure(self, cfg: Configuration) -> None:
+        try:
+            layout = XMLayout.from_configuration(cfg)
+        except ValueError:
+            self.bad_configuration += 1
+            return
+        rate = 115200.0 / cfg.period if cfg.period else 120.0
+        self.configuration = cfg
+        if self._assembler is None:
+            self._assembler = SampleAssembler(layout, cfg.dids, rate, self.counters)
+        else:
+            self._assembler.set_layout(layout, cfg.dids)
+            self._assembler.rate_hz = self._assembler.unwrapper.rate_hz = rate
+
+    def feed(self, data: bytes, host_time_ns: int = 0) -> list[BusSample]:
+        out: list[BusSample] = []
+        for frame in self.decoder.feed(data):
+            if frame.mid == MID.MTDATA and frame.bid == BID_MASTER:
+                if self._assembler is None:
+                    self.unconfigured += 1
+                    continue
+                s = self._assembler.sample(frame.data, host_time_ns)
+                if s is not None:
+                    out.append(s)
+            elif frame.mid == MID.CONFIGURATION and frame.bid == BID_MASTER:
+                try:
+                    cfg = parse_configuration(frame.data)
+                except ValueError:
+                    self.bad_configuration += 1
+                    continue
+                if cfg != self.configuration:
+                    self._configure(cfg)
+        return out

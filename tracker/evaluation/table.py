@@ -1,0 +1,116 @@
+"""`tracker eval`: the paper's Table I on the simulation, through the whole byte path.
+
+Each run: simulate a scenario with a seed (tracker.simulation) -> the bytes the Xbus Master and the
+coil board would send (tracker.simulation.export) -> the same InputDecoder and Pipeline as the daemon
+and replay -> poses, compared with the simulation's ground truth at the same sample indices.
+
+Errors, as the paper defines them: position = the distance between the estimated and the true
+relative position (sensor minus coil centre, global frame), in mm; orientation = the smallest rotation
+between the estimated and the true sensor orientation (global), in degrees. RMS over the samples of
+a run after ``warmup_s``; SD = the standard deviation of the error magnitude over those samples.
+The magnetic-only error is that of the accepted 6-DOF fixes (the paper's Fig. 6 stars) against the
+truth at the sample each fix refers to.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tracker.pipeline import Pipeline, PipelineOptions
+from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, run_records
+from tracker.simulation.export import coil_frames, xm_frames
+from tracker.simulation.generate import SimResult, generate
+
+WARMUP_S = 2.0  # the first fix initialises the filter; its first cycles are not the steady state
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    seed: int
+    segment: str
+    n_poses: int
+    position_rms_mm: float
+    position_sd_mm: float
+    orientation_rms_deg: float
+    orientation_sd_deg: float
+    position_source_frame_rms_mm: float  # the same, compared in the source frame (Phi's error removed)
+    source_orientation_rms_deg: float
+    magnetic_only_position_rms_mm: float
+    fixes: int
+    pulses_fired_fraction: float = 1.0
+    series: dict = field(default_factory=dict, repr=False)
+
+
+def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:
+    """The simulated devices' byte streams, interleaved in time order (coil before XM at a tie)."""
+    host, board = coil_frames(res)
+    items = [(t, 0, COIL_HOST_CHANNEL, b) for t, b in host]
+    items += [(t, 1, COIL_BOARD_CHANNEL, b) for t, b in board]
+    items += [(t, 2, XM_CHANNEL, b) for t, b in xm_frames(res)]
+    items.sort(key=lambda x: (x[0], x[1]))
+    return [(ch, t, b) for t, _, ch, b in items]
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else math.nan
+
+
+def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOptions,
+                 keep_series: bool = False) -> list[RunResult]:
+    res = generate(scenario, seed=seed, profile=profile, keep_internal=False)
+    names = res.imu_names
+    source_name = names[0]
+    segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != source_name}
+    from dataclasses import replace
+
+    # The hemisphere the user would configure: the direction of the first segment at the start, in the
+    # source frame (the fix cannot tell q from -q; the filter's prediction takes over once it runs).
+    first = next(iter(segments.values()))
+    q0 = res.relative_position_source_m(first)[0]
+    options = replace(
+        options,
+        source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
+        magnetic=replace(options.magnetic, hemisphere=tuple(float(v) for v in q0 / np.linalg.norm(q0))),
+    )
+    pipeline = Pipeline(res.dids[0], segments, options)
+    pipeline.keep_fixes = True
+    poses = list(run_records(records_of(res), pipeline))
+    k0 = int(res.index[0])
+    out = []
+    for name in segments.values():
+        P = [p for p in poses if p.segment == name]
+        ks = np.array([p.index for p in P], dtype=int) - k0
+        keep = ks >= int(WARMUP_S * res.rate_hz)
+        ks = ks[keep]
+        P = [p for p, k in zip(P, keep, strict=True) if k]
+        true_G = res.relative_position_m(name)[ks]
+        true_M = res.relative_position_source_m(name)[ks]
+        est_G = np.array([p.position_m for p in P]).reshape(-1, 3)
+        est_M = np.array([p.position_source_m for p in P]).reshape(-1, 3)
+        e_pos = np.linalg.norm(est_G - true_G, axis=1) * 1e3
+        e_pos_M = np.linalg.norm(est_M - true_M, axis=1) * 1e3
+        q_est = Rotation.from_quat(np.array([p.quat_global_sensor for p in P]).reshape(-1, 4), scalar_first=True)
+        e_ori = np.degrees((q_est * res.truth[name].rotation[ks].inv()).magnitude()) if len(P) else np.array([])
+        q_src = Rotation.from_quat(np.array([p.quat_global_source for p in P]).reshape(-1, 4), scalar_first=True)
+        e_src = np.degrees((q_src * res.truth["source"].rotation[ks].inv()).magnitude()) if len(P) else np.array([])
+        fixes = [(i, q) for seg, i, q in pipeline.fix_log if seg == name and i - k0 >= WARMUP_S * res.rate_hz]
+        e_mag = np.array([np.linalg.norm(q - res.relative_position_m(name)[i - k0]) * 1e3 for i, q in fixes])
+        series = {}
+        if keep_series:
+            series = {"t_s": ks / res.rate_hz, "true_m": true_G, "est_m": est_G, "e_pos_mm": e_pos,
+                      "e_ori_deg": e_ori, "fix_t_s": np.array([(i - k0) / res.rate_hz for i, _ in fixes]),
+                      "fix_m": np.array([q for _, q in fixes]).reshape(-1, 3), "e_mag_mm": e_mag}
+        stats = pipeline.segment_stats().get(name)
+        out.append(RunResult(
+            scenario=scenario, seed=seed, segment=name, n_poses=len(P),
+            position_rms_mm=_rms(e_pos), position_sd_mm=float(np.std(e_pos)) if len(P) else math.nan,
+            orientation_rms_deg=_rms(e_ori), orientation_sd_deg=float(np.std(e_ori)) if len(P) else math.nan,
+            position_source_frame_rms_mm=_rms(e_pos_M), source_orientation_rms_deg=_rms(e_src),
+            magnetic_only_position_rms_mm=_rms(e_mag), fixes=stats.fixes if stats else 0, series=series,
+        ))
+    return out

@@ -1,0 +1,107 @@
+"""Raw device bytes -> pipeline inputs -> poses: one function for the live daemon and for replay.
+
+:class:`InputDecoder` is fed every chunk of bytes read from or written to a device, on its recording
+channel, in the order they happened. The daemon feeds it from its transport taps, replay from the
+recording file; the pipeline sees the same inputs in the same order either way, so a replay gives the
+live run's poses bit for bit (the pipeline itself reads no clock).
+
+Channels (drivers/RECORDING_FORMAT.md): ``xbus_master`` (bytes from the XM), ``coil_host`` (bytes the
+host sent to the coil board), ``coil_board`` (bytes from it), and the json channel
+``coil_alignment`` (``{"offset_samples": n}``, an alignment correction the daemon applied).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import replace
+from pathlib import Path
+
+from drivers.coil_stream import CoilEventStream
+from drivers.recording import RecordingReader
+from drivers.xbus_stream import XbusSampleStream
+from tracker.pipeline import Pipeline, PipelineOptions
+from tracker.pose import Pose
+
+XM_CHANNEL = "xbus_master"
+COIL_HOST_CHANNEL = "coil_host"
+COIL_BOARD_CHANNEL = "coil_board"
+COIL_ALIGNMENT_CHANNEL = "coil_alignment"
+INPUT_CHANNELS = (XM_CHANNEL, COIL_HOST_CHANNEL, COIL_BOARD_CHANNEL, COIL_ALIGNMENT_CHANNEL)
+
+
+class InputDecoder:
+    """Chunks of device bytes, by channel, -> BusSample / ScheduleArmed / PulseEvent / CoilFault."""
+
+    def __init__(self) -> None:
+        self.xm = XbusSampleStream()
+        self.coil = CoilEventStream()
+        self.ignored = 0
+
+    def feed(self, channel: str, data: bytes, t_ns: int = 0) -> list:
+        if channel == XM_CHANNEL:
+            return self.xm.feed(data, t_ns)
+        if channel == COIL_BOARD_CHANNEL:
+            return self.coil.feed_board(data)
+        if channel == COIL_HOST_CHANNEL:
+            return self.coil.feed_host(data)
+        if channel == COIL_ALIGNMENT_CHANNEL:
+            try:
+                offset = int(json.loads(data)["offset_samples"])
+            except (ValueError, KeyError, TypeError):
+                self.ignored += 1
+                return []
+            return self.coil.apply_offset(offset)
+        self.ignored += 1
+        return []
+
+
+def run_records(records: Iterable[tuple[str, int, bytes]], pipeline: Pipeline) -> Iterator[Pose]:
+    """Feed (channel, log_time_ns, data) records through a fresh decoder into ``pipeline``."""
+    decoder = InputDecoder()
+    for channel, t_ns, data in records:
+        for item in decoder.feed(channel, data, t_ns):
+            yield from pipeline.feed(item)
+
+
+def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | None = None) -> Pipeline:
+    """A pipeline set up from a recording's metadata: which DID is the source, which are segments."""
+    meta = reader.metadata
+    try:
+        dids = [int(d, 0) if isinstance(d, str) else int(d) for d in _json_value(meta, "dids")]
+        names = list(_json_value(meta, "imu_names"))
+        source_name = meta.get("source_imu", names[0])
+        sensors = list(_json_value(meta, "sensors", [n for n in names if n != source_name]))
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{reader.path}: the recording's metadata does not say which MTx is which ({e})") from None
+    by_name = dict(zip(names, dids, strict=False))
+    if source_name not in by_name:
+        raise ValueError(f"{reader.path}: source MTx {source_name!r} not among the devices {names}")
+    options = options or PipelineOptions()
+    offset = _json_value(meta, "source_imu_offset_m", None)
+    if offset is not None:
+        options = replace(options, source_imu_offset_m=tuple(float(v) for v in offset))
+    segments = {by_name[n]: n for n in sensors if n in by_name}
+    return Pipeline(by_name[source_name], segments, options)
+
+
+def replay_recording(path: str | Path, options: PipelineOptions | None = None,
+                     pipeline: Pipeline | None = None) -> Iterator[Pose]:
+    """The poses of a recording (from ``tracker simulate`` or the daemon's recorder)."""
+    reader = RecordingReader(path)
+    pipeline = pipeline or pipeline_for_recording(reader, options)
+    yield from run_records(reader.messages(*INPUT_CHANNELS), pipeline)
+
+
+def _json_value(meta: dict, key: str, default=...):
+    if key not in meta:
+        if default is ...:
+            raise KeyError(key)
+        return default
+    value = meta[key]
+    if isinstance(value, str):
+        try:
+            return json.loads(value)
+        except ValueError:
+            return value
+    return value
