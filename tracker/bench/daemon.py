@@ -1,0 +1,262 @@
+"""The daemon under load: 7 MTx (the source and six segments) on the simulated rig, poses to a zenoh
+subscriber in another process.
+
+Three processes, so each number belongs to one of them: this one runs the simulated XM and coil board
+on ptys (the physics is not the daemon's cost) and notes, per sample, CLOCK_MONOTONIC right after the
+MTData's last byte went into the pty; ``tracker run`` reads them as real devices (serial:// and pty://
+URLs) and publishes; a subscriber process notes CLOCK_MONOTONIC when each pose arrives. CLOCK_MONOTONIC
+is one clock for every process of the machine, so latency = arrival - last byte written.
+
+Figures: daemon_cpu_percent_7mtx (user + system CPU of the daemon over the streaming window, percent of
+one core), daemon_rss_mb_7mtx (its peak RSS), latency_p50_ms / p99 / max over the poses of the window
+(>= 10,000 in the full run; --quick runs a few seconds).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+NAME = "daemon"
+DESCRIPTION = "tracker run with 7 MTx on the simulated rig: CPU, RSS, pty-to-subscriber latency"
+N_SEGMENTS = 6
+SEGMENT_DIDS = tuple(0x00300101 + i for i in range(N_SEGMENTS))
+SEGMENT_NAMES = ("upper_arm", "forearm", "t1", "upper_arm_l", "forearm_l", "neck")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------------------------------
+# the subscriber process (also used by the end-to-end tests)
+# ------------------------------------------------------------------------------------------------------
+def subscriber_main(argv: list[str]) -> int:
+    """``python -m tracker.bench.daemon --subscriber LISTEN OUT N TIMEOUT [PREFIX/SUBJECT]``.
+
+    A zenoh peer listening on LISTEN (the daemon connects to it, so no pose is lost to a late connect).
+    Prints ``ready`` once subscribed, ``collected`` after N pose samples; then queries status and
+    config, waits for the daemon's liveliness token to go (or TIMEOUT), and writes OUT as JSON."""
+    import zenoh
+
+    from tracker.client import session_config
+
+    listen, out, n, timeout_s = argv[0], argv[1], int(argv[2]), float(argv[3])
+    base = argv[4] if len(argv) > 4 else "wearable/demo"
+    poses: list = []
+    statuses: list = []
+    tokens: list = []
+    session = zenoh.open(session_config(connect=(), mode="peer", listen=(listen,)))
+
+    def on_sample(sample) -> None:
+        t = time.monotonic_ns()
+        key = str(sample.key_expr)
+        if key.endswith("/pose") or key.endswith("/pose/cdr"):
+            poses.append((key, t, sample.payload.to_bytes().decode("utf-8", "replace"), str(sample.encoding)))
+        elif key.endswith("/status"):
+            statuses.append((t, sample.payload.to_bytes().decode()))
+
+    def on_token(sample) -> None:
+        kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
+        tokens.append((str(sample.key_expr), kind, time.monotonic_ns()))
+
+    sub = session.declare_subscriber(f"{base}/**", on_sample)
+    lsub = session.liveliness().declare_subscriber(f"{base}/**", on_token, history=True)
+    print("ready", flush=True)
+    deadline = time.monotonic() + timeout_s
+    while len(poses) < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    queries = {}
+    for name in ("status", "config"):
+        replies = [
+            r.ok.payload.to_bytes().decode() for r in session.get(f"{base}/{name}", timeout=2.0) if r.ok
+        ]
+        queries[name] = replies[0] if replies else None
+    alive_now = sorted(
+        str(r.ok.key_expr) for r in session.liveliness().get(f"{base}/**", timeout=2.0) if r.ok
+    )
+    print("collected" if len(poses) >= n else "timeout", flush=True)
+    while time.monotonic() < deadline and not any(
+        k == f"{base}/alive" and kind == "delete" for k, kind, _ in tokens
+    ):
+        time.sleep(0.01)
+    sub.undeclare()
+    lsub.undeclare()
+    session.close()
+    Path(out).write_text(
+        json.dumps(
+            {"poses": poses, "statuses": statuses, "tokens": tokens, "queries": queries, "alive": alive_now}
+        )
+    )
+    return 0
+
+
+def start_subscriber(listen: str, out: Path, n: int, timeout_s: float, base: str = "wearable/demo"):
+    """The subscriber process, started and subscribed (``ready`` read)."""
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tracker.bench.daemon",
+            "--subscriber",
+            listen,
+            str(out),
+            str(n),
+            str(timeout_s),
+            base,
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    line = p.stdout.readline().strip()
+    if line != "ready":
+        p.kill()
+        raise RuntimeError(f"subscriber did not start (said {line!r})")
+    return p
+
+
+# ------------------------------------------------------------------------------------------------------
+# the benchmark
+# ------------------------------------------------------------------------------------------------------
+def _config_text(xm_url: str, coil_url: str, listen: str, connect: str) -> str:
+    segs = "\n".join(f'"{did:08X}" = "{name}"' for did, name in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True))
+    return f"""
+[devices]
+transport = "{xm_url}"
+expected_mtx = {N_SEGMENTS + 1}
+source_did = "00300100"
+[devices.segments]
+{segs}
+[coil]
+transport = "{coil_url}"
+[zenoh]
+listen = ["{listen}"]
+connect = ["{connect}"]
+[logging]
+level = "warning"
+format = "json"
+"""
+
+
+def _proc_stat(pid: int) -> tuple[float, float]:
+    """(user + system CPU seconds, peak RSS MB) of a process, from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    tick = os.sysconf("SC_CLK_TCK")
+    cpu = (int(fields[11]) + int(fields[12])) / tick
+    rss = 0.0
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                rss = int(line.split()[1]) / 1024
+    return cpu, rss
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    import numpy as np
+
+    from tracker.config import loads
+    from tracker.simrig import SimRig
+
+    stream_s = 6.0 if quick else 32.0  # the full run: >= 10,000 poses of six segments after warm-up
+    warmup_s = 2.0
+    tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
+    port_d, port_s = free_port(), free_port()
+    sim_cfg = loads(
+        "[devices]\nexpected_mtx = 7\n[devices.segments]\n"
+        + "\n".join(f'"{d:08X}" = "{n}"' for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True))
+        + '\n[simulation]\nscenario = "walk"\n'
+    )
+    write_ns: dict[int, int] = {}
+
+    async def main() -> dict:
+        rig = SimRig(sim_cfg)
+        emit = rig.xm._emit
+        state = {"n": None}
+
+        def on_tick(n, _tick=rig.board.on_sync_tick):
+            state["n"] = n
+            _tick(n)
+
+        def timed_emit(data: bytes) -> None:
+            emit(data)
+            n = state["n"]
+            if n is not None and len(data) > 100:  # an MTData frame (acks are short)
+                write_ns[n] = time.monotonic_ns()  # after os.write: the last byte is in the pty
+                state["n"] = None
+
+        rig.xm.on_tick = on_tick
+        rig.xm._emit = timed_emit
+        await rig.start()
+        cfg_path = tmp / "bench.toml"
+        cfg_path.write_text(
+            _config_text(rig.xm_url, rig.coil_url, f"tcp/127.0.0.1:{port_d}", f"tcp/127.0.0.1:{port_s}")
+        )
+        out = tmp / "sub.json"
+        n_target = 10_000_000  # the subscriber runs until the daemon goes
+        sub = start_subscriber(f"tcp/127.0.0.1:{port_s}", out, n_target, stream_s + warmup_s + 30.0)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "tracker", "run", "--config", str(cfg_path)], stderr=subprocess.PIPE
+        )
+        try:
+            await asyncio.sleep(warmup_s + 2.0)  # start-up, first fixes
+            cpu0, _ = _proc_stat(daemon.pid)
+            t0_ns = time.monotonic_ns()
+            await asyncio.sleep(stream_s)
+            cpu1, rss = _proc_stat(daemon.pid)
+            t1_ns = time.monotonic_ns()
+        finally:
+            daemon.send_signal(15)
+            while daemon.poll() is None:
+                await asyncio.sleep(0.05)
+            await rig.stop()
+        sub.wait(timeout=40)
+        err = daemon.stderr.read().decode(errors="replace")
+        data = json.loads(out.read_text())
+        return {
+            "cpu": (cpu1 - cpu0) / ((t1_ns - t0_ns) / 1e9),
+            "rss": rss,
+            "t0": t0_ns,
+            "t1": t1_ns,
+            "data": data,
+            "stderr": err,
+            "rc": daemon.returncode,
+        }
+
+    r = asyncio.run(main())
+    lat = []
+    for key, t_ns, payload, _enc in r["data"]["poses"]:
+        if "/source/" in key or not r["t0"] <= t_ns <= r["t1"]:
+            continue
+        idx = json.loads(payload)["index"]
+        if idx in write_ns:
+            lat.append((t_ns - write_ns[idx]) / 1e6)
+    lat = np.asarray(lat)
+    if lat.size == 0:
+        raise RuntimeError(f"no poses measured; daemon said:\n{r['stderr'][-2000:]}")
+    return {
+        "mtx": N_SEGMENTS + 1,
+        "poses_measured": int(lat.size),
+        "daemon_cpu_percent_7mtx": round(100 * r["cpu"], 1),
+        "daemon_rss_mb_7mtx": round(r["rss"], 1),
+        "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
+        "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
+        "latency_max_ms": round(float(lat.max()), 3),
+        "sample_period_ms": round(1000 / 120.0, 3),
+    }
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--subscriber":
+        sys.exit(subscriber_main(sys.argv[2:]))
+    quick = "--quick" in sys.argv
+    print(json.dumps(run(quick=quick), indent=2))
