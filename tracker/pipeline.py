@@ -24,9 +24,11 @@ magnetic fix measures and the Pose reports, is p = p' + R_GM r, and its velocity
 from __future__ import annotations
 
 import copy
+import math
+from bisect import bisect_right
 from collections import deque
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -34,8 +36,10 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import FilterInputError, FusionFilter
+from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter
+from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.options import FilterOptions
+from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
 from tracker.magnetic.calibration import coil_set_from_options
 from tracker.magnetic.demodulation import PulseDemodulator, PulseField
 from tracker.magnetic.options import MagneticOptions
@@ -52,6 +56,7 @@ TRACKER_ORIENTATION = OrientationOptions(
 )
 
 FixTime = Literal["end", "middle"]
+Coupling = Literal["loose", "tight"]
 FixCovariance = Literal["constant", "solver"]
 
 
@@ -71,12 +76,45 @@ class PipelineOptions:
     # "constant": the configured R of FilterOptions (the paper); "solver": the fix's own 6x6
     # covariance from the solver's Jacobian (grows as r^4).
     fix_covariance: FixCovariance = "constant"
+    # "loose": a 6-DOF fix per cycle (the paper); "tight": each pulse's field vector is its own
+    # measurement at its own sample (issue 7), the fix only initialises.
+    coupling: Coupling = "loose"
+    gate: bool = False  # joint chi-square gate (99 %) on each cycle's update(s); the paper has none
+    xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
+    # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
+    # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
+    xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
+    xi_heading_noise_rad: float | None = None  # about G's vertical
+    tight: TightOptions = field(default_factory=TightOptions)
     stale_after_s: float = 1.5  # since the last accepted fix longer than this -> PREDICTION_ONLY
     history_s: float = 1.5  # how far back a late fix may still be applied (filter snapshots kept)
     max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
     filter: FilterOptions = field(default_factory=FilterOptions)
     magnetic: MagneticOptions = field(default_factory=MagneticOptions)
     orientation: OrientationOptions = field(default_factory=lambda: TRACKER_ORIENTATION)
+
+
+def method_options(name: str, base: PipelineOptions | None = None) -> PipelineOptions:
+    """The named fusion methods (``--method``): "paper" (Roetenberg et al. 2007 as published) and the
+    improvements of issue 7. ``base`` carries everything else (rates, geometry, noise settings)."""
+    base = base or PipelineOptions()
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
+    return replace(base, **METHODS[name])
+
+
+METHODS: dict[str, dict] = {
+    # loosely coupled 6-DOF fix per cycle taken as static at the end of B3, constant R, Eq. 21
+    "paper": dict(coupling="loose", fix_time="end", fix_covariance="constant", gate=False,
+                  xi_tilt_noise_rad=None, xi_heading_noise_rad=None),
+    # the paper's filter with the fix at the pulses' middle, its own r^4 covariance, gating
+    "loose-plus": dict(coupling="loose", fix_time="middle", fix_covariance="solver", gate=True,
+                       xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0)),
+    # each pulse its own measurement at its own time, gated per cycle, then Xi (tilt-weighted)
+    "tight": dict(coupling="tight", gate=True, xi_update=True,
+                  xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0)),
+}
+DEFAULT_METHOD = "tight"
 
 
 @dataclass(slots=True)
@@ -115,6 +153,7 @@ class _Segment:
         self.last_update_index: int | None = None
         self.last_nis = float("nan")
         self.flags = PoseFlags.NONE  # sticky quality flags until the next cycle
+        self.monitor = DisturbanceMonitor()
         self.stats = SegmentStats()
 
 
@@ -269,81 +308,167 @@ class Pipeline:
         pulse_s = self._armed.schedule.pulse_s if self._armed is not None else 0.0
         return int(np.ceil((max(f.time_s for f in fields) + 0.5 * pulse_s) * rate - 1e-9))
 
-    def _entry(self, seg: _Segment, index: int) -> _Logged | None:
-        for e in reversed(seg.log):
-            if e.index <= index:
-                return e if index - e.index < 8 else None
-        return None
+    def _position(self, seg: _Segment, index: int) -> int | None:
+        """Where in the log sample ``index`` is (the last logged sample at or before it, if close)."""
+        log = seg.log
+        i = bisect_right(_IndexView(log), index) - 1
+        if i < 0 or index - log[i].index >= 8:
+            return None
+        return i
 
     def _apply_fix(self, seg: _Segment, fields: list[PulseField]) -> None:
-        o = self.options
-        ref = self._ref_index(fields)
-        entry = self._entry(seg, ref)
-        if entry is None:
-            seg.stats.late_fixes += 1
-            return
+        """One finished pulse cycle of one segment: initialise, or correct loosely or tightly."""
+        if seg.filter is None:
+            self._apply_loose(seg, fields, initialise=True)
+        elif self.options.coupling == "tight":
+            self._apply_tight(seg, fields)
+        else:
+            self._apply_loose(seg, fields)
+
+    def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged) -> MagneticFix:
         R_gm = entry.R_global_source
-        lever_G = R_gm @ self._r_lever
         prediction = None
         if entry.snapshot is not None:
-            p_centre = entry.snapshot.position_m + lever_G
+            p_centre = entry.snapshot.position_m + R_gm @ self._r_lever
             cov = entry.snapshot.pose_covariance[:3, :3]
             prediction = Prediction(R_gm.T @ p_centre, R_gm.T @ cov @ R_gm)
-        fix = solve_fields(fields, self.coils, o.magnetic, prediction)
+        fix = solve_fields(fields, self.coils, self.options.magnetic, prediction)
         seg.stats.last_fix = fix
         if not fix.ok:
             seg.stats.fixes_failed += 1
             seg.flags |= PoseFlags.MAGNETIC_MISSING
+        else:
+            seg.stats.fixes += 1
+            seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+        return fix
+
+    def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False) -> None:
+        """The paper's way: a 6-DOF fix of the cycle compared with the inertial state at its instant."""
+        o = self.options
+        ref = self._ref_index(fields)
+        i = self._position(seg, ref)
+        if i is None:
+            seg.stats.late_fixes += 1
             return
-        seg.stats.fixes += 1
-        seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+        entry = seg.log[i]
+        fix = self._solve(seg, fields, entry)
+        if not fix.ok:
+            return
+        R_gm = entry.R_global_source
+        lever_G = R_gm @ self._r_lever
         q_G, R_gs_mag, cov_G = fix_to_global(fix, Rotation.from_matrix(R_gm))
         if self.keep_fixes:
             self.fix_log.append((seg.name, ref, q_G))
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
-        cov_mag = cov_G if o.fix_covariance == "solver" else None
-        if entry.snapshot is None:
+        if initialise or entry.snapshot is None:
             if seg.filter is None:
-                self._initialise(seg, entry, position_meas, R_gs_mag)
+                filt = FusionFilter(o.rate_hz, position_meas, entry.quat_xi, options=o.filter)
+                seg.last_update_index = entry.index
+                self._commit(seg, i, filt, {})
             return
         filt = copy.copy(entry.snapshot)
+        cov_mag = cov_G if o.fix_covariance == "solver" else None
         try:
             result = filt.update(position_meas, R_gs_mag.as_quat(scalar_first=True), entry.quat_xi,
-                                 cov_mag=cov_mag)
+                                 cov_mag=cov_mag, cov_xi=self._xi_cov())
         except FilterInputError:
             seg.stats.filter_errors += 1
             return
-        seg.last_nis = result.nis
-        if not result.accepted:
+        accepted = result.accepted and (not o.gate or result.nis <= chi2_gate(result.dof))
+        self._judged(seg, accepted, result.nis)
+        if accepted:
+            seg.last_update_index = entry.index
+            self._commit(seg, i, filt, {})
+
+    def _apply_tight(self, seg: _Segment, fields: list[PulseField]) -> None:
+        """Beyond the paper: every pulse is its own measurement at its own sample (magnetic.md sec. 3),
+        the cycle's pulses gated jointly, then the segment's own fused orientation Xi."""
+        o = self.options
+        usable = sorted((f for f in fields if f.ok), key=lambda f: f.index)
+        if not usable:
+            seg.stats.fixes_failed += 1
+            seg.flags |= PoseFlags.MAGNETIC_MISSING
+            return
+        seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+        i0 = self._position(seg, usable[0].index)
+        if i0 is None or seg.log[i0].snapshot is None:
+            seg.stats.late_fixes += 1
+            return
+        log = seg.log
+        filt = copy.copy(log[i0].snapshot)
+        snapshots: dict[int, FusionFilter] = {}
+        i = i0
+        nis_values, dofs = [], []
+        try:
+            for f in usable:
+                j = self._position(seg, f.index)
+                if j is None:
+                    continue
+                i = self._advance(seg, filt, i, j, snapshots)
+                result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
+                                     pulse_current_a(f, o.magnetic), o.tight)
+                nis_values.append(result.nis)
+                dofs.append(result.dof)
+                snapshots[j] = copy.copy(filt)
+            accepted = bool(nis_values) and (not o.gate or joint_gate(nis_values, dofs))
+            if accepted and o.xi_update:
+                xi = Rotation.from_quat(log[i].quat_xi, scalar_first=True).as_matrix()
+                z = Rotation.from_matrix(xi @ filt.R_global_sensor.T).as_rotvec()
+                H = np.zeros((3, N_CORE))
+                H[:, 6:9] = np.eye(3)
+                filt.update_linear(z, H, self._xi_cov())
+                snapshots[i] = copy.copy(filt)
+        except FilterInputError:
+            seg.stats.filter_errors += 1
+            return
+        self._judged(seg, accepted, float(sum(nis_values)) if nis_values else float("nan"))
+        if accepted:
+            seg.stats.fixes += 1
+            seg.last_update_index = log[i].index
+            self._commit(seg, i, filt, snapshots)
+
+    def _xi_cov(self) -> np.ndarray:
+        """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""
+        o = self.options
+        tilt = o.filter.xi_noise if o.xi_tilt_noise_rad is None else o.xi_tilt_noise_rad
+        heading = o.filter.xi_noise if o.xi_heading_noise_rad is None else o.xi_heading_noise_rad
+        return np.diag([tilt**2, tilt**2, heading**2])
+
+    def _judged(self, seg: _Segment, accepted: bool, nis: float) -> None:
+        seg.last_nis = nis
+        if accepted:
+            seg.stats.updates_accepted += 1
+            seg.flags &= ~PoseFlags.UPDATE_REJECTED
+        else:
             seg.stats.updates_rejected += 1
             seg.flags |= PoseFlags.UPDATE_REJECTED
-            return
-        seg.stats.updates_accepted += 1
-        seg.flags &= ~PoseFlags.UPDATE_REJECTED
-        seg.last_update_index = entry.index
-        self._repropagate(seg, entry, filt)
+        if seg.monitor.record(accepted):
+            seg.flags |= PoseFlags.MAGNETIC_DISTURBANCE
+        else:
+            seg.flags &= ~PoseFlags.MAGNETIC_DISTURBANCE
 
-    def _initialise(self, seg: _Segment, entry: _Logged, position_meas: np.ndarray, R_gs_mag) -> None:
-        """Start the segment's filter at the first fix, oriented by the segment's own Xi."""
-        filt = FusionFilter(self.options.rate_hz, position_meas, entry.quat_xi, options=self.options.filter)
-        seg.last_update_index = entry.index
-        self._repropagate(seg, entry, filt)
+    def _advance(self, seg: _Segment, filt: FusionFilter, i: int, j: int, snapshots: dict) -> int:
+        """Predict ``filt`` from log position i to j with the logged inputs (snapshots kept aside)."""
+        log = seg.log
+        while i < j:
+            i += 1
+            e = log[i]
+            filt.predict(e.f_sensor, e.w_sensor, e.f_source_G, steps=e.steps)
+            snapshots[i] = copy.copy(filt)
+        return i
 
-    def _repropagate(self, seg: _Segment, entry: _Logged, filt: FusionFilter) -> None:
-        """Carry the corrected filter from ``entry`` forward to now with the logged inputs."""
-        started = False
-        for e in seg.log:
-            if e is entry:
-                started = True
-                e.snapshot = copy.copy(filt)
-                continue
-            if not started:
-                continue
-            try:
-                filt.predict(e.f_sensor, e.w_sensor, e.f_source_G, steps=e.steps)
-            except FilterInputError:
-                seg.stats.filter_errors += 1
-            e.snapshot = copy.copy(filt)
+    def _commit(self, seg: _Segment, i: int, filt: FusionFilter, snapshots: dict) -> None:
+        """Make the corrected filter at log position i the truth: store its snapshots, carry it to now."""
+        log = seg.log
+        for k, snap in snapshots.items():
+            log[k].snapshot = snap
+        log[i].snapshot = copy.copy(filt)
+        try:
+            self._advance(seg, filt, i, len(log) - 1, snapshots)
+        except FilterInputError:
+            seg.stats.filter_errors += 1
+        for k in range(i + 1, len(log)):
+            log[k].snapshot = snapshots[k]
         seg.filter = filt
 
     # ---- output ----------------------------------------------------------------------------------------
@@ -410,6 +535,21 @@ class Pipeline:
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}
+
+
+class _IndexView:
+    """The sample indices of a log, as a sequence for bisect (without copying them)."""
+
+    __slots__ = ("log",)
+
+    def __init__(self, log) -> None:
+        self.log = log
+
+    def __len__(self) -> int:
+        return len(self.log)
+
+    def __getitem__(self, i: int) -> int:
+        return self.log[i].index
 
 
 def _hex(dids) -> str:

@@ -73,7 +73,9 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
         source_name = meta.get("source_imu", names[0])
         sensors = list(_json_value(meta, "sensors", [n for n in names if n != source_name]))
     except (KeyError, ValueError, TypeError) as e:
-        raise ValueError(f"{reader.path}: the recording's metadata does not say which MTx is which ({e})") from None
+        raise ValueError(
+            f"{reader.path}: the recording's metadata does not say which MTx is which ({e})"
+        ) from None
     by_name = dict(zip(names, dids, strict=False))
     if source_name not in by_name:
         raise ValueError(f"{reader.path}: source MTx {source_name!r} not among the devices {names}")

@@ -15,7 +15,7 @@ truth at the sample each fix refers to.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -46,6 +46,19 @@ class RunResult:
     series: dict = field(default_factory=dict, repr=False)
 
 
+PROFILE_MAG_NOISE_T = {"paper": 6.0e-9, "datasheet": 50e-9, "noiseless": 1e-9}
+
+
+def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptions:
+    """What a user would configure for the sensors at hand: the magnetometer noise of the profile
+    (and no magnetometer lag for the ideal, unfiltered ``noiseless`` MTx)."""
+    noise_T = PROFILE_MAG_NOISE_T.get(profile, options.magnetic.mag_noise_T)
+    mag = replace(options.magnetic, mag_noise_T=noise_T)
+    if profile == "noiseless":
+        mag = replace(mag, mag_lag_tau_s=0.0)
+    return replace(options, magnetic=mag)
+
+
 def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:
     """The simulated devices' byte streams, interleaved in time order (coil before XM at a tie)."""
     host, board = coil_frames(res)
@@ -54,6 +67,14 @@ def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:
     items += [(t, 2, XM_CHANNEL, b) for t, b in xm_frames(res)]
     items.sort(key=lambda x: (x[0], x[1]))
     return [(ch, t, b) for t, _, ch, b in items]
+
+
+def _angle_error_deg(quats_wxyz: list, truth: Rotation) -> np.ndarray:
+    """The smallest rotation between estimated and true orientations, per sample (deg)."""
+    if not quats_wxyz:
+        return np.array([])
+    est = Rotation.from_quat(np.array(quats_wxyz).reshape(-1, 4), scalar_first=True)
+    return np.degrees((est * truth.inv()).magnitude())
 
 
 def _rms(x: np.ndarray) -> float:
@@ -66,8 +87,6 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     names = res.imu_names
     source_name = names[0]
     segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != source_name}
-    from dataclasses import replace
-
     # The hemisphere the user would configure: the direction of the first segment at the start, in the
     # source frame (the fix cannot tell q from -q; the filter's prediction takes over once it runs).
     first = next(iter(segments.values()))
@@ -94,10 +113,8 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
         est_M = np.array([p.position_source_m for p in P]).reshape(-1, 3)
         e_pos = np.linalg.norm(est_G - true_G, axis=1) * 1e3
         e_pos_M = np.linalg.norm(est_M - true_M, axis=1) * 1e3
-        q_est = Rotation.from_quat(np.array([p.quat_global_sensor for p in P]).reshape(-1, 4), scalar_first=True)
-        e_ori = np.degrees((q_est * res.truth[name].rotation[ks].inv()).magnitude()) if len(P) else np.array([])
-        q_src = Rotation.from_quat(np.array([p.quat_global_source for p in P]).reshape(-1, 4), scalar_first=True)
-        e_src = np.degrees((q_src * res.truth["source"].rotation[ks].inv()).magnitude()) if len(P) else np.array([])
+        e_ori = _angle_error_deg([p.quat_global_sensor for p in P], res.truth[name].rotation[ks])
+        e_src = _angle_error_deg([p.quat_global_source for p in P], res.truth["source"].rotation[ks])
         fixes = [(i, q) for seg, i, q in pipeline.fix_log if seg == name and i - k0 >= WARMUP_S * res.rate_hz]
         e_mag = np.array([np.linalg.norm(q - res.relative_position_m(name)[i - k0]) * 1e3 for i, q in fixes])
         series = {}
