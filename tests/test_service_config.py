@@ -1,0 +1,157 @@
+"""Configuration at the daemon's edge: each kind of mistake gives one message naming the file, the key
+and the problem, and exit status 78 before any device is touched; SIGHUP reloads what can change."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import tty
+
+import pytest
+
+from drivers.recording import RecordingReader
+from tracker.bench.daemon import free_port
+from tracker.cli import main as cli_main
+from tracker.logs import configure_logging
+from tracker.service import Service
+
+# (file content, the key the message must name, words of the problem)
+MISTAKES = {
+    "unknown key": ("[devices]\nbaudrate = 115200\n", "devices.baudrate", "unknown key"),
+    "wrong type": ('[devices]\nbaud = "fast"\n', "devices.baud", "expected an integer"),
+    "unsupported baud": ("[devices]\nbaud = 1234\n", "devices", "baud 1234"),
+    "current above the coils' limit": (
+        "[coil.schedule]\ncurrent_a = [2.0, 1.5, 1.5]\n",
+        "coil.schedule",
+        "0..1.5 A",
+    ),
+    "unknown section": ('[zenohh]\nmode = "peer"\n', "zenohh", "unknown section"),
+    "invalid TOML": ("[devices\nbaud = 1\n", "", "invalid TOML"),
+    "simulated and real mixed": (
+        '[devices]\ntransport = "serial:///dev/ttyUSB0"\n',
+        "coil.transport",
+        "cannot be mixed",
+    ),
+    "source listed as a segment": (
+        '[devices.segments]\n"00300100" = "upper_arm"\n',
+        "devices",
+        "also listed in segments",
+    ),
+    "bad DID": ('[devices]\nsource_did = "zz"\n', "devices.source_did", "device ID"),
+    "reserved segment name": ('[devices.segments]\n"00300101" = "status"\n', "devices", "reserved"),
+    "client without a router": ('[zenoh]\nmode = "client"\nlisten = []\n', "zenoh", "connect endpoint"),
+    "unknown scenario": ('[simulation]\nscenario = "moonwalk"\n', "simulation.scenario", "no scenario named"),
+    "scenario without the configured segments": (
+        '[devices]\nexpected_mtx = 3\n[devices.segments]\n"00300101" = "upper_arm"\n"00300102" = "forearm"\n',
+        "simulation.scenario",
+        "has 1 remote MTx",
+    ),
+    "unknown noise profile": (
+        '[simulation]\nprofile = "loud"\n',
+        "simulation.profile",
+        "unknown noise profile",
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(MISTAKES))
+def test_each_kind_of_mistake_names_file_key_problem_and_exits_78(kind, tmp_path, capsys):
+    text, key, words = MISTAKES[kind]
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    assert cli_main(["run", "--config", str(f)]) == 78
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err  # one message
+    assert err.startswith(f"tracker run: {f}: ")
+    if key:
+        assert f": {key}: " in err or f": {key}." in err or err.split(": ")[2].startswith(key)
+    assert words in err
+
+
+def test_missing_file_and_bad_command_line_values(tmp_path, capsys):
+    assert cli_main(["run", "--config", str(tmp_path / "nope.toml")]) == 78
+    assert "nope.toml: cannot read" in capsys.readouterr().err
+    assert cli_main(["run", "--listen", "localhost:7000"]) == 78
+    err = capsys.readouterr().err
+    assert "--listen: zenoh.listen:" in err and "localhost:7000" in err
+    assert cli_main(["run", "--duration", "-1"]) == 78
+    assert "--duration" in capsys.readouterr().err
+    assert cli_main(["record", "--out", str(tmp_path), "--duration", "1"]) == 78
+    assert "is a directory" in capsys.readouterr().err
+
+
+def test_invalid_config_exits_78_before_touching_real_devices(tmp_path):
+    """A real-hardware configuration with a mistake in a later section: the process ends with 78 and
+    the devices (ptys standing in for the XM and the coil board) never see a byte."""
+    fds = [os.openpty() for _ in range(2)]
+    for m, _s in fds:
+        tty.setraw(m)
+        os.set_blocking(m, False)
+    (xm_m, xm_s), (coil_m, coil_s) = fds
+    f = tmp_path / "hw.toml"
+    f.write_text(
+        f'[devices]\ntransport = "serial://{os.ttyname(xm_s)}"\n[coil]\ntransport = "pty://{os.ttyname(coil_s)}"\n'
+        '[zenoh]\nprefix = "bad prefix"\n'
+    )
+    try:
+        p = subprocess.run(
+            [sys.executable, "-m", "tracker", "run", "--config", str(f)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert p.returncode == 78
+        assert p.stderr.strip().startswith(f"tracker run: {f}: zenoh: prefix 'bad prefix'")
+        for m in (xm_m, coil_m):
+            with pytest.raises(BlockingIOError):
+                os.read(m, 100)
+    finally:
+        for m, s in fds:
+            os.close(m)
+            os.close(s)
+
+
+def test_sighup_reloads_logging_and_recording_and_refuses_a_bad_file(tmp_path, capfd):
+    port = free_port()
+    base = f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+    f = tmp_path / "c.toml"
+    f.write_text(base + '[logging]\nlevel = "warning"\nformat = "json"\n')
+    configure_logging("warning", "json")  # to stderr, as the daemon does
+    from tracker.config import load_config
+
+    svc = Service(load_config(f), config_path=f, duration_s=6.0)
+
+    async def main():
+        task = asyncio.create_task(svc.run())
+        while svc.counters.poses < 50:
+            await asyncio.sleep(0.05)
+        assert svc.recorder is None
+        f.write_text(
+            base + f'[recording]\nenabled = true\ndirectory = "{tmp_path / "rec"}"\n'
+            '[logging]\nlevel = "info"\nformat = "json"\n[simulation]\nseed = 9\n'
+        )
+        os.kill(os.getpid(), signal.SIGHUP)
+        while svc.recorder is None:
+            await asyncio.sleep(0.05)
+        f.write_text("[devices\n")  # broken: the reload is refused, the daemon runs on
+        os.kill(os.getpid(), signal.SIGHUP)
+        await asyncio.sleep(0.5)
+        assert svc.recorder is not None
+        return await task
+
+    assert asyncio.run(main()) == 0
+    err = capfd.readouterr().err
+    lines = [json.loads(x) for x in err.splitlines() if x.startswith("{")]
+    events = [x["event"] for x in lines]
+    assert "streaming" not in events and "zenoh" not in events  # info lines before the reload: filtered
+    reloaded = [x for x in lines if x["event"] == "configuration reloaded"]
+    assert reloaded and reloaded[0]["needs_restart"] == ["simulation"]
+    refused = [x for x in lines if x["event"].startswith("reload refused")]
+    assert refused and "invalid TOML" in refused[0]["error"]
+    assert any(x["event"] == "recording" for x in lines)  # info lines appear once the level is info
+    [rec] = list((tmp_path / "rec").glob("*.mcap"))
+    assert len(RecordingReader(rec)) > 100
