@@ -155,3 +155,26 @@ def test_sighup_reloads_logging_and_recording_and_refuses_a_bad_file(tmp_path, c
     assert any(x["event"] == "recording" for x in lines)  # info lines appear once the level is info
     [rec] = list((tmp_path / "rec").glob("*.mcap"))
     assert len(RecordingReader(rec)) > 100
+
+
+def test_zenoh_endpoint_in_use_ends_with_a_clear_error_and_exit_69(tmp_path):
+    """Another program holds the listen port: the daemon says so and exits 69 (EX_UNAVAILABLE), after
+    switching the (simulated) devices it had started off again."""
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        f = tmp_path / "c.toml"
+        f.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n[logging]\nformat = "json"\n')
+        p = subprocess.run(
+            [sys.executable, "-m", "tracker", "run", "--config", str(f), "--duration", "5"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert p.returncode == 69
+    lines = [json.loads(x) for x in p.stderr.splitlines() if x.startswith("{")]
+    [err] = [x for x in lines if x["level"] == "error"]
+    assert err["event"] == "stopped" and f"tcp/127.0.0.1:{port}" in err["reason"] and err["exit_status"] == 69

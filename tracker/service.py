@@ -265,6 +265,9 @@ class Service:
         self._sim_hints: dict = {}
         self.options = pipeline_options(cfg)
         self._rates: dict[str, float] = {}
+        self._side_tasks: set[asyncio.Task] = set()
+        self._align_task: asyncio.Task | None = None
+        self._coil_session_armed = False
         self.started_ns = 0
 
     # =================================================================================================
@@ -430,7 +433,9 @@ class Service:
             self._stop.set()
 
     def request_reload(self) -> None:
-        asyncio.get_running_loop().create_task(self.reload())
+        task = asyncio.get_running_loop().create_task(self.reload(), name="reload")
+        self._side_tasks.add(task)  # a reference, or the loop may drop the task half-way
+        task.add_done_callback(self._side_tasks.discard)
 
     async def _start(self) -> None:
         cfg = self.cfg
@@ -790,8 +795,11 @@ class Service:
         finally:
             with contextlib.suppress(TransportError, OSError):
                 await xm.close()
-        self._set_state("xm", "stopped" if self._stop.is_set() else "down",
-                        "" if self._stop.is_set() else self.devices["xm"].reason)
+        self._set_state(
+            "xm",
+            "stopped" if self._stop.is_set() else "down",
+            "" if self._stop.is_set() else self.devices["xm"].reason,
+        )
 
     # -- coil board ---------------------------------------------------------------------------------------
     async def _coil_loop(self) -> None:
@@ -809,9 +817,9 @@ class Service:
             drv = CoilDriver(transport, schedule, keepalive_s=self.cfg.coil.keepalive_s)
             self._coil_driver = drv
             self._coil_wants_count = True  # an XM starting now waits (briefly) for the board's count
-            armed = False
+            self._coil_session_armed = False
             try:
-                armed = await self._coil_session(drv)
+                await self._coil_session(drv)
             except ScheduleError as exc:
                 # the board cannot run the configured schedule: retrying will not help quickly
                 self._set_state("coil", "down", f"schedule refused: {exc}")
@@ -826,7 +834,7 @@ class Service:
             if self._stop.is_set():
                 break
             self.devices["coil"].reconnects += 1
-            attempt = 0 if armed else attempt + 1
+            attempt = 0 if self._coil_session_armed else attempt + 1
             await self._backoff("coil", attempt)
 
     async def _coil_close(self, drv: CoilDriver) -> None:
@@ -835,31 +843,31 @@ class Service:
         except (asyncio.CancelledError, TimeoutError, CoilBoardError, TransportError, OSError):
             with contextlib.suppress(TransportError, OSError):
                 await drv.transport.close()
-        self._set_state("coil", "stopped" if self._stop.is_set() else "down",
-                        "" if self._stop.is_set() else self.devices["coil"].reason)
+        self._set_state(
+            "coil",
+            "stopped" if self._stop.is_set() else "down",
+            "" if self._stop.is_set() else self.devices["coil"].reason,
+        )
 
-    async def _coil_session(self, drv: CoilDriver) -> bool:
+    async def _coil_session(self, drv: CoilDriver) -> None:
+        """Open, then arm per XM run and watch the events until the link goes (always ends raising)."""
         self._set_state("coil", "configuring")
         self._board_info = await drv.open()
         self._record_device_identities()
         events = asyncio.get_running_loop().create_task(self._coil_events(drv), name="coil-events")
         arming = asyncio.get_running_loop().create_task(self._coil_arming(drv), name="coil-arming")
-        armed_once = False
         try:
             done, _ = await asyncio.wait({events, arming}, return_when=asyncio.FIRST_COMPLETED)
             for t in done:
                 if t is events:
-                    armed_once = drv.armed is not None or armed_once
                     raise CoilBoardError(f"{drv.transport.url}: link lost")
                 t.result()  # the arming task only ends by raising
         finally:
-            armed_once = armed_once or self.devices["coil"].state == "armed"
             for t in (events, arming):
                 t.cancel()
             for t in (events, arming):
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
-        return armed_once
 
     async def _coil_events(self, drv: CoilDriver) -> None:
         async for ev in drv.events():
@@ -871,8 +879,18 @@ class Service:
                 self._fault(f"coil link: {ev.detail}")
 
     async def _coil_arming(self, drv: CoilDriver) -> None:
-        """Arm the board for every XM run (epoch); exact while the XM is quiet, else from the index."""
+        """Arm the board for every XM run (epoch); exact while the XM is quiet, else from the index.
+        The offset check of each arm runs beside it, so an XM restart is never kept waiting."""
+        try:
+            await self._arming_loop(drv)
+        finally:
+            if self._align_task is not None:
+                self._align_task.cancel()
+                self._align_task = None
+
+    async def _arming_loop(self, drv: CoilDriver) -> None:
         armed_epoch: int | None = None
+        align: asyncio.Task | None = None
         while True:
             self._coil_wants_count = True
             await self._wait_xm(
@@ -910,14 +928,21 @@ class Service:
             else:
                 if drv.armed is not None:
                     await drv.stop()
-                if self.last_index is None:
+                if self.last_index is None:  # no decoded sample yet (the stream's layout unknown)
+                    await asyncio.sleep(0.05)
                     continue
                 armed = await drv.arm(now_index=self.last_index)
                 how = "from the latest index"
             armed_epoch = epoch
             self._coil_wants_count = False
+            self._coil_session_armed = True
             self._set_state("coil", "armed", f"first pulse at sample {armed.start_index} ({how})")
-            await self._check_alignment(drv, armed, epoch)
+            if align is not None:
+                align.cancel()
+            align = asyncio.get_running_loop().create_task(
+                self._check_alignment(drv, armed, epoch), name="coil-alignment"
+            )
+            self._align_task = align
 
     async def _check_alignment(self, drv: CoilDriver, armed: ScheduleArmed, epoch: int) -> None:
         """Gather the source magnetometer over a few cycles; apply a confident non-zero offset."""

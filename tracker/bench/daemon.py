@@ -15,6 +15,7 @@ one core), daemon_rss_mb_7mtx (its peak RSS), latency_p50_ms / p99 / max over th
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import os
 import socket
@@ -73,7 +74,11 @@ def subscriber_main(argv: list[str]) -> int:
     lsub = session.liveliness().declare_subscriber(f"{base}/**", on_token, history=True)
     print("ready", flush=True)
     deadline = time.monotonic() + timeout_s
-    while len(poses) < n and time.monotonic() < deadline:
+
+    def daemon_gone() -> bool:
+        return any(k == f"{base}/alive" and kind == "delete" for k, kind, _ in tokens)
+
+    while len(poses) < n and time.monotonic() < deadline and not daemon_gone():
         time.sleep(0.01)
     queries = {}
     for name in ("status", "config"):
@@ -85,9 +90,7 @@ def subscriber_main(argv: list[str]) -> int:
         str(r.ok.key_expr) for r in session.liveliness().get(f"{base}/**", timeout=2.0) if r.ok
     )
     print("collected" if len(poses) >= n else "timeout", flush=True)
-    while time.monotonic() < deadline and not any(
-        k == f"{base}/alive" and kind == "delete" for k, kind, _ in tokens
-    ):
+    while time.monotonic() < deadline and not daemon_gone():
         time.sleep(0.01)
     sub.undeclare()
     lsub.undeclare()
@@ -164,17 +167,23 @@ def _proc_stat(pid: int) -> tuple[float, float]:
 def run(quick: bool = False) -> dict[str, float | int | str]:
     import numpy as np
 
-    from tracker.config import loads
+    from tracker.config import DeviceId, load_config
     from tracker.simrig import SimRig
 
     stream_s = 6.0 if quick else 32.0  # the full run: >= 10,000 poses of six segments after warm-up
     warmup_s = 2.0
     tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
     port_d, port_s = free_port(), free_port()
-    sim_cfg = loads(
-        "[devices]\nexpected_mtx = 7\n[devices.segments]\n"
-        + "\n".join(f'"{d:08X}" = "{n}"' for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True))
-        + '\n[simulation]\nscenario = "walk"\n'
+    # the rig's configuration: the built-in 7-MTx "walk" scenario of tracker.simrig (not a library file,
+    # so built here rather than loaded from TOML, whose loader checks names against the library)
+    base = load_config()
+    devices = dataclasses.replace(
+        base.devices,
+        expected_mtx=N_SEGMENTS + 1,
+        segments={DeviceId(d): n for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True)},
+    )
+    sim_cfg = dataclasses.replace(
+        base, devices=devices, simulation=dataclasses.replace(base.simulation, scenario="walk")
     )
     write_ns: dict[int, int] = {}
 
@@ -233,14 +242,15 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         }
 
     r = asyncio.run(main())
-    lat = []
+    lat, read = [], []
     for key, t_ns, payload, _enc in r["data"]["poses"]:
         if "/source/" in key or not r["t0"] <= t_ns <= r["t1"]:
             continue
-        idx = json.loads(payload)["index"]
-        if idx in write_ns:
-            lat.append((t_ns - write_ns[idx]) / 1e6)
-    lat = np.asarray(lat)
+        d = json.loads(payload)
+        if d["index"] in write_ns:
+            lat.append((t_ns - write_ns[d["index"]]) / 1e6)
+            read.append((d["host_time_ns"] - write_ns[d["index"]]) / 1e6)
+    lat, read = np.asarray(lat), np.asarray(read)
     if lat.size == 0:
         raise RuntimeError(f"no poses measured; daemon said:\n{r['stderr'][-2000:]}")
     return {
@@ -251,6 +261,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
         "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
         "latency_max_ms": round(float(lat.max()), 3),
+        "pty_to_daemon_read_p50_ms": round(float(np.percentile(read, 50)), 3),
+        "pty_to_daemon_read_p99_ms": round(float(np.percentile(read, 99)), 3),
         "sample_period_ms": round(1000 / 120.0, 3),
     }
 
