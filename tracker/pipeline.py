@@ -86,6 +86,11 @@ class PipelineOptions:
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
     tight: TightOptions = field(default_factory=TightOptions)
+    reinit_after_rejections: int = 4  # gated cycles rejected in a row before restarting from a fix
+    # the MTx's first-order low-pass time constants (s), undone on the inertial signals: 30 Hz and
+    # 40 Hz bandwidth (reference/magnetic.md sec. 4); 0 leaves a signal as it is
+    acc_lag_s: float = 1.0 / (2.0 * math.pi * 30.0)
+    gyr_lag_s: float = 1.0 / (2.0 * math.pi * 40.0)
     stale_after_s: float = 1.5  # since the last accepted fix longer than this -> PREDICTION_ONLY
     history_s: float = 1.5  # how far back a late fix may still be applied (filter snapshots kept)
     max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
@@ -139,6 +144,7 @@ class SegmentStats:
     updates_rejected: int = 0
     late_fixes: int = 0  # referred to a sample older than history_s: dropped
     filter_errors: int = 0
+    reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
     last_fix: MagneticFix | None = None
 
 
@@ -154,6 +160,7 @@ class _Segment:
         self.last_nis = float("nan")
         self.flags = PoseFlags.NONE  # sticky quality flags until the next cycle
         self.monitor = DisturbanceMonitor()
+        self.rejected_in_a_row = 0
         self.stats = SegmentStats()
 
 
@@ -179,6 +186,7 @@ class Pipeline:
         self._armed: ScheduleArmed | None = None
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
+        self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
         self.last_index: int | None = None
         self.samples = 0
         self.gaps = 0
@@ -233,6 +241,7 @@ class Pipeline:
         self.last_index = s.index
         o = self.options
         mag_valid = not self._coil_on(s.index)
+        s = self._unlag(s, steps)
 
         src = self._source_row
         f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
@@ -248,6 +257,24 @@ class Pipeline:
             if pose is not None:
                 poses.append(pose)
         return poses
+
+    def _unlag(self, s: BusSample, steps: int) -> BusSample:
+        """Undo the MTx's first-order low-pass on acc and gyr: x = y + tau dy/dt.
+
+        Why: the accelerometer (30 Hz) and gyroscope (40 Hz) lag by 5.3 and 4.0 ms. In walking the
+        gravity and heel-strike accelerations then reach the two MTx's difference a_net late and
+        unequally, an error the filter cannot model (it diverged in the walking scenarios)."""
+        o = self.options
+        prev = self._prev_inertial
+        self._prev_inertial = (s.acc_mps2, s.gyr_radps)
+        if prev is None or steps != 1 or not (o.acc_lag_s > 0 or o.gyr_lag_s > 0):
+            return s
+        acc = s.acc_mps2 + (o.acc_lag_s * o.rate_hz) * (s.acc_mps2 - prev[0])
+        gyr = s.gyr_radps + (o.gyr_lag_s * o.rate_hz) * (s.gyr_radps - prev[1])
+        # a row that was NaN before (a device back after a drop-out) is taken as it is
+        acc = np.where(np.isfinite(acc), acc, s.acc_mps2)
+        gyr = np.where(np.isfinite(gyr), gyr, s.gyr_radps)
+        return replace(s, acc_mps2=acc, gyr_radps=gyr)
 
     def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
         o = self.options
@@ -325,10 +352,11 @@ class Pipeline:
         else:
             self._apply_loose(seg, fields)
 
-    def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged) -> MagneticFix:
+    def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged,
+               use_prediction: bool = True) -> MagneticFix:
         R_gm = entry.R_global_source
         prediction = None
-        if entry.snapshot is not None:
+        if use_prediction and entry.snapshot is not None:
             p_centre = entry.snapshot.position_m + R_gm @ self._r_lever
             cov = entry.snapshot.pose_covariance[:3, :3]
             prediction = Prediction(R_gm.T @ p_centre, R_gm.T @ cov @ R_gm)
@@ -351,7 +379,7 @@ class Pipeline:
             seg.stats.late_fixes += 1
             return
         entry = seg.log[i]
-        fix = self._solve(seg, fields, entry)
+        fix = self._solve(seg, fields, entry, use_prediction=not initialise)
         if not fix.ok:
             return
         R_gm = entry.R_global_source
@@ -361,7 +389,7 @@ class Pipeline:
             self.fix_log.append((seg.name, ref, q_G))
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
         if initialise or entry.snapshot is None:
-            if seg.filter is None:
+            if initialise or seg.filter is None:
                 filt = FusionFilter(o.rate_hz, position_meas, entry.quat_xi, options=o.filter)
                 seg.last_update_index = entry.index
                 self._commit(seg, i, filt, {})
@@ -422,6 +450,12 @@ class Pipeline:
             seg.stats.filter_errors += 1
             return
         self._judged(seg, accepted, float(sum(nis_values)) if nis_values else float("nan"))
+        if not accepted and seg.rejected_in_a_row >= o.reinit_after_rejections:
+            # The state no longer explains the fields (a bad state gates out good data for ever):
+            # start again from this cycle's own 6-DOF fix, on the configured hemisphere.
+            seg.stats.reinitialisations += 1
+            self._apply_loose(seg, fields, initialise=True)
+            return
         if accepted:
             seg.stats.fixes += 1
             seg.last_update_index = log[i].index
@@ -436,6 +470,7 @@ class Pipeline:
 
     def _judged(self, seg: _Segment, accepted: bool, nis: float) -> None:
         seg.last_nis = nis
+        seg.rejected_in_a_row = 0 if accepted else seg.rejected_in_a_row + 1
         if accepted:
             seg.stats.updates_accepted += 1
             seg.flags &= ~PoseFlags.UPDATE_REJECTED
