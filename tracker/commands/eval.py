@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="no PNG figures (no matplotlib needed)")
     parser.add_argument("--actuation", default=None, metavar="THRESHOLDS",
                         help="adaptive-actuation curve instead of the table: position-sigma thresholds "
-                             "in mm, e.g. 0,2,5,10 (0 fires every cycle)")
+                             "in mm, e.g. 0,10,20,50 (0 fires every cycle)")
     parser.add_argument("--max-silence", type=int, default=None, metavar="CYCLES",
                         help="with --actuation: fire at least every CYCLES cycles (default: no limit)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")

@@ -197,6 +197,8 @@ def curve_rows(results: Sequence[dict], library: dict[str, dict]) -> list[dict]:
                      "orientation_rms_deg": report._mean(r["orientation_rms_deg"] for r in runs)})
     summary = []
     for method in dict.fromkeys(r["method"] for r in rows):
+        if len({r["scenario"] for r in rows if r["method"] == method}) < 2:
+            continue  # one scenario: its rows are the summary
         for thr in dict.fromkeys(r["threshold_mm"] for r in rows if r["method"] == method):
             sel = [r for r in rows if r["method"] == method and r["threshold_mm"] == thr]
             summary.append({"method": method, "threshold_mm": thr, "scenario": "all", "segment": "",
@@ -227,13 +229,15 @@ def plot_curve(rows: Sequence[dict], path: Path) -> None:
     plt = report._pyplot()
     fig, ax = plt.subplots(figsize=(7, 5))
     for method in dict.fromkeys(r["method"] for r in rows):
-        for scenario in dict.fromkeys(r["scenario"] for r in rows if r["method"] == method):
+        scenarios = list(dict.fromkeys(r["scenario"] for r in rows if r["method"] == method))
+        for scenario in scenarios:
             sel = sorted((r for r in rows if r["method"] == method and r["scenario"] == scenario),
                          key=lambda r: r["threshold_mm"])
             x = [100 * r["fired_fraction"] for r in sel]
             y = [r["position_rms_mm"] for r in sel]
-            if scenario == "all":
-                ax.plot(x, y, "o-", lw=2.5, label=f"{method}: mean over scenarios")
+            if scenario == "all" or len(scenarios) == 1:
+                what = "mean over scenarios" if scenario == "all" else scenario
+                ax.plot(x, y, "o-", lw=2.5, label=f"{method}: {what}")
                 for r, xi, yi in zip(sel, x, y, strict=True):
                     ax.annotate(f"{r['threshold_mm']:g} mm", (xi, yi), textcoords="offset points",
                                 xytext=(4, 4), fontsize=8)
