@@ -41,6 +41,7 @@ def test_arm_abduction_magnetic_only_on_the_simulation():
     from tracker.commands.eval_magnetic import evaluate_scenario
 
     r = evaluate_scenario("arm_abduction", "paper", seed=0)["sensors"]["upper_arm"]
-    assert r["fixes"] >= 30 and r["still_cycles"] >= 10
+    # the library's abduction holds 0.5 s at each end of a 3 s stroke: about 9 still cycles in 24 s
+    assert r["fixes"] >= 30 and r["still_cycles"] >= 8
     assert 2.0 < r["position_rms_still_mm"] < 12.0
     assert r["position_rms_moving_mm"] > r["position_rms_still_mm"]

@@ -156,8 +156,12 @@ def evaluate_scenario(name: str, profile: str = "paper", seed: int = 0) -> dict:
         demod.arm(res.schedule)
         pulses = sorted(res.pulses, key=lambda e: e.end_index)
         fields = []
+        # The demodulator turns the earth field with the gyroscope, so it wants the bias removed (the
+        # pipeline hands it VQF's bias-corrected rate). Here: the mean rate over the scenario's first
+        # second, when every scenario of the library stands still.
+        gyr = res.gyr_radps[:, row] - res.gyr_radps[: int(res.rate_hz), row].mean(axis=0)
         for k, idx in enumerate(res.index):
-            fields += demod.add_sample(idx, res.gyr_radps[k, row], res.mag_norm[k, row])
+            fields += demod.add_sample(idx, gyr[k], res.mag_norm[k, row])
             while pulses and pulses[0].end_index <= idx:
                 fields += demod.add_pulse(pulses.pop(0))
         fields += demod.flush()
