@@ -398,10 +398,25 @@ class LoggingConfig:
 class SimulationConfig:
     """Used only when devices are simulated (sim://): what the simulated body does."""
 
-    scenario: str = "arm_walking"  # a name in config/scenarios or a path (relative to the config file)
+    scenario: str = "arm_abduction"  # a name in config/scenarios or a path (relative to the config file)
     seed: int = 0
     profile: str = "paper"  # noise profile of the simulated MTx: paper, datasheet, noiseless
     loop: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class TrackingConfig:
+    """How samples become poses: the fusion method and the geometry the tracker must be told."""
+
+    method: str = "tight"  # a name of tracker.pipeline.METHODS: "paper", "loose-plus", "tight"
+    # the source MTx's position from the coil centre, in the coil (source) frame, m
+    source_imu_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.07)
+
+    def validate(self) -> None:
+        from tracker.pipeline import METHODS
+
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}: choose one of {', '.join(METHODS)}")
 
 
 try:  # the fusion and magnetic engineers' option dataclasses, when they are in the tree
@@ -428,6 +443,7 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filter: FilterOptions = field(default_factory=lambda: _default_of(FilterOptions))
     magnetic: MagneticOptions = field(default_factory=lambda: _default_of(MagneticOptions))
     source: str = field(default=EMBEDDED_DEFAULT, compare=False)

@@ -79,7 +79,16 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
     by_name = dict(zip(names, dids, strict=False))
     if source_name not in by_name:
         raise ValueError(f"{reader.path}: source MTx {source_name!r} not among the devices {names}")
-    options = options or PipelineOptions()
+    if options is None:
+        recorded = _json_value(meta, "pipeline_options", None)
+        if recorded is not None:
+            options = _options_from_json(recorded, reader.path)
+        else:  # a simulated recording: the defaults, on the hemisphere its mounting implies
+            options = PipelineOptions()
+            hemisphere = _json_value(meta, "hemisphere", None)
+            if hemisphere is not None:
+                options = replace(options, magnetic=replace(
+                    options.magnetic, hemisphere=tuple(float(v) for v in hemisphere)))
     offset = _json_value(meta, "source_imu_offset_m", None)
     if offset is not None:
         options = replace(options, source_imu_offset_m=tuple(float(v) for v in offset))
@@ -93,6 +102,21 @@ def replay_recording(path: str | Path, options: PipelineOptions | None = None,
     reader = RecordingReader(path)
     pipeline = pipeline or pipeline_for_recording(reader, options)
     yield from run_records(reader.messages(*INPUT_CHANNELS), pipeline)
+
+
+def _options_from_json(table: dict, path) -> PipelineOptions:
+    """The PipelineOptions the daemon recorded (tracker.service.options_to_json), for a bit-for-bit replay."""
+    from tracker.config import ConfigError, from_table
+
+    def without_none(v):  # TOML (and so from_table) has no null: an absent key takes the default None
+        if isinstance(v, dict):
+            return {k: without_none(x) for k, x in v.items() if x is not None}
+        return v
+
+    try:
+        return from_table(PipelineOptions, without_none(table), file=str(path), key_prefix="pipeline_options")
+    except ConfigError as e:
+        raise ValueError(f"{path}: the recorded pipeline options do not load ({e})") from None
 
 
 def _json_value(meta: dict, key: str, default=...):

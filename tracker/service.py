@@ -53,7 +53,7 @@ from tracker import recorder as rec
 from tracker.config import Config, ConfigError, config_to_dict, dumps, load_config
 from tracker.logs import configure_logging, get_logger
 from tracker.payloads import FRAME, Status, encode_pose_json
-from tracker.pipeline import Pipeline, PipelineOptions
+from tracker.pipeline import Pipeline, PipelineOptions, method_options
 from tracker.pose import Pose, PoseFlags
 from tracker.replay import COIL_ALIGNMENT_CHANNEL, InputDecoder
 from tracker.sdnotify import Notifier, watchdog_interval_s
@@ -136,14 +136,14 @@ def pipeline_options(
         if hemisphere is not None and mag.hemisphere == type(mag)().hemisphere:
             changes["hemisphere"] = tuple(float(v) for v in hemisphere)
         mag = dataclasses.replace(mag, **{k: v for k, v in changes.items() if hasattr(mag, k)})
-    kw = {"rate_hz": cfg.devices.rate_hz}
+    kw = {"rate_hz": cfg.devices.rate_hz, "source_imu_offset_m": tuple(cfg.tracking.source_imu_offset_m)}
     if dataclasses.is_dataclass(cfg.filter):
         kw["filter"] = cfg.filter
     if dataclasses.is_dataclass(mag):
         kw["magnetic"] = mag
     if source_imu_offset_m is not None:
         kw["source_imu_offset_m"] = tuple(float(v) for v in source_imu_offset_m)
-    return PipelineOptions(**kw)
+    return method_options(cfg.tracking.method, PipelineOptions(**kw))
 
 
 def build_pipeline(cfg: Config, options: PipelineOptions | None = None) -> Pipeline:

@@ -252,16 +252,7 @@ class SimRig:
         from the coil centre at the start, in the source frame (a fix cannot tell q from -q)."""
         from tracker.simulation.generate import Simulator
 
-        sim = Simulator(self.scenario, self.seed, self.profile, loop=0)
-        tr = sim.truth(np.array([0.0]))
-        R_GS = tr["source"].rotation[0] if len(tr["source"].quat_wxyz.shape) > 1 else tr["source"].rotation
-        src = tr["source"].position_m[0]
-        u = np.zeros(3)
-        for s in self.scenario.sensors:
-            d = R_GS.inv().apply(tr[s.name].position_m[0] - src)
-            u += d / np.linalg.norm(d)
-        u /= np.linalg.norm(u)
-        return (float(u[0]), float(u[1]), float(u[2]))
+        return Simulator(self.scenario, self.seed, self.profile, loop=0).hemisphere()
 
     # -- ground truth -----------------------------------------------------------------------------------
     def truth(self, index: int) -> dict[str, SegmentTruth]:

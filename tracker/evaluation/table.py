@@ -87,14 +87,10 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     names = res.imu_names
     source_name = names[0]
     segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != source_name}
-    # The hemisphere the user would configure: the direction of the first segment at the start, in the
-    # source frame (the fix cannot tell q from -q; the filter's prediction takes over once it runs).
-    first = next(iter(segments.values()))
-    q0 = res.relative_position_source_m(first)[0]
     options = replace(
         options,
         source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-        magnetic=replace(options.magnetic, hemisphere=tuple(float(v) for v in q0 / np.linalg.norm(q0))),
+        magnetic=replace(options.magnetic, hemisphere=res.hemisphere),
     )
     pipeline = Pipeline(res.dids[0], segments, options)
     pipeline.keep_fixes = True

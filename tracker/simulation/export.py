@@ -236,6 +236,7 @@ def metadata(res: SimResult, command: str = "") -> dict:
         "truth_version": TRUTH_VERSION,
         "imu_names": list(res.imu_names),
         "dids": [f"0x{d:08X}" for d in res.dids],
+        "hemisphere": list(res.hemisphere),  # source frame: what a user would configure (magnetic.hemisphere)
         "xm_did": f"0x{XM_DID:08X}",
         "sensors": list(res.sensor_names),
         "source_imu": res.imu_names[0],

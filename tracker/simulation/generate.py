@@ -187,6 +187,19 @@ class Simulator:
             out[s.name] = compose(out[s.body], fixed(t_s, s.position_m, s.rotation))
         return out
 
+    def hemisphere(self) -> tuple[float, float, float]:
+        """The hemisphere a user would configure for this mounting: the mean direction of the remote
+        sensors from the coil centre at the start, in the source frame (a fix cannot tell q from -q)."""
+        tr = self.truth(np.array([0.0]))
+        R_GS = tr["source"].rotation[0]
+        src = tr["source"].position_m[0]
+        u = np.zeros(3)
+        for s in self.scenario.sensors:
+            d = R_GS.inv().apply(tr[s.name].position_m[0] - src)
+            u += d / np.linalg.norm(d)
+        u /= np.linalg.norm(u)
+        return (float(u[0]), float(u[1]), float(u[2]))
+
     def truth(self, t_s: np.ndarray) -> dict[str, FrameTruth]:
         """Truth in G of "source", "source_imu" and every sensor at scenario times t."""
         kin = self.kinematics_W(np.asarray(t_s, dtype=float))
@@ -362,6 +375,7 @@ class SimResult:
     internal_currents_a: np.ndarray | None = None
     rate_hz: float = 120.0
     sensor_names: tuple[str, ...] = field(default_factory=tuple)
+    hemisphere: tuple[float, float, float] = (0.0, 0.0, 1.0)  # Simulator.hemisphere: what to configure
 
     def relative_position_m(self, sensor: str, internal: bool = False) -> np.ndarray:
         """p_sensor - p_source in G (the quantity the tracker estimates, paper Eq. 7)."""
@@ -409,6 +423,7 @@ def generate(
         pulses=sim.pulse_events(),
         rate_hz=sim.rate_hz,
         sensor_names=tuple(s.name for s in sim.scenario.sensors),
+        hemisphere=sim.hemisphere(),
     )
     if keep_internal:
         res.internal_t_s = cat("internal_t_s")

@@ -1,0 +1,67 @@
+"""`tracker replay RECORDING`: the poses of a recording, one JSON object per line.
+
+The recording's own pipeline options (a daemon recording stores them) give the live run's poses
+bit for bit; ``--method`` re-runs the same bytes through another fusion method.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from drivers.recording import RecordingReader
+from tracker.payloads import encode_pose_json
+from tracker.pipeline import METHODS, method_options
+from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, run_records
+
+NAME = "replay"
+HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each"
+
+
+def add_arguments(p) -> None:
+    p.add_argument("recording", type=Path, help="an MCAP recording")
+    p.add_argument("--out", type=Path, default=None, help="write the poses here (default: stdout)")
+    p.add_argument("--method", choices=sorted(METHODS), default=None,
+                   help="fusion method (default: the one the recording was made with, else the default)")
+    p.add_argument("--smooth", action="store_true", help="RTS-smoothed poses (offline)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def main(args) -> int:
+    if not args.recording.is_file():
+        print(f"tracker replay: {args.recording}: no such file", file=sys.stderr)
+        return 2
+    if args.smooth:
+        print("tracker replay: --smooth is not available yet (see issue 7)", file=sys.stderr)
+        return 2
+    try:
+        reader = RecordingReader(args.recording)
+        pipeline = pipeline_for_recording(reader)
+        if args.method is not None:
+            pipeline = pipeline_for_recording(reader, method_options(args.method, pipeline.options))
+    except (ValueError, OSError) as e:
+        print(f"tracker replay: {e}", file=sys.stderr)
+        return 2
+    total = sum(1 for ch, _, _ in reader.messages(XM_CHANNEL))
+    show = not args.quiet and sys.stderr.isatty()
+    out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
+    n = 0
+    try:
+        for pose in run_records(reader.messages(*INPUT_CHANNELS), pipeline):
+            out.write(encode_pose_json(pose) + b"\n")
+            n += 1
+            if show and n % 600 == 0:
+                done = min(1.0, pipeline.samples / max(total, 1))
+                bar = "#" * int(30 * done)
+                print(f"\r[{bar:<30s}] {100 * done:5.1f} %  {n} poses", end="", file=sys.stderr, flush=True)
+    finally:
+        if args.out:
+            out.close()
+        else:
+            out.flush()
+    if show:
+        print(file=sys.stderr)
+    if not args.quiet:
+        stats = {name: vars(s) | {"last_fix": None} for name, s in pipeline.segment_stats().items()}
+        print(f"tracker replay: {n} poses from {pipeline.samples} samples; {stats}", file=sys.stderr)
+    return 0
