@@ -149,7 +149,7 @@ def test_embedded_default_is_the_shipped_file_and_loads():
     assert cfg.simulated and cfg.source == C.EMBEDDED_DEFAULT
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7447",) and not cfg.zenoh.multicast_scouting
     assert (cfg.zenoh.mode, cfg.zenoh.prefix, cfg.zenoh.subject) == ("router", "wearable", "demo")
-    assert cfg.simulation.loop and cfg.simulation.scenario == "arm_walking"
+    assert cfg.simulation.loop and cfg.simulation.scenario == "arm_abduction"
     assert cfg.magnetic.rate_hz == cfg.devices.rate_hz and cfg.magnetic.coil_rise_tau_s == cfg.coil.rise_tau_s
     assert cfg.schedule.period_samples == 72 and cfg.schedule.slot_samples == 12
     # the shipped file spells out every default: the dataclass defaults agree with it
