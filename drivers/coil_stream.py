@@ -33,7 +33,7 @@ def schedule_of(msg: P.Configure) -> PulseSchedule:
     return PulseSchedule(
         rate_hz=rate,
         pulse_s=pulse_s,
-        gap_s=msg.slot_samples / rate - pulse_s,
+        gap_s=round(msg.slot_samples / rate - pulse_s, 9),  # the wire has whole microseconds
         period_s=msg.period_samples / rate,
         order=order,
         current_a=(msg.current0_ma / 1000, msg.current1_ma / 1000, msg.current2_ma / 1000),

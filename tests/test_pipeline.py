@@ -1,0 +1,129 @@
+"""The pipeline from bytes to poses: deterministic, robust to gaps and bad rows, accurate on the
+simulation's ground truth (tracker.evaluation.table runs the whole byte path)."""
+
+import random
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tracker.evaluation.table import options_for_profile, records_of, run_scenario
+from tracker.payloads import encode_pose_json
+from tracker.pipeline import Pipeline, PipelineOptions, method_options
+from tracker.pose import PoseFlags
+from tracker.replay import XM_CHANNEL, run_records
+from tracker.simulation.generate import generate
+
+STATIC = """
+[scenario]
+name = "static_arm"
+duration = 12.0
+[units]
+length = "m"
+angle = "deg"
+time = "s"
+euler = "ZYX"
+[source]
+body = "pelvis"
+position = [-0.13, 0.0, 0.05]
+orientation = [-129.2315, -24.0948, 153.4349]
+imu_offset_m = [0.0, 0.0, 0.07]
+[[body]]
+name = "pelvis"
+parent = "world"
+position = [0, 0, 0.92]
+orientation = [0, 0, 0]
+[[sensor]]
+name = "upper_arm"
+body = "pelvis"
+position = [-0.01, -0.24, 0.32]
+orientation = [-90, 90, 0]
+"""
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return generate("arm_abduction", seed=5, profile="paper", keep_internal=False)
+
+
+def _pipeline(res, method="tight"):
+    o = options_for_profile(method_options(method), "paper")
+    o = replace(o, source_imu_offset_m=tuple(res.scenario.source.imu_offset_m),
+                magnetic=replace(o.magnetic, hemisphere=res.hemisphere))
+    return Pipeline(res.dids[0], {res.dids[1]: res.imu_names[1]}, o)
+
+
+def _payloads(poses):
+    return [encode_pose_json(replace(p, host_time_ns=0)) for p in poses]
+
+
+def test_same_bytes_same_poses_bit_for_bit_in_any_chunking(sim):
+    records = records_of(sim)
+    first = _payloads(run_records(records, _pipeline(sim)))
+    assert len(first) > 2000
+    # the same bytes again, and cut into random pieces (reads split frames arbitrarily)
+    rng = random.Random(1)
+    pieces = []
+    for ch, t, data in records:
+        cuts = sorted(rng.sample(range(1, len(data)), min(3, len(data) - 1))) if len(data) > 1 else []
+        for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True):
+            pieces.append((ch, t, data[a:b]))
+    assert _payloads(run_records(records, _pipeline(sim))) == first
+    assert _payloads(run_records(pieces, _pipeline(sim))) == first
+
+
+def test_gaps_duplicates_and_lost_rows_never_break_the_clock(sim):
+    records = records_of(sim)
+    xm = [i for i, r in enumerate(records) if r[0] == XM_CHANNEL]
+    drop = set(xm[900:950]) | set(xm[1500:1501]) | {xm[2000]}
+    damaged = []
+    for i, r in enumerate(records):
+        if i in drop:
+            continue
+        damaged.append(r)
+        if i == xm[1200]:
+            damaged.append(r)  # a duplicated frame
+    poses = list(run_records(damaged, _pipeline(sim)))
+    idx = [p.index for p in poses]
+    assert all(b > a for a, b in zip(idx, idx[1:], strict=False)), "indices must only go forward"
+    gap_flags = [p.index for p in poses if p.flags & PoseFlags.GAP]
+    assert len(gap_flags) == 3  # one flagged pose after each of the three gaps
+    k0 = int(sim.index[0])
+    truth = sim.relative_position_m(sim.imu_names[1])
+    err = [np.linalg.norm(p.position_m - truth[p.index - k0]) for p in poses if p.index - k0 > 1300]
+    assert np.sqrt(np.mean(np.square(err))) < 0.2, "the filter bridged the gaps without diverging"
+
+
+def test_nan_rows_flag_the_segment_and_nothing_raises(sim):
+    res = replace(sim, acc_mps2=sim.acc_mps2.copy(), gyr_radps=sim.gyr_radps.copy())
+    res.acc_mps2[1000:1100, 1] = np.nan  # the remote MTx delivers nothing for a while
+    res.gyr_radps[1500:1510, 0] = np.nan  # then the source's
+    pl = _pipeline(res)
+    poses = list(run_records(records_of(res), pl))
+    have = {p.index - int(res.index[0]) for p in poses}
+    assert not have & set(range(1000, 1100)) and not have & set(range(1500, 1510))
+    assert max(have) == len(res.index) - 1  # it carried on to the end
+
+
+def test_tight_coupling_beats_the_papers_method_on_a_moving_arm():
+    o_paper = options_for_profile(method_options("paper"), "paper")
+    o_tight = options_for_profile(method_options("tight"), "paper")
+    paper = run_scenario("arm_abduction", 2, "paper", o_paper)[0]
+    tight = run_scenario("arm_abduction", 2, "paper", o_tight)[0]
+    assert tight.position_rms_mm < 0.6 * paper.position_rms_mm, (tight, paper)
+
+
+def test_static_sensor_accuracy_near_the_magnetic_noise(tmp_path):
+    path = tmp_path / "static.toml"
+    path.write_text(STATIC)
+    o = options_for_profile(method_options("tight"), "noiseless")
+    r = run_scenario(str(path), 0, "noiseless", o)[0]
+    assert r.position_rms_mm < 2.0 and r.orientation_rms_deg < 0.3, r
+    o = options_for_profile(method_options("paper"), "noiseless")
+    r = run_scenario(str(path), 0, "noiseless", o)[0]
+    assert r.position_rms_mm < 2.0 and r.magnetic_only_position_rms_mm < 2.0, r
+
+
+def test_source_listed_as_segment_is_refused():
+    with pytest.raises(ValueError, match="source DID"):
+        Pipeline(1, {1: "x"}, PipelineOptions())

@@ -1,0 +1,96 @@
+"""The pure stream parsers behind live taps and replay: XM bytes -> BusSamples, coil bytes -> events."""
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.coil_stream import CoilEventStream
+from drivers.samples import CoilFault, CoilFaultKind, PulseEvent, PulseSchedule, ScheduleArmed
+from firmware_protocol import coil as C
+from tracker.evaluation.table import records_of
+from tracker.replay import INPUT_CHANNELS, InputDecoder
+from tracker.simulation.export import xm_frames
+from tracker.simulation.generate import generate
+
+
+def _board(msg, seq):
+    return C.encode_frame(msg, seq)
+
+
+def _configure():
+    return C.Configure(rate_mhz=120_000, pulse_us=60_000, slot_samples=12, period_samples=72, n_pulses=3,
+                       order0=0, order1=1, order2=2, current0_ma=1500, current1_ma=1500, current2_ma=1500,
+                       sync_source=0, keepalive_ms=1000, status_period_ms=0)
+
+
+def test_xm_stream_learns_the_layout_from_the_stream_and_decodes_every_sample():
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    dec = InputDecoder()
+    frames = xm_frames(res)
+    samples = []
+    for _, data in frames:
+        samples += dec.feed("xbus_master", data)
+    assert [s.index for s in samples] == list(res.index)
+    assert dec.xm.unconfigured == 0 and dec.xm.decoder.checksum_failures == 0
+    assert abs(samples[100].acc_mps2 - res.acc_mps2[100]).max() < 1e-5  # float32 on the wire
+
+
+def test_xm_stream_drops_mtdata_before_any_configuration():
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    frames = xm_frames(res)
+    dec = InputDecoder()
+    assert dec.feed("xbus_master", frames[1][1]) == []
+    assert dec.xm.unconfigured == 1
+
+
+def test_coil_stream_maps_events_only_after_the_board_acknowledged_arm():
+    s = CoilEventStream()
+    s.feed_host(_board(_configure(), 1) + _board(C.Arm(start_index=200, ref_count=1000, ref_index=100), 2))
+    ended = C.PulseEnded(coil=1, slot=1, cycle=0, start_count=1112, end_count=1120, on_us=60_000,
+                         current_ma=1490)
+    assert s.feed_board(_board(ended, 7)) == []  # not acknowledged yet: no alignment
+    armed = s.feed_board(_board(C.Ack(ref_seq=2, ref_type=C.MsgType.ARM), 8))
+    assert armed == [ScheduleArmed(200, PulseSchedule())]
+    (ev,) = s.feed_board(_board(ended, 9))
+    assert ev == PulseEvent(coil=1, cycle=0, slot=1, start_index=212, end_index=220, duration_s=0.06,
+                            current_a=1.49)
+    (shift,) = s.apply_offset(3)
+    assert shift.start_index == 203
+    assert s.feed_board(_board(ended, 10))[0].start_index == 215
+    (fault,) = s.feed_board(_board(C.Fault(kind=C.FaultKind.BROWN_OUT, coil=C.NO_COIL, count=1200), 11))
+    assert isinstance(fault, CoilFault) and fault.kind == CoilFaultKind.BROWN_OUT
+    assert s.feed_board(_board(ended, 12)) == []  # the board's count restarted: unmapped until re-armed
+
+
+def test_a_refused_arm_arms_nothing():
+    s = CoilEventStream()
+    s.feed_host(_board(_configure(), 1) + _board(C.Arm(start_index=5, ref_count=0, ref_index=0), 2))
+    nak = C.Nak(ref_seq=2, ref_type=C.MsgType.ARM, reason=1, detail=0)
+    assert s.feed_board(_board(nak, 3)) == [] and s.armed is None and s.counters.naks == 1
+
+
+CHANNEL = st.sampled_from(INPUT_CHANNELS + ("other",))
+CHUNKS = st.lists(st.tuples(CHANNEL, st.binary(max_size=300)), max_size=30)
+
+
+@given(CHUNKS)
+def test_input_decoder_never_raises_on_garbage(chunks):
+    dec = InputDecoder()
+    for ch, data in chunks:
+        dec.feed(ch, data, 0)
+
+
+def test_garbage_between_real_records_loses_nothing():
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    clean, dirty = InputDecoder(), InputDecoder()
+    a = [x for ch, t, d in records_of(res) for x in clean.feed(ch, d, t)]
+    b = []
+    for i, (ch, t, d) in enumerate(records_of(res)):
+        if i % 7 == 0:
+            # garbage with no Xbus preamble (a stray 0xFA can swallow a real frame when its false
+            # checksum matches, 1 in 256: the protocol's own limit, tested in test_xbus_protocol); COBS
+            # garbage ends at a delimiter (else it merges with the next frame, which the CRC rejects)
+            b += dirty.feed(ch, b"\x13\x37\x00\x42" if ch == "xbus_master" else b"\x05\x99\x00", t)
+        b += dirty.feed(ch, d, t)
+    assert [type(x).__name__ + str(getattr(x, "index", getattr(x, "start_index", ""))) for x in a] == [
+        type(x).__name__ + str(getattr(x, "index", getattr(x, "start_index", ""))) for x in b
+    ]
