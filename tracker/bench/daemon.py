@@ -19,6 +19,7 @@ import dataclasses
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -130,12 +131,15 @@ def start_subscriber(listen: str, out: Path, n: int, timeout_s: float, base: str
 # ------------------------------------------------------------------------------------------------------
 # the benchmark
 # ------------------------------------------------------------------------------------------------------
-def _config_text(xm_url: str, coil_url: str, listen: str, connect: str) -> str:
-    segs = "\n".join(f'"{did:08X}" = "{name}"' for did, name in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True))
+def _config_text(xm_url: str, coil_url: str, listen: str, connect: str, n_segments: int) -> str:
+    segs = "\n".join(
+        f'"{did:08X}" = "{name}"'
+        for did, name in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments], strict=True)
+    )
     return f"""
 [devices]
 transport = "{xm_url}"
-expected_mtx = {N_SEGMENTS + 1}
+expected_mtx = {n_segments + 1}
 source_did = "00300100"
 [devices.segments]
 {segs}
@@ -164,23 +168,25 @@ def _proc_stat(pid: int) -> tuple[float, float]:
     return cpu, rss
 
 
-def run(quick: bool = False) -> dict[str, float | int | str]:
+def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: float = 2.0) -> dict:
+    """One run of the daemon with ``n_segments`` remote MTx (and the source MTx) for ``stream_s``
+    seconds after start-up: its CPU share and peak RSS, and the latency of every pose of the window."""
     import numpy as np
 
     from tracker.config import DeviceId, load_config
     from tracker.simrig import SimRig
 
-    stream_s = 6.0 if quick else 32.0  # the full run: >= 10,000 poses of six segments after warm-up
-    warmup_s = 2.0
     tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
     port_d, port_s = free_port(), free_port()
-    # the rig's configuration: the built-in 7-MTx "walk" scenario of tracker.simrig (not a library file,
-    # so built here rather than loaded from TOML, whose loader checks names against the library)
+    # the rig's configuration: the built-in "walk" scenario of tracker.simrig with n_segments MTx (not
+    # a library file, so built here rather than loaded from TOML, whose loader checks library names)
     base = load_config()
     devices = dataclasses.replace(
         base.devices,
-        expected_mtx=N_SEGMENTS + 1,
-        segments={DeviceId(d): n for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True)},
+        expected_mtx=n_segments + 1,
+        segments={
+            DeviceId(d): n for d, n in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments], strict=True)
+        },
     )
     sim_cfg = dataclasses.replace(
         base, devices=devices, simulation=dataclasses.replace(base.simulation, scenario="walk")
@@ -199,7 +205,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         def timed_emit(data: bytes) -> None:
             emit(data)
             n = state["n"]
-            if n is not None and len(data) > 100:  # an MTData frame (acks are short)
+            if n is not None and len(data) > 40:  # an MTData frame (acks are short)
                 write_ns[n] = time.monotonic_ns()  # after os.write: the last byte is in the pty
                 state["n"] = None
 
@@ -208,7 +214,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         await rig.start()
         cfg_path = tmp / "bench.toml"
         cfg_path.write_text(
-            _config_text(rig.xm_url, rig.coil_url, f"tcp/127.0.0.1:{port_d}", f"tcp/127.0.0.1:{port_s}")
+            _config_text(rig.xm_url, rig.coil_url, f"tcp/127.0.0.1:{port_d}", f"tcp/127.0.0.1:{port_s}",
+                         n_segments)
         )
         out = tmp / "sub.json"
         n_target = 10_000_000  # the subscriber runs until the daemon goes
@@ -254,15 +261,45 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     if lat.size == 0:
         raise RuntimeError(f"no poses measured; daemon said:\n{r['stderr'][-2000:]}")
     return {
+        "poses": int(lat.size),
+        "cpu_percent": 100 * r["cpu"],
+        "rss_mb": r["rss"],
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "max": float(lat.max()),
+        "read_p50": float(np.percentile(read, 50)),
+        "read_p99": float(np.percentile(read, 99)),
+    }
+
+
+def run(quick: bool = False) -> dict[str, float | int | str]:
+    """Medians over ``repeats`` runs of 7 MTx (>= 10,000 poses of six segments each in the full run),
+    and of the embedded default's size (2 MTx: the source and one segment) for its CPU and memory."""
+    from tracker.pipeline import DEFAULT_METHOD
+
+    repeats = 1 if quick else 3
+    stream_s = 6.0 if quick else 32.0
+    runs7 = [measure(N_SEGMENTS, stream_s) for _ in range(repeats)]
+    runs2 = [measure(1, stream_s / 2) for _ in range(repeats)]
+
+    def med(runs, key, nd=3):
+        return round(statistics.median(r[key] for r in runs), nd)
+
+    return {
+        "daemon_method": DEFAULT_METHOD,
+        "daemon_repeats": repeats,
+        "daemon_stream_s": stream_s,
         "mtx": N_SEGMENTS + 1,
-        "poses_measured": int(lat.size),
-        "daemon_cpu_percent_7mtx": round(100 * r["cpu"], 1),
-        "daemon_rss_mb_7mtx": round(r["rss"], 1),
-        "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
-        "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
-        "latency_max_ms": round(float(lat.max()), 3),
-        "pty_to_daemon_read_p50_ms": round(float(np.percentile(read, 50)), 3),
-        "pty_to_daemon_read_p99_ms": round(float(np.percentile(read, 99)), 3),
+        "poses_measured": min(r["poses"] for r in runs7),
+        "daemon_cpu_percent_7mtx": med(runs7, "cpu_percent", 1),
+        "daemon_rss_mb_7mtx": med(runs7, "rss_mb", 1),
+        "daemon_cpu_percent_2mtx": med(runs2, "cpu_percent", 1),
+        "daemon_rss_mb_2mtx": med(runs2, "rss_mb", 1),
+        "latency_p50_ms": med(runs7, "p50"),
+        "latency_p99_ms": med(runs7, "p99"),
+        "latency_max_ms": med(runs7, "max"),
+        "pty_to_daemon_read_p50_ms": med(runs7, "read_p50"),
+        "pty_to_daemon_read_p99_ms": med(runs7, "read_p99"),
         "sample_period_ms": round(1000 / 120.0, 3),
     }
 

@@ -1,0 +1,124 @@
+"""Replay speed: a 10-minute recording through ``tracker.replay.replay_recording``, in times real time.
+
+The recording: the library's ``arm_walking`` (one remote MTx on the upper arm) stretched to 10 minutes
+of walking (the same strides, the walking phase lengthened; tracker.simulation at 2x internal
+oversampling, which changes nothing the replay measures), written as the MCAP file ``tracker simulate``
+writes (every XM and coil-board byte, the pulses and the ground truth). Replay = read the file, decode,
+run the pipeline of the paper's method, collect the poses: what ``tracker replay`` does minus printing.
+``replay_speed_x`` = recording duration / replay wall time (median of the repeats).
+
+``replay_smoothed_speed_x``: the same with the RTS smoother; null while the pipeline exposes no
+smoothing (``tracker replay --smooth`` says "not available yet"), with a note.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+NAME = "replay"
+DESCRIPTION = "replay of a 10-minute recording (paper method, one remote sensor), times real time"
+BASE_SCENARIO = "arm_walking"
+WALK_END_S = 22.0  # arm_walking walks from 4 s to 22 s at 1.2 m/s, then stops by 24 s and rests to 26 s
+WALK_SPEED_MPS = 1.2
+
+
+def stretched_walk(duration_s: float):
+    """arm_walking with its steady walking phase lengthened so that the scenario lasts ``duration_s``."""
+    from tracker.simulation.scenario import SCENARIO_DIR, parse_scenario
+
+    path = SCENARIO_DIR / f"{BASE_SCENARIO}.toml"
+    text = path.read_text(encoding="utf-8")
+    doc = tomllib.loads(text)
+    extra = duration_s - float(doc["scenario"]["duration"])
+    if extra < 0:
+        raise ValueError(f"stretched_walk: {duration_s} s is shorter than {BASE_SCENARIO}")
+    doc = copy.deepcopy(doc)
+    doc["scenario"]["duration"] = duration_s
+    doc["scenario"]["name"] = f"{BASE_SCENARIO}_{int(duration_s)}s"
+    doc.pop("paper", None)
+    for body in doc["body"]:
+        for kf in body.get("keyframes", []):
+            if kf["t"] >= WALK_END_S:
+                kf["t"] += extra
+                if "position" in kf and body["parent"] == "world":
+                    kf["position"] = [kf["position"][0] + WALK_SPEED_MPS * extra, *kf["position"][1:]]
+        for per in body.get("periodic", []):
+            env = per.get("envelope")
+            if env:
+                per["envelope"] = [e + extra if e >= WALK_END_S else e for e in env]
+    return parse_scenario(doc, f"<{BASE_SCENARIO} stretched to {duration_s:g} s>", text)
+
+
+def write_long_recording(path: Path, duration_s: float) -> float:
+    """Simulate and write the recording; returns its duration in seconds."""
+    from tracker.simulation.export import write_recording
+    from tracker.simulation.generate import generate
+
+    res = generate(stretched_walk(duration_s), seed=0, profile="paper", keep_internal=False, oversample=2)
+    write_recording(res, path, command="tracker bench replay")
+    return len(res.index) / res.rate_hz
+
+
+def replay_pipeline(path: Path, method: str = "paper"):
+    """A factory of the pipeline a user would configure for this recording: the devices from its
+    metadata (tracker.replay.pipeline_for_recording), the hemisphere of its first sample."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from drivers.recording import RecordingReader
+    from tracker.evaluation.table import options_for_profile
+    from tracker.pipeline import method_options
+    from tracker.replay import pipeline_for_recording
+
+    r = RecordingReader(path)
+    sensor = r.metadata_json("sensors")[0]
+    first_truth = next(r.json("truth"))[1]
+    q0 = np.asarray(first_truth["sensors"][sensor]["relative_position_source_m"])
+    o = options_for_profile(method_options(method), "paper")
+    o = replace(o, magnetic=replace(o.magnetic, hemisphere=tuple(q0 / np.linalg.norm(q0))))
+    return lambda: pipeline_for_recording(r, o)
+
+
+def run(quick: bool = False) -> dict[str, float | int | str | None]:
+    from tracker.replay import replay_recording
+
+    duration = 60.0 if quick else 600.0
+    repeats = 1 if quick else 3
+    with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
+        path = Path(tmp) / "long.mcap"
+        t0 = time.perf_counter()
+        rec_s = write_long_recording(path, duration)
+        gen_s = time.perf_counter() - t0
+        size_mb = path.stat().st_size / 1e6
+        factory = replay_pipeline(path)
+        times, n_poses = [], 0
+        for _ in range(repeats):
+            pipeline = factory()
+            t0 = time.perf_counter()
+            n_poses = sum(1 for _ in replay_recording(path, pipeline=pipeline))
+            times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    return {
+        "recording_s": round(rec_s, 1),
+        "recording_MB": round(size_mb, 1),
+        "recording_generate_s": round(gen_s, 1),
+        "replay_method": "paper",
+        "replay_poses": n_poses,
+        "replay_s": round(t, 2),
+        "replay_speed_x": round(rec_s / t, 1),
+        "replay_smoothed_speed_x": None,
+        "replay_smoothed_note": "no RTS smoothing in the pipeline yet (tracker replay --smooth)",
+    }
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=2))
