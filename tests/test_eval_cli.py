@@ -200,3 +200,18 @@ def test_cycle_gate_decides_before_the_cycle_and_withholds_its_pulses():
     assert all(gate.admit(e) for e in events(2))
     assert gate.policy.fired == 2 and gate.policy.skipped == 1
     assert gate.admit("anything else passes")
+
+
+def test_progress_lines_and_bar():
+    lines = io.StringIO()
+    p = report.Progress(2, lines, bar=False)
+    p.done("a seed 0 paper", _result(SCENARIO, 0, "paper", 6.0, 2.0, 8.0))
+    p.done("a seed 1 paper")
+    assert lines.getvalue().splitlines()[0].startswith("[1/2 ") and "6.0 mm, 2.00 deg" in lines.getvalue()
+    assert len(lines.getvalue().splitlines()) == 2
+    bar = io.StringIO()
+    p = report.Progress(2, bar, bar=True)
+    p.done("x")
+    assert bar.getvalue().startswith("\r[###############...............] 1/2") and "\n" not in bar.getvalue()
+    p.done("y")
+    assert bar.getvalue().count("\r") == 2 and bar.getvalue().endswith("\n")

@@ -237,7 +237,7 @@ def plot_curve(rows: Sequence[dict], path: Path) -> None:
             y = [r["position_rms_mm"] for r in sel]
             if scenario == "all" or len(scenarios) == 1:
                 what = "mean over scenarios" if scenario == "all" else scenario
-                ax.plot(x, y, "o-", lw=2.5, label=f"{method}: {what}")
+                ax.plot(x, y, "o-", lw=2.5, color="k", label=f"{method}: {what}")
                 for r, xi, yi in zip(sel, x, y, strict=True):
                     ax.annotate(f"{r['threshold_mm']:g} mm", (xi, yi), textcoords="offset points",
                                 xytext=(4, 4), fontsize=8)
