@@ -17,14 +17,11 @@ Drivers layer: no tracker imports; the daemon's live recorder uses the same writ
 
 from __future__ import annotations
 
-import io
 import json
-import struct
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -122,6 +119,21 @@ class RecordingWriter:
     ) -> None:
         self._write(self.channel(channel, JSON), log_time_ns, dumps(obj), publish_time_ns)
 
+    def write_encoded_json(
+        self, channel: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None
+    ) -> None:
+        """An already encoded JSON document (UTF-8, one object) on a json channel, stored as it is.
+
+        Why: the daemon publishes each pose as JSON bytes; recording those same bytes costs no second
+        encoding and keeps the file's poses identical to the published ones. Not checked (the caller
+        encoded it); a reader's ``json()`` will raise on a document that is not JSON."""
+        self._write(self.channel(channel, JSON), log_time_ns, bytes(data), publish_time_ns)
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes written so far (what the file will hold after the next flush): for rotation by size."""
+        return self._file.tell()
+
     def _write(self, cid: int, log_time_ns: int, data: bytes, publish_time_ns: int | None) -> None:
         if self._closed:
             raise ValueError(f"recording {self.path} is closed")
@@ -147,9 +159,22 @@ class RecordingWriter:
         )
 
     def flush(self) -> None:
-        """Close the current chunk and push everything to the file (not fsync)."""
+        """Close the current chunk and hand everything to the operating system (not fsync: a killed
+        process loses nothing flushed; a power cut may lose what the OS had not written yet)."""
         self._writer.flush()
+        self._file.flush()
         self._chunk_t0 = None
+
+    def abort(self) -> None:
+        """Stop writing without the summary section (after a write error, e.g. a full disk: do not try
+        to write more). The file keeps what reached it; readers see it as truncated."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
 
     def close(self) -> None:
         if self._closed:
@@ -172,7 +197,12 @@ class RecordingReader:
 
     ``metadata``: the writer's metadata (strings as stored; ``metadata_json(key)`` decodes JSON values);
     ``metadata_records``: every MCAP metadata record by name; ``attachments``: name -> bytes;
-    ``channels``: name -> encoding; ``truncated``: the file ended inside a record (crash, copy cut short).
+    ``channels``: name -> encoding; ``truncated``: the file ended inside a record (crash, copy cut short),
+    or a record is damaged: everything before it is read, nothing after it.
+
+    Bounded memory: the constructor scans the file once (channels, metadata, attachments, the number of
+    good messages) and keeps no message; iterating reads the file again, one chunk at a time, so a
+    recording of hours needs no more memory than one chunk (256 KiB uncompressed by default).
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -184,47 +214,73 @@ class RecordingReader:
         self.channel_metadata: dict[str, dict[str, str]] = {}
         self.truncated = False
         self.error = ""
-        self._messages: list[tuple[str, int, bytes]] = []
-        self._read()
+        self._count = 0
+        self._scan()
 
-    def _read(self) -> None:
-        raw = self.path.read_bytes()
-        by_id: dict[int, str] = {}
-        reader = StreamReader(io.BytesIO(raw), validate_crcs=True)
+    def _records(self, note_errors: bool) -> Iterator[Any]:
+        """The file's records, in order, up to the first damaged or missing one."""
         try:
-            for rec in reader.records:
-                if isinstance(rec, Channel):
-                    by_id[rec.id] = rec.topic
-                    self.channels[rec.topic] = rec.message_encoding
-                    self.channel_metadata[rec.topic] = dict(rec.metadata)
-                elif isinstance(rec, Message):
-                    name = by_id.get(rec.channel_id)
-                    if name is not None:
-                        self._messages.append((name, rec.log_time, bytes(rec.data)))
-                elif isinstance(rec, Metadata):
-                    self.metadata_records[rec.name] = dict(rec.metadata)
-                    if rec.name == METADATA_NAME:
-                        self.metadata = dict(rec.metadata)
-                elif isinstance(rec, Attachment):
-                    self.attachments[rec.name] = bytes(rec.data)
-        except (McapError, EOFError, struct.error, ValueError, IndexError, KeyError) as e:
-            # a crash leaves a partial record (or chunk) at the end: keep everything before it
-            self.truncated = True
-            self.error = f"{type(e).__name__}: {e}"
-        except Exception as e:  # zstd / lz4 errors on a cut chunk, CRC mismatch: garbage must not crash us
-            self.truncated = True
-            self.error = f"{type(e).__name__}: {e}"
+            f = open(self.path, "rb")  # noqa: SIM115 (closed below; a generator may stop half-way)
+        except OSError as e:
+            if note_errors:
+                self.truncated = True
+                self.error = f"{type(e).__name__}: {e}"
+            return
+        try:
+            reader = StreamReader(f, validate_crcs=True)
+            yield from reader.records
+        except Exception as e:  # noqa: BLE001
+            # A crash leaves a partial record (or chunk) at the end; garbage gives McapError, EOFError,
+            # struct.error, zstd / lz4 errors, CRC mismatches: keep everything before it, never crash.
+            if note_errors:
+                self.truncated = True
+                self.error = f"{type(e).__name__}: {e}"
+        finally:
+            f.close()
+
+    def _scan(self) -> None:
+        known: set[int] = set()
+        for rec in self._records(note_errors=True):
+            if isinstance(rec, Channel):
+                known.add(rec.id)
+                self.channels[rec.topic] = rec.message_encoding
+                self.channel_metadata[rec.topic] = dict(rec.metadata)
+            elif isinstance(rec, Message):
+                self._count += rec.channel_id in known
+            elif isinstance(rec, Metadata):
+                self.metadata_records[rec.name] = dict(rec.metadata)
+                if rec.name == METADATA_NAME:
+                    self.metadata = dict(rec.metadata)
+            elif isinstance(rec, Attachment):
+                self.attachments[rec.name] = bytes(rec.data)
+
+    def _iter_messages(self, want: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        by_id: dict[int, str] = {}
+        seen = 0
+        for rec in self._records(note_errors=False):
+            if isinstance(rec, Channel):
+                by_id[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                name = by_id.get(rec.channel_id)
+                if name is None:
+                    continue
+                seen += 1
+                if seen > self._count:  # the file grew since the scan: stay consistent with len()
+                    return
+                if not want or name in want:
+                    yield (name, rec.log_time, bytes(rec.data))
 
     def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
-        return iter(self._messages)
+        return self._iter_messages(set())
 
     def __len__(self) -> int:
-        return len(self._messages)
+        """The number of messages (of channels declared before them)."""
+        return self._count
 
     def messages(self, *channels: str) -> Iterator[tuple[str, int, bytes]]:
-        """Records of the given channels (all when none given), in order."""
-        want = set(channels)
-        return (m for m in self._messages if not want or m[0] in want)
+        """Records of the given channels (all when none given), in order, read from the file as
+        the iterator advances."""
+        return self._iter_messages(set(channels))
 
     def json(self, channel: str) -> Iterator[tuple[int, Any]]:
         """(log_time_ns, object) of a json channel."""

@@ -27,13 +27,12 @@ a clear ``status``; the daemon goes on tracking.
 from __future__ import annotations
 
 import errno
-import os
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from drivers.recording import JSON, RecordingWriter
+from drivers.recording import RecordingWriter
 
 XM_CHANNEL = "xbus_master"
 XM_HOST_CHANNEL = "xbus_host"
@@ -150,8 +149,7 @@ class LiveRecorder:
         if w is None:
             return
         try:
-            # RecordingWriter has no public "pre-encoded" call; _write is what write_json ends in
-            w._write(w.channel(channel, JSON), t_ns, data, None)
+            w.write_encoded_json(channel, t_ns, data)
         except OSError as exc:
             self._fail(exc)
             return
@@ -175,9 +173,8 @@ class LiveRecorder:
         if w is None:
             return
         try:
-            w.flush()
-            w._file.flush()  # RecordingWriter.flush pushes its chunk; make sure the OS has it
-            size = os.fstat(w._file.fileno()).st_size
+            w.flush()  # closes the chunk and hands it to the OS: a crash now loses nothing before this
+            size = w.size_bytes
         except OSError as exc:
             self._fail(exc)
             return
@@ -245,7 +242,4 @@ class LiveRecorder:
         self._note_error(exc)
         w, self._writer = self._writer, None
         if w is not None:
-            try:
-                w._file.close()  # do not try to write the summary onto a full disk again
-            except OSError:
-                pass
+            w.abort()  # do not try to write the summary onto a full disk again
