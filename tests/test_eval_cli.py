@@ -125,11 +125,15 @@ def test_bad_arguments_exit_2(tmp_path, capsys, argv, words):
     assert not (tmp_path / "x" / "results.json").exists()
 
 
-def test_smooth_is_clear_when_unavailable(tmp_path, capsys):
-    if report.smoothing_available():
-        pytest.skip("the pipeline exposes smoothing")
-    rc = cli_main(["eval", "--scenarios", SCENARIO, "--smooth", "--out", str(tmp_path)])
-    assert rc == 2 and "not available yet" in capsys.readouterr().err
+def test_smoothed_evaluation_is_better_than_the_causal_one(tmp_path):
+    """RTS smoothing (offline) uses the future too: on the same run it must beat the causal filter."""
+    from tracker.evaluation.table import run_scenario
+
+    options = report.pipeline_options("tight", "paper")
+    causal = run_scenario(SCENARIO, 0, "paper", options)[0]
+    smoothed = run_scenario(SCENARIO, 0, "paper", options, smooth=True)[0]
+    assert smoothed.position_rms_mm < 0.7 * causal.position_rms_mm, (smoothed, causal)
+    assert smoothed.n_poses >= causal.n_poses - 1
 
 
 # ---- the pieces, on hand-made data ---------------------------------------------------------------------

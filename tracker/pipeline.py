@@ -193,6 +193,9 @@ class Pipeline:
         # (segment, index, q_global) of every usable fix, for evaluation (off in the daemon)
         self.keep_fixes = False
         self.fix_log: list[tuple[str, int, np.ndarray]] = []
+        # offline smoothing (tracker.smoothing) listens here: ("sample", seg, entry) for every logged
+        # sample, ("init"|"fix"|"pulse"|"xi", seg, index, data) for every accepted measurement
+        self.capture = None
 
     # ---- inputs --------------------------------------------------------------------------------------
     def feed(self, item) -> list[Pose]:
@@ -305,10 +308,11 @@ class Pipeline:
                     seg.filter.predict(f_s, w_s, f_mG, steps=seg_steps)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
-        seg.log.append(
-            _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
-                    copy.copy(seg.filter) if seg.filter is not None else None)
-        )
+        entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
+                        copy.copy(seg.filter) if seg.filter is not None else None)
+        seg.log.append(entry)
+        if self.capture is not None:
+            self.capture("sample", seg.name, entry, (self._q_gm, self._w_m))
         # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
         w_corr = w_s - seg.orientation.gyr_bias_radps
@@ -391,6 +395,8 @@ class Pipeline:
         if initialise or entry.snapshot is None:
             if initialise or seg.filter is None:
                 filt = FusionFilter(o.rate_hz, position_meas, entry.quat_xi, options=o.filter)
+                if self.capture is not None:
+                    self.capture("init", seg.name, entry.index, (position_meas, entry.quat_xi))
                 seg.last_update_index = entry.index
                 self._commit(seg, i, filt, {})
             return
@@ -406,6 +412,9 @@ class Pipeline:
         self._judged(seg, accepted, result.nis)
         if accepted:
             seg.last_update_index = entry.index
+            if self.capture is not None:
+                q_mag = R_gs_mag.as_quat(scalar_first=True)
+                self.capture("fix", seg.name, entry.index, (position_meas, q_mag, entry.quat_xi, cov_mag))
             self._commit(seg, i, filt, {})
 
     def _apply_tight(self, seg: _Segment, fields: list[PulseField]) -> None:
@@ -440,11 +449,7 @@ class Pipeline:
                 snapshots[j] = copy.copy(filt)
             accepted = bool(nis_values) and (not o.gate or joint_gate(nis_values, dofs))
             if accepted and o.xi_update:
-                xi = Rotation.from_quat(log[i].quat_xi, scalar_first=True).as_matrix()
-                z = Rotation.from_matrix(xi @ filt.R_global_sensor.T).as_rotvec()
-                H = np.zeros((3, N_CORE))
-                H[:, 6:9] = np.eye(3)
-                filt.update_linear(z, H, self._xi_cov())
+                apply_xi(filt, log[i].quat_xi, self._xi_cov())
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
             seg.stats.filter_errors += 1
@@ -459,6 +464,11 @@ class Pipeline:
         if accepted:
             seg.stats.fixes += 1
             seg.last_update_index = log[i].index
+            if self.capture is not None:
+                for f in usable:
+                    self.capture("pulse", seg.name, f.index, f)
+                if o.xi_update:
+                    self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             self._commit(seg, i, filt, snapshots)
 
     def _xi_cov(self) -> np.ndarray:
@@ -570,6 +580,16 @@ class Pipeline:
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}
+
+
+def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):
+    """Correct the filter's orientation with an MTx's own fused orientation Xi (an orientation-only
+    measurement: z = Log(Xi R^T) = dtheta + Xi's error, a global rotation vector)."""
+    xi = Rotation.from_quat(quat_xi_wxyz, scalar_first=True).as_matrix()
+    z = Rotation.from_matrix(xi @ filt.R_global_sensor.T).as_rotvec()
+    H = np.zeros((3, N_CORE))
+    H[:, 6:9] = np.eye(3)
+    return filt.update_linear(z, H, cov_xi)
 
 
 class _IndexView:

@@ -56,12 +56,16 @@ class InputDecoder:
         return []
 
 
-def run_records(records: Iterable[tuple[str, int, bytes]], pipeline: Pipeline) -> Iterator[Pose]:
-    """Feed (channel, log_time_ns, data) records through a fresh decoder into ``pipeline``."""
+def pipeline_inputs(records: Iterable[tuple[str, int, bytes]]) -> Iterator:
+    """(channel, log_time_ns, data) records -> pipeline inputs, through a fresh decoder."""
     decoder = InputDecoder()
     for channel, t_ns, data in records:
-        for item in decoder.feed(channel, data, t_ns):
-            yield from pipeline.feed(item)
+        yield from decoder.feed(channel, data, t_ns)
+
+
+def run_records(records: Iterable[tuple[str, int, bytes]], pipeline: Pipeline) -> Iterator[Pose]:
+    """Feed (channel, log_time_ns, data) records through a fresh decoder into ``pipeline``."""
+    return pipeline.run(pipeline_inputs(records))
 
 
 def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | None = None) -> Pipeline:

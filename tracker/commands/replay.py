@@ -12,7 +12,8 @@ from pathlib import Path
 from drivers.recording import RecordingReader
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS, method_options
-from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, run_records
+from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, pipeline_inputs, run_records
+from tracker.smoothing import smoothed_poses
 
 NAME = "replay"
 HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each"
@@ -23,16 +24,14 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, default=None, help="write the poses here (default: stdout)")
     p.add_argument("--method", choices=sorted(METHODS), default=None,
                    help="fusion method (default: the one the recording was made with, else the default)")
-    p.add_argument("--smooth", action="store_true", help="RTS-smoothed poses (offline)")
+    p.add_argument("--smooth", action="store_true",
+                   help="RTS-smoothed poses (offline: each pose sees about 6 s of the future)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
 def main(args) -> int:
     if not args.recording.is_file():
         print(f"tracker replay: {args.recording}: no such file", file=sys.stderr)
-        return 2
-    if args.smooth:
-        print("tracker replay: --smooth is not available yet (see issue 7)", file=sys.stderr)
         return 2
     try:
         reader = RecordingReader(args.recording)
@@ -47,7 +46,12 @@ def main(args) -> int:
     out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
     n = 0
     try:
-        for pose in run_records(reader.messages(*INPUT_CHANNELS), pipeline):
+        records = reader.messages(*INPUT_CHANNELS)
+        if args.smooth:
+            poses = smoothed_poses(pipeline_inputs(records), pipeline)
+        else:
+            poses = run_records(records, pipeline)
+        for pose in poses:
             out.write(encode_pose_json(pose) + b"\n")
             n += 1
             if show and n % 600 == 0:
@@ -65,3 +69,4 @@ def main(args) -> int:
         stats = {name: vars(s) | {"last_fix": None} for name, s in pipeline.segment_stats().items()}
         print(f"tracker replay: {n} poses from {pipeline.samples} samples; {stats}", file=sys.stderr)
     return 0
+

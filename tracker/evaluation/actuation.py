@@ -87,62 +87,13 @@ class CycleGate:
 
 def run_actuated(scenario: str, seed: int, profile: str, options, threshold_m: float,
                  max_interval_cycles: int | None = None) -> list:
-    """One run with adaptive actuation: RunResults (as table.run_scenario, with pulses_fired_fraction).
+    """One run with adaptive actuation: RunResults (as table.run_scenario, with pulses_fired_fraction)."""
+    from tracker.evaluation.table import run_scenario
 
-    The set-up and scoring mirror tracker.evaluation.table.run_scenario (which has no hook to filter
-    its inputs): same hemisphere and lever arm, same warm-up, same error definitions.
-    """
-    from tracker.evaluation.table import WARMUP_S, RunResult, _angle_error_deg, _rms, records_of
-    from tracker.pipeline import Pipeline
-    from tracker.replay import InputDecoder
-    from tracker.simulation.generate import generate
-
-    res = generate(scenario, seed=seed, profile=profile, keep_internal=False)
-    names = res.imu_names
-    segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != names[0]}
-    first = next(iter(segments.values()))
-    q0 = res.relative_position_source_m(first)[0]
-    options = replace(
-        options,
-        source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-        magnetic=replace(options.magnetic, hemisphere=tuple(float(v) for v in q0 / np.linalg.norm(q0))),
-    )
-    pipeline = Pipeline(res.dids[0], segments, options)
-    pipeline.keep_fixes = True
     policy = AdaptiveActuation(threshold_m, max_interval_cycles=max_interval_cycles)
     gate = CycleGate(policy)
-    decoder = InputDecoder()
-    poses = []
-    for channel, t_ns, data in records_of(res):
-        for item in decoder.feed(channel, data, t_ns):
-            if gate.admit(item):
-                out = pipeline.feed(item)
-                gate.observe(out)
-                poses += out
-    k0 = int(res.index[0])
-    warm = int(WARMUP_S * res.rate_hz)
-    results = []
-    for name in segments.values():
-        P = [p for p in poses if p.segment == name and p.index - k0 >= warm]
-        ks = np.array([p.index for p in P], dtype=int) - k0
-        e_pos = np.linalg.norm(np.array([p.position_m for p in P]).reshape(-1, 3)
-                               - res.relative_position_m(name)[ks], axis=1) * 1e3
-        e_pos_M = np.linalg.norm(np.array([p.position_source_m for p in P]).reshape(-1, 3)
-                                 - res.relative_position_source_m(name)[ks], axis=1) * 1e3
-        e_ori = _angle_error_deg([p.quat_global_sensor for p in P], res.truth[name].rotation[ks])
-        e_src = _angle_error_deg([p.quat_global_source for p in P], res.truth["source"].rotation[ks])
-        fixes = [(i, q) for seg, i, q in pipeline.fix_log if seg == name and i - k0 >= warm]
-        e_mag = np.array([np.linalg.norm(q - res.relative_position_m(name)[i - k0]) * 1e3 for i, q in fixes])
-        stats = pipeline.segment_stats().get(name)
-        results.append(RunResult(
-            scenario=scenario, seed=seed, segment=name, n_poses=len(P),
-            position_rms_mm=_rms(e_pos), position_sd_mm=float(np.std(e_pos)) if len(P) else math.nan,
-            orientation_rms_deg=_rms(e_ori), orientation_sd_deg=float(np.std(e_ori)) if len(P) else math.nan,
-            position_source_frame_rms_mm=_rms(e_pos_M), source_orientation_rms_deg=_rms(e_src),
-            magnetic_only_position_rms_mm=_rms(e_mag), fixes=stats.fixes if stats else 0,
-            pulses_fired_fraction=policy.fired_fraction,
-        ))
-    return results
+    results = run_scenario(scenario, seed, profile, options, gate=gate)
+    return [replace(r, pulses_fired_fraction=policy.fired_fraction) for r in results]
 
 
 @dataclass(frozen=True)

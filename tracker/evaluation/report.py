@@ -76,25 +76,12 @@ def resolve_methods(spec: str | None) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def smoothing_available() -> bool:
-    """Whether the pipeline exposes RTS smoothing (a boolean ``smooth`` field of PipelineOptions)."""
-    from tracker.pipeline import PipelineOptions
-
-    return any(f.name == "smooth" for f in dataclasses.fields(PipelineOptions))
-
-
-def pipeline_options(method: str, profile: str, smooth: bool = False):
+def pipeline_options(method: str, profile: str):
     """The PipelineOptions of a job: the named method, configured for the profile's sensors."""
     from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
 
-    options = options_for_profile(method_options(method), profile)
-    if smooth:
-        if not smoothing_available():
-            raise EvalError("--smooth: not available yet (tracker.pipeline does not expose RTS smoothing: "
-                            "PipelineOptions has no 'smooth' field)")
-        options = dataclasses.replace(options, smooth=True)
-    return options
+    return options_for_profile(method_options(method), profile)
 
 
 # ---- jobs --------------------------------------------------------------------------------------------
@@ -119,8 +106,8 @@ def run_job(job: Job) -> dict:
     from tracker.evaluation.table import run_scenario
 
     t0 = time.perf_counter()  # the job's wall time, reported; never enters the pipeline
-    results = run_scenario(job.scenario, job.seed, job.profile, pipeline_options(job.method, job.profile,
-                           job.smooth), keep_series=job.keep_series)
+    results = run_scenario(job.scenario, job.seed, job.profile, pipeline_options(job.method, job.profile),
+                           keep_series=job.keep_series, smooth=job.smooth)
     wall_s = time.perf_counter() - t0
     return {"job": dataclasses.asdict(job), "wall_s": wall_s, "segments": [_plain_result(r) for r in results]}
 
@@ -483,7 +470,7 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
     if profile not in PROFILES:
         raise EvalError(f"--profile must be one of {', '.join(PROFILES)}, got {profile!r}")
     library = scenario_table()
-    options = {m: pipeline_options(m, profile, smooth) for m in methods}  # validates --smooth early
+    options = {m: pipeline_options(m, profile) for m in methods}
     if figures:
         _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -21,9 +21,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tracker.pipeline import Pipeline, PipelineOptions
-from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, run_records
+from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
+from tracker.smoothing import SmoothedRun
 
 WARMUP_S = 2.0  # the first fix initialises the filter; its first cycles are not the steady state
 
@@ -82,7 +83,13 @@ def _rms(x: np.ndarray) -> float:
 
 
 def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOptions,
-                 keep_series: bool = False) -> list[RunResult]:
+                 keep_series: bool = False, smooth: bool = False, gate=None) -> list[RunResult]:
+    """One repetition of a scenario through the whole byte path, scored against its truth.
+
+    ``smooth``: score the RTS-smoothed poses (tracker.smoothing) instead of the causal ones.
+    ``gate``: an object with ``admit(item) -> bool`` and ``observe(poses)`` between the decoder and
+    the pipeline (the adaptive-actuation emulation withholds a skipped cycle's pulse events).
+    """
     res = generate(scenario, seed=seed, profile=profile, keep_internal=False)
     names = res.imu_names
     source_name = names[0]
@@ -94,7 +101,17 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     )
     pipeline = Pipeline(res.dids[0], segments, options)
     pipeline.keep_fixes = True
-    poses = list(run_records(records_of(res), pipeline))
+    smoother = SmoothedRun(pipeline) if smooth else None
+    poses = []
+    for item in pipeline_inputs(records_of(res)):
+        if gate is not None and not gate.admit(item):
+            continue
+        out = smoother.feed(item) if smoother is not None else pipeline.feed(item)
+        if gate is not None:
+            gate.observe(out)
+        poses += out
+    if smoother is not None:
+        poses += smoother.finish()
     k0 = int(res.index[0])
     out = []
     for name in segments.values():

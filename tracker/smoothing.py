@@ -1,0 +1,196 @@
+"""Offline RTS smoothing of a pipeline run (`tracker replay --smooth`, `tracker eval --smooth`).
+
+Two passes, streamed. Pass 1 is the causal pipeline itself; it reports (``Pipeline.capture``) every
+logged sample's inputs and every measurement it accepted, with the sample it refers to. Pass 2 runs,
+``horizon`` samples behind pass 1 (by then no late measurement can still refer to a sample), a fresh
+filter per segment in strict time order (each measurement applied exactly at its sample: offline there
+is no latency), storing its steps; a ChunkedSmoother (tracker.fusion.smoother) takes the finished steps
+and gives the smoothed states ``lag`` steps later. Memory stays bounded: the horizon, the smoother's
+window and lag, and nothing else, whatever the recording's length.
+
+Pass 2 applies the same measurements with the same functions as pass 1, so it reproduces the causal
+estimate wherever no late measurement was involved; the smoothed poses carry PoseFlags.SMOOTHED.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord
+from tracker.fusion.smoother import ChunkedSmoother, SmoothedStep
+from tracker.fusion.tight import apply_pulse, pulse_current_a
+from tracker.pipeline import Pipeline, apply_xi
+from tracker.pose import Pose, PoseFlags
+
+WINDOW_S = 2.0  # smoother chunk (s)
+LAG_S = 6.0  # future each smoothed step sees at least (s): the bias states remember for seconds
+
+
+@dataclass
+class _Sample:
+    index: int
+    steps: int
+    f_sensor: np.ndarray
+    w_sensor: np.ndarray
+    f_source_G: np.ndarray
+    R_global_source: np.ndarray
+    quat_xi: np.ndarray
+    quat_global_source: np.ndarray
+    w_source: np.ndarray
+
+
+@dataclass
+class _Segment:
+    samples: deque = field(default_factory=deque)  # pass 1 -> pass 2
+    measurements: deque = field(default_factory=deque)  # (kind, index, data), in acceptance order
+    filt: FusionFilter | None = None
+    smoother: ChunkedSmoother | None = None
+    at_step: dict = field(default_factory=dict)  # filter step -> the sample it belongs to
+    last_index: int | None = None
+
+
+class SmoothedRun:
+    """Feed pipeline inputs; get smoothed poses (in time order per segment) as they become final."""
+
+    def __init__(self, pipeline: Pipeline, window_s: float = WINDOW_S, lag_s: float = LAG_S) -> None:
+        self.pipeline = pipeline
+        o = pipeline.options
+        self.rate_hz = o.rate_hz
+        self.horizon = int(o.history_s * o.rate_hz) + 2
+        self.window = max(1, int(window_s * o.rate_hz))
+        self.lag = max(0, int(lag_s * o.rate_hz))
+        self.filter_options = replace(o.filter, store_history=True, history_max_steps=10**9)
+        self._r_lever = np.asarray(o.source_imu_offset_m, dtype=float)
+        self._segments: dict[str, _Segment] = {}
+        pipeline.capture = self._capture
+
+    def _capture(self, kind: str, name: str, a, b) -> None:
+        seg = self._segments.setdefault(name, _Segment())
+        if kind == "sample":
+            e = a
+            q_gm, w_m = b
+            seg.samples.append(_Sample(e.index, e.steps, e.f_sensor, e.w_sensor, e.f_source_G,
+                                       e.R_global_source, e.quat_xi, q_gm, w_m))
+        else:
+            seg.measurements.append((kind, int(a), b))
+
+    def feed(self, item) -> list[Pose]:
+        self.pipeline.feed(item)
+        last = self.pipeline.last_index
+        if last is None:
+            return []
+        return self._run_until(last - self.horizon)
+
+    def run(self, items: Iterable) -> Iterator[Pose]:
+        for item in items:
+            yield from self.feed(item)
+        yield from self.finish()
+
+    def finish(self) -> list[Pose]:
+        out = self._run_until(None)
+        for name, seg in self._segments.items():
+            if seg.smoother is not None:
+                out += self._poses(name, seg, seg.smoother.flush())
+                seg.smoother = None
+        return out
+
+    # ---- pass 2 ------------------------------------------------------------------------------------
+    def _run_until(self, index: int | None) -> list[Pose]:
+        out: list[Pose] = []
+        for name, seg in self._segments.items():
+            while seg.samples and (index is None or seg.samples[0].index <= index):
+                out += self._step(name, seg, seg.samples.popleft())
+        return out
+
+    def _step(self, name: str, seg: _Segment, s: _Sample) -> list[Pose]:
+        out: list[Pose] = []
+        # measurements that referred to the previous sample (their index lies before this one)
+        self._apply(seg, lambda i: i < s.index)
+        init = next((m for m in seg.measurements if m[0] == "init" and m[1] == s.index), None)
+        if init is not None:
+            seg.measurements.remove(init)
+            if seg.smoother is not None:  # the causal filter restarted: so does the smoothing
+                out += self._poses(name, seg, self._drain(seg, final=True))
+                out += self._poses(name, seg, seg.smoother.flush())
+            position, quat_xi = init[2]
+            seg.filt = FusionFilter(self.rate_hz, position, quat_xi, options=self.filter_options)
+            seg.smoother = ChunkedSmoother(self.window, self.lag)
+            seg.at_step = {}
+        elif seg.filt is not None:
+            try:
+                seg.filt.predict(s.f_sensor, s.w_sensor, s.f_source_G, steps=s.steps)
+            except FilterInputError:
+                pass
+        if seg.filt is None:
+            return out
+        seg.at_step[seg.filt.step] = s
+        self._apply(seg, lambda i: i <= s.index)
+        seg.last_index = s.index
+        out += self._poses(name, seg, self._drain(seg))
+        return out
+
+    def _apply(self, seg: _Segment, due) -> None:
+        o = self.pipeline.options
+        keep = deque()
+        while seg.measurements:
+            m = seg.measurements.popleft()
+            kind, index, data = m
+            if kind == "init" or not due(index) or seg.filt is None:
+                keep.append(m)
+                continue
+            s = seg.at_step.get(seg.filt.step)
+            try:
+                if kind == "fix":
+                    position, q_mag, q_xi, cov_mag = data
+                    seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=self.pipeline._xi_cov())
+                elif kind == "pulse" and s is not None:
+                    apply_pulse(seg.filt, data, s.R_global_source, self._r_lever, self.pipeline.coils,
+                                pulse_current_a(data, o.magnetic), o.tight)
+                elif kind == "xi":
+                    apply_xi(seg.filt, data, self.pipeline._xi_cov())
+            except FilterInputError:
+                pass
+        seg.measurements = keep
+
+    def _drain(self, seg: _Segment, final: bool = False) -> list[SmoothedStep]:
+        """Hand the filter's finished steps (all but the current one) to the smoother."""
+        hist = seg.filt._history  # noqa: SLF001 - the filter's own ring, drained as it fills
+        out: list[SmoothedStep] = []
+        while hist and (final or len(hist) > 1):
+            out += seg.smoother.push(StepRecord(*hist.popleft()))
+        return out
+
+    def _poses(self, name: str, seg: _Segment, steps: list[SmoothedStep]) -> list[Pose]:
+        out = []
+        for st in steps:
+            s = seg.at_step.pop(st.step, None)
+            if s is None:
+                continue  # a step bridging a gap: no sample of its own
+            R_gm = s.R_global_source
+            lever_G = R_gm @ self._r_lever
+            n = st.nominal
+            p = n.position_m + lever_G
+            v = n.velocity_mps + np.cross(R_gm @ s.w_source, lever_G)
+            q = _quat_wxyz(n.R_global_sensor)
+            out.append(Pose(
+                segment=name, index=s.index, time_s=s.index / self.rate_hz, position_m=p,
+                position_source_m=R_gm.T @ p, velocity_mps=v, quat_global_sensor=q,
+                quat_global_source=np.asarray(s.quat_global_source, dtype=float).copy(),
+                covariance=st.pose_covariance, flags=PoseFlags.SMOOTHED,
+            ))
+        return out
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat(scalar_first=True)
+
+
+def smoothed_poses(items: Iterable, pipeline: Pipeline, **kw) -> Iterator[Pose]:
+    """All smoothed poses of a run of pipeline inputs (see the module docstring)."""
+    return SmoothedRun(pipeline, **kw).run(items)
