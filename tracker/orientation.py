@@ -49,6 +49,12 @@ class OrientationOptions:
     rest_bias_estimation: bool = True  # gyroscope bias estimated at rest
     motion_bias_estimation: bool = True  # ... and during motion
     vqf_params: dict[str, float | bool] = field(default_factory=dict)  # any further VQF parameter by name
+    # Static start: if the MTx was still for the first static_init_s (per-axis gyro std below
+    # static_max_std_radps), its mean rate is its bias, handed to VQF. Why: VQF's own rest detection
+    # misses an MTx whose bias exceeds a couple of deg/s, and an unestimated bias b leaves a tilt error
+    # of about b * tau_acc (2 deg/s * 3 s = 6 deg) and a heading drift. 0 disables it.
+    static_init_s: float = 1.0
+    static_max_std_radps: float = 0.03
 
     def validate(self) -> None:
         if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
@@ -135,6 +141,18 @@ def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
     return (idx - last_invalid) > holdoff
 
 
+def static_bias_radps(gyr: np.ndarray, options: OrientationOptions) -> np.ndarray | None:
+    """The gyro bias from a still start (rows of rad/s), or None if the MTx moved or rows are missing."""
+    g = np.asarray(gyr, dtype=float)
+    if len(g) < 2 or not np.isfinite(g).all() or (g.std(axis=0) > options.static_max_std_radps).any():
+        return None
+    return g.mean(axis=0)
+
+
+def _static_samples(rate_hz: float, options: OrientationOptions) -> int:
+    return int(round(options.static_init_s * rate_hz))
+
+
 def _check_rows(name: str, arr: np.ndarray, n: int | None) -> np.ndarray:
     a = np.ascontiguousarray(arr, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 3 or (n is not None and a.shape[0] != n):
@@ -167,7 +185,13 @@ def estimate(
         if bad.any():
             raise ValueError(f"orientation.estimate: {name} row {int(np.argmax(bad))} is not finite")
     vqf = _make_vqf(rate_hz, options)
+    k = _static_samples(rate_hz, options)
     if mag is None:
+        if 0 < k < n:
+            first = vqf.updateBatch(gyr_a[:k], acc_a[:k])["quat6D"]
+            _apply_static_bias(vqf, gyr_a[:k], options)
+            rest = vqf.updateBatch(gyr_a[k:], acc_a[k:])["quat6D"]
+            return quat_global_from_enu(np.concatenate([first, rest]))
         return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a)["quat6D"])
     mag_a = _check_rows("mag", mag, n).copy()
     use = np.isfinite(mag_a).all(axis=1)
@@ -177,7 +201,22 @@ def estimate(
             raise ValueError(f"orientation.estimate: mag_valid must have shape ({n},), got {valid.shape}")
         use &= usable_mag_mask(valid, holdoff_samples(rate_hz, options.mag_holdoff_s))
     mag_a[~use] = 0.0  # VQF's own "no magnetometer sample" marker
+    if 0 < k < n:
+        first = vqf.updateBatch(gyr_a[:k], acc_a[:k], mag_a[:k])["quat9D"]
+        _apply_static_bias(vqf, gyr_a[:k], options)
+        rest = vqf.updateBatch(gyr_a[k:], acc_a[k:], mag_a[k:])["quat9D"]
+        return quat_global_from_enu(np.concatenate([first, rest]))
     return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a, mag_a)["quat9D"])
+
+
+def _apply_static_bias(vqf: VQF, gyr_start: np.ndarray, options: OrientationOptions) -> bool:
+    bias = static_bias_radps(gyr_start, options)
+    if bias is None:
+        return False
+    # sigma: the mean of n samples of the MTx's ~0.011 rad/s noise, floored at 0.05 deg/s
+    sigma = max(float(gyr_start.std(axis=0).max()) / np.sqrt(len(gyr_start)), math.radians(0.05))
+    vqf.setBiasEstimate(np.ascontiguousarray(bias), sigma)
+    return True
 
 
 class OrientationEstimator:
@@ -195,6 +234,8 @@ class OrientationEstimator:
         self._since_invalid = self._holdoff + 1  # samples since the last coil-on sample
         self._mag_used = False
         self._zero = np.zeros(3)
+        self._static_n = _static_samples(self.rate_hz, self.options)
+        self._static_gyr: list[np.ndarray] | None = [] if self._static_n > 0 else None
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
@@ -221,6 +262,11 @@ class OrientationEstimator:
             use = self._since_invalid > self._holdoff and bool(np.isfinite(m).all())
         self._mag_used = use
         self._vqf.update(g, a, m if use else self._zero)
+        if self._static_gyr is not None:
+            self._static_gyr.append(g.copy())
+            if len(self._static_gyr) == self._static_n:
+                _apply_static_bias(self._vqf, np.array(self._static_gyr), self.options)
+                self._static_gyr = None
         return self.quat_global_sensor
 
     @property

@@ -47,13 +47,11 @@ from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solv
 from tracker.orientation import OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
 
-# VQF tuned for the MTx on the body (measured with /tmp-free `tracker eval`, see README): the MTx's gyro
-# bias (about 1 deg/s per axis, 1.7 deg/s in norm) exceeds VQF's 2 deg/s rest threshold half of the
-# time, so rest is never detected and the heading drifts; a wider rest threshold and a larger initial
-# bias uncertainty with a shorter forgetting time let VQF learn the bias in the first seconds.
-TRACKER_ORIENTATION = OrientationOptions(
-    vqf_params={"restThGyr": 5.0, "biasSigmaInit": 3.0, "biasForgettingTime": 20.0}
-)
+# VQF with its own defaults plus the static start (OrientationOptions.static_init_s): the MTx's gyro
+# bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated
+# bias tilts the source by several degrees (measured: source orientation RMS 4.1 deg -> 1.3 deg over
+# 15 simulated runs; /tmp-free reproduction: tracker eval, source_orientation_rms_deg).
+TRACKER_ORIENTATION = OrientationOptions()
 
 FixTime = Literal["end", "middle"]
 Coupling = Literal["loose", "tight"]
