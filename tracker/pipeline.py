@@ -78,6 +78,11 @@ class PipelineOptions:
     # measurement at its own sample (issue 7), the fix only initialises.
     coupling: Coupling = "loose"
     gate: bool = False  # joint chi-square gate (99 %) on each cycle's update(s); the paper has none
+    # The gate sees NIS / gate_nis_scale: in fast movement the filter's NIS runs 2-3 times its nominal
+    # chi-square (motion within a 60 ms pulse, the magnetometer-lag model), and a gate at the nominal
+    # level then rejects clean cycles until the filter diverges (t1_walking: 24 of 40 cycles rejected,
+    # 338 mm RMS; with the scale: 0 rejected). Metal near a sensor gives NIS in the thousands.
+    gate_nis_scale: float = 3.0
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -406,7 +411,7 @@ class Pipeline:
         except FilterInputError:
             seg.stats.filter_errors += 1
             return
-        accepted = result.accepted and (not o.gate or result.nis <= chi2_gate(result.dof))
+        accepted = result.accepted and (not o.gate or result.nis / o.gate_nis_scale <= chi2_gate(result.dof))
         self._judged(seg, accepted, result.nis)
         if accepted:
             seg.last_update_index = entry.index
@@ -445,7 +450,8 @@ class Pipeline:
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
-            accepted = bool(nis_values) and (not o.gate or joint_gate(nis_values, dofs))
+            accepted = bool(nis_values) and (
+                not o.gate or joint_gate([v / o.gate_nis_scale for v in nis_values], dofs))
             if accepted and o.xi_update:
                 apply_xi(filt, log[i].quat_xi, self._xi_cov())
                 snapshots[i] = copy.copy(filt)
