@@ -1,0 +1,88 @@
+"""Shared by tests/test_faults_*.py: an in-process daemon (tracker.service.Service) on the simulated
+XM and coil board (ptys, the real drivers), zenoh on a free port, and helpers to wait for conditions."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from tracker.bench.daemon import SEGMENT_DIDS, SEGMENT_NAMES, free_port
+from tracker.config import Config, DeviceId, load_config
+from tracker.service import Service
+
+
+def sim_config(tmp_path: Path, n_segments: int = 1, text: str = "") -> Config:
+    """The embedded default (simulated devices) with zenoh on a free port; ``n_segments`` > 1 uses the
+    rig's built-in ``walk`` scenario with that many remote MTx (as tracker.bench.daemon does)."""
+    f = tmp_path / "faults.toml"
+    f.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[logging]\nlevel = "warning"\n' + text)
+    cfg = load_config(f)
+    if n_segments > 1:
+        devices = dataclasses.replace(
+            cfg.devices,
+            expected_mtx=n_segments + 1,
+            segments={DeviceId(d): n for d, n in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments],
+                                                      strict=True)},
+        )
+        cfg = dataclasses.replace(cfg, devices=devices,
+                                  simulation=dataclasses.replace(cfg.simulation, scenario="walk"))
+    return cfg
+
+
+class Timed:
+    """Every pose the service publishes, with the monotonic time it was handed to zenoh."""
+
+    def __init__(self) -> None:
+        self.poses: list = []
+        self.times: list[float] = []
+
+    def __call__(self, pose) -> None:
+        self.poses.append(pose)
+        self.times.append(time.monotonic())
+
+    def segment(self, name: str) -> list:
+        return [p for p in self.poses if p.segment == name]
+
+
+async def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
+    """Poll ``predicate`` every 10 ms; the monotonic time it became true. AssertionError on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        await asyncio.sleep(0.01)
+    return time.monotonic()
+
+
+async def started(svc: Service, timeout_s: float = 20.0) -> asyncio.Task:
+    """Start ``svc.run()`` and wait until poses flow."""
+    task = asyncio.get_running_loop().create_task(svc.run())
+    try:
+        await wait_for(lambda: svc.counters.poses > 0 or task.done(), timeout_s, "the first pose")
+    except AssertionError:
+        task.cancel()
+        raise
+    if task.done():
+        raise AssertionError(f"the service ended early with {task.result()}")
+    return task
+
+
+async def stop(svc: Service, task: asyncio.Task) -> int:
+    svc.request_stop("test")
+    return await asyncio.wait_for(task, 10.0)
+
+
+def open_fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")

@@ -1,0 +1,345 @@
+"""Faults of the Xbus Master and its stream, injected into the simulated XM on a pty, against the
+in-process daemon (tracker.service.Service with the real drivers, decoder, pipeline and zenoh):
+the link unplugged and back (20 times, no leak), damaged bytes at 1 %, dropped / duplicated samples
+and a counter wrap, an MTx falling off the bus. And the pipeline itself across gaps."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+from faults_support import Timed, open_fds, sim_config, started, stop, wait_for
+
+from drivers.samples import BusSample
+from tracker.pose import PoseFlags
+from tracker.service import Service
+
+
+# ---------------------------------------------------------------------------------------------------
+# the link goes and comes back
+# ---------------------------------------------------------------------------------------------------
+def test_xm_link_lost_and_back_publishes_again_within_3_s_and_shows_the_gap(tmp_path):
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) >= 150, 10, "150 poses")
+        last = out.poses[-1].index
+        svc.rig.xm.disconnect(reconnect_after_s=0.5)
+        t_back = time.monotonic() + 0.5
+        await wait_for(lambda: svc.devices["xm"].state != "streaming", 3, "the XM lost")
+        during = svc.status()
+        t_first = await wait_for(lambda: out.poses[-1].index > last + 5, 10, "poses again")
+        n_before = next(i for i, p in enumerate(out.poses) if p.index > last + 1)
+        await asyncio.sleep(1.2)  # a status period
+        after = svc.status()
+        return await stop(svc, task), during, after, t_back, t_first, n_before
+
+    rc, during, after, t_back, t_first, n_first = asyncio.run(main())
+    assert rc == 0
+    # publishing again within 3 s of the link coming back (re-open with back-off, full start-up)
+    first_time = out.times[n_first]
+    assert first_time - t_back < 3.0, first_time - t_back
+    assert t_first >= first_time
+    # the gap shows in the pose quality ...
+    first = out.poses[n_first]
+    assert first.flags & PoseFlags.GAP
+    assert first.index - out.poses[n_first - 1].index > 30  # the index ran on through the outage
+    # ... and in the status: during the outage the XM is not streaming and the service is degraded
+    assert during.devices["xm"] in ("lost", "down", "opening", "configuring")
+    assert during.state == "degraded"
+    assert any(f.startswith("xm:") for f in during.faults)
+    assert after.devices["xm"] == "streaming" and after.state == "streaming"
+    assert after.counters["xm_reconnects"] >= 1 and after.counters["gap_samples"] > 30
+    assert after.counters["pipeline_errors"] == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="found by this test (tracker/service.py): (1) _xm_loop resets the back-off only when "
+    "_xm_session returns, but a lost link ends it with an exception, so after 5 unplugs every reconnect "
+    "waits 5 s (the outage then exceeds max_gap_samples and the segment needs a new fix); (2) after an "
+    "XM restart whose counter starts again (re-anchored by the decoder, first samples dropped), "
+    "_arming_loop waits on _xm_cond for _run_sample, which _on_sample sets without notifying: the "
+    "coils are never re-armed, no fix, no pose. Remove this mark once fixed.",
+)
+def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path):
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+    marks = []
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) >= 100, 10, "100 poses")
+        for cycle in range(20):
+            last = out.poses[-1].index
+            svc.rig.xm.disconnect(reconnect_after_s=0.1)
+            # publishing again within 3 s of the link coming back, every time
+            await wait_for(lambda: out.poses[-1].index > last + 20, 3.5, f"poses after cycle {cycle}")  # noqa: B023
+            if cycle in (3, 19):
+                await asyncio.sleep(0.3)  # let the reconnect's leftovers finish
+                marks.append((open_fds(), len(asyncio.all_tasks()), tracemalloc.get_traced_memory()[0]))
+        return await stop(svc, task)
+
+    tracemalloc.start()
+    try:
+        rc = asyncio.run(main())
+    finally:
+        tracemalloc.stop()
+    assert rc == 0
+    (fd3, tasks3, mem3), (fd19, tasks19, mem19) = marks
+    assert fd19 <= fd3, (fd3, fd19)
+    assert tasks19 <= tasks3, (tasks3, tasks19)
+    # 16 cycles in between: the pipeline's bounded logs and zenoh's buffers are warm by cycle 3
+    assert mem19 - mem3 < 3e6, (mem3, mem19)
+    assert svc.devices["xm"].reconnects >= 20
+
+
+# ---------------------------------------------------------------------------------------------------
+# damaged bytes
+# ---------------------------------------------------------------------------------------------------
+class Mangler:
+    """Damages MTData frames on their way into the pty (seeded): a flipped byte (checksum fails), a
+    wrong length byte, a truncated frame, garbage in front. Notes the counter of every intact frame."""
+
+    def __init__(self, emit, p_frame: float, seed: int = 1):
+        self.emit, self.p, self.rng = emit, p_frame, random.Random(seed)
+        self.intact: list[int] = []
+        self.damaged: list[int] = []
+        self.bytes_total = 0
+        self.bytes_damaged = 0
+
+    def __call__(self, data: bytes) -> None:
+        if not (len(data) > 20 and data[0] == 0xFA and data[2] == 0x32):
+            return self.emit(data)  # acks, replies: the start-up must work
+        counter = int.from_bytes(data[4:6], "big")
+        self.bytes_total += len(data)
+        if self.rng.random() >= self.p:
+            self.intact.append(counter)
+            return self.emit(data)
+        b = bytearray(data)
+        kind = self.rng.randrange(4)
+        if kind == 0:  # corrupted byte in the data: checksum failure
+            i = self.rng.randrange(6, len(b) - 1)
+            b[i] ^= 0x5A
+            self.bytes_damaged += 1
+        elif kind == 1:  # wrong length
+            b[3] = (b[3] + self.rng.choice((-9, -1, 1, 40))) & 0xFF
+            self.bytes_damaged += 1
+        elif kind == 2:  # truncated (the rest never sent)
+            cut = self.rng.randrange(1, len(b) - 1)
+            self.bytes_damaged += len(b) - cut
+            b = b[:cut]
+        else:  # garbage in front of an intact frame
+            junk = bytes(self.rng.randrange(256) for _ in range(8))
+            self.bytes_damaged += len(junk)
+            self.bytes_total += len(junk)
+            self.intact.append(counter)
+            return self.emit(junk + data)
+        self.damaged.append(counter)
+        return self.emit(bytes(b))
+
+
+def test_damaged_bytes_at_1_percent_every_intact_frame_used_counters_in_status(tmp_path):
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+    seen: list[int] = []
+    real_on_sample = svc._on_sample
+
+    def on_sample(s: BusSample) -> None:
+        seen.append(s.counter)
+        real_on_sample(s)
+
+    svc._on_sample = on_sample
+
+    async def main():
+        task = await started(svc)
+        m = Mangler(svc.rig.xm._emit, p_frame=0.05)
+        svc.rig.xm._emit = m
+        n0 = len(seen)
+        await asyncio.sleep(4.0)
+        svc.rig.xm._emit = m.emit
+        await asyncio.sleep(0.3)
+        st = svc.status()
+        return await stop(svc, task), m, n0, st
+
+    rc, m, n0, st = asyncio.run(main())
+    assert rc == 0
+    frac = m.bytes_damaged / m.bytes_total
+    assert 0.004 < frac < 0.03, frac  # about 1 % of the bytes
+    assert len(m.damaged) > 10
+    decoded = set(seen[n0:])
+    missing = sorted(set(m.intact) - decoded)
+    assert not missing, f"intact frames not used: {missing[:10]} of {len(m.intact)}"
+    assert not decoded & (set(m.damaged) - set(m.intact))  # a damaged frame never became a sample
+    c = st.counters
+    assert c["checksum_failures"] > 0 and c["bytes_skipped"] > 0
+    assert c["gap_samples"] >= len(m.damaged) - 2
+    assert c["pipeline_errors"] == 0 and st.devices["xm"] == "streaming"
+    assert out.poses[-1].index - out.poses[0].index > 450  # poses went on throughout
+
+
+# ---------------------------------------------------------------------------------------------------
+# dropped and duplicated samples, a counter wrap
+# ---------------------------------------------------------------------------------------------------
+DROP_RUNS = {1: 60, 2: 120, 5: 200, 17: 300, 50: 420}  # gap length -> k (samples after the start)
+WRAP_AT_K = 360  # the 16-bit counter wraps 3 s into the stream
+
+
+def test_dropped_and_duplicated_samples_and_a_counter_wrap_in_the_daemon(tmp_path):
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+    pairs: list[tuple[int, int]] = []
+    real_on_sample = svc._on_sample
+
+    def on_sample(s: BusSample) -> None:
+        pairs.append((s.index, s.counter))
+        real_on_sample(s)
+
+    svc._on_sample = on_sample
+    counter0 = 65536 - WRAP_AT_K
+    drops = {counter0 + k + i for g, k in DROP_RUNS.items() for i in range(g)}
+    dup = counter0 + 250
+
+    async def main():
+        task = asyncio.get_running_loop().create_task(svc.run())
+        await wait_for(lambda: svc.rig is not None, 10, "the rig")
+        svc.rig.xm.counter0 = counter0  # before the driver sends GoToMeasurement
+        svc.rig.xm.faults.drop = drops
+        svc.rig.xm.faults.duplicate = {dup}
+        await wait_for(lambda: len(pairs) > 560, 20, "samples past the last gap")
+        st = svc.status()
+        return await stop(svc, task), st
+
+    rc, st = asyncio.run(main())
+    assert rc == 0
+    idx = np.array([i for i, _ in pairs])
+    counters = np.array([c for _, c in pairs])
+    assert np.all(np.diff(idx) > 0)  # never backwards, the duplicate dropped
+    steps = np.diff(idx)
+    assert sorted(steps[steps > 1] - 1) == sorted(DROP_RUNS)  # each gap exactly as long as dropped
+    wrap = int(np.flatnonzero(np.diff(counters.astype(int)) < 0)[0])
+    assert counters[wrap] == 65535 and counters[wrap + 1] == 0 and idx[wrap + 1] - idx[wrap] == 1
+    c = st.counters
+    assert c["gap_samples"] == sum(DROP_RUNS) and c["gap_events"] == len(DROP_RUNS)
+    assert c["duplicates"] == 1 and c["pipeline_errors"] == 0
+    # the poses: strictly forward, flagged GAP after each gap
+    seg = out.segment("upper_arm")
+    pidx = np.array([p.index for p in seg])
+    assert np.all(np.diff(pidx) > 0)
+    for i in np.flatnonzero(np.diff(pidx) > 1):
+        assert seg[i + 1].flags & PoseFlags.GAP
+
+
+@pytest.mark.parametrize("method", ["paper", "tight"])
+def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwards(method, monkeypatch):
+    """Sample removal (gaps of 1..50), duplicates and a stale sample, fed to the pipeline: the filter's
+    step count follows the sample index exactly (index - step constant), predict is called with the
+    gap + 1 steps, and a duplicate or older sample changes nothing."""
+    from tracker.bench.pipeline import make_pipeline, simulated_records
+    from tracker.fusion.filter import FusionFilter
+    from tracker.replay import InputDecoder
+
+    records, dids, names, hints = simulated_records("arm_flexion")
+    d = InputDecoder()
+    items = [i for ch, t, data in records for i in d.feed(ch, data, t)]
+    samples = [i for i in items if isinstance(i, BusSample)]
+    gap_at = {600: 1, 900: 7, 1200: 23, 1500: 50, 1800: 2}  # index -> samples removed before it
+    removed = {k - g + j for k, g in gap_at.items() for j in range(g)}
+    fed = []
+    for it in items:
+        if isinstance(it, BusSample):
+            if it.index in removed:
+                continue
+            fed.append(it)
+            if it.index in (700, 1300):
+                fed.append(it)  # a duplicate
+                fed.append(samples[it.index - 30])  # a stale one
+        else:
+            fed.append(it)
+    calls: list[int] = []
+    real_predict = FusionFilter.predict
+
+    def predict(self, *a, steps: int = 1):
+        calls.append(steps)
+        return real_predict(self, *a, steps=steps)
+
+    monkeypatch.setattr(FusionFilter, "predict", predict)
+    p = make_pipeline(method, dids, names, hints)
+    offset = None
+    reinit = 0
+    last_index = -1
+    checked = 0
+    for it in fed:
+        n_calls = len(calls)
+        poses = p.feed(it)
+        if not isinstance(it, BusSample):
+            continue
+        seg = p._segments[0]
+        if it.index <= last_index:
+            assert poses == [] and len(calls) == n_calls  # nothing predicted, nothing published
+            continue
+        last_index = it.index
+        if seg.filter is None:
+            offset = None
+            continue
+        if seg.stats.reinitialisations != reinit:
+            reinit, offset = seg.stats.reinitialisations, None
+        if offset is None:
+            offset = it.index - seg.filter.step
+        assert it.index - seg.filter.step == offset, (it.index, seg.filter.step, offset)
+        assert poses and poses[0].index == it.index
+        checked += 1
+    assert checked > 2000
+    assert all(s >= 1 for s in calls)
+    for g in gap_at.values():
+        assert g + 1 in calls  # the gap bridged in one predict of gap + 1 steps
+
+
+# ---------------------------------------------------------------------------------------------------
+# an MTx falls off the bus
+# ---------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def mtx_dropped(tmp_path_factory):
+    out = Timed()
+    svc = Service(sim_config(tmp_path_factory.mktemp("drop"), n_segments=2), on_pose=out)
+
+    async def main():
+        task = await started(svc, timeout_s=30)
+        await wait_for(lambda: len(out.segment("forearm")) > 100, 15, "forearm poses")
+        svc.rig.xm.drop_device_now(3)  # BID 3: the forearm (BID 1 the source, 2 the upper arm)
+        t_drop = time.monotonic()
+        last_arm = out.segment("upper_arm")[-1].index
+        await wait_for(lambda: out.segment("upper_arm")[-1].index > last_arm + 240, 15, "upper arm again")
+        await asyncio.sleep(1.2)
+        st = svc.status()
+        return await stop(svc, task), st, t_drop
+
+    rc, st, t_drop = asyncio.run(main())
+    return out, rc, st, t_drop
+
+
+def test_an_mtx_dropping_off_the_bus_the_others_go_on(mtx_dropped):
+    out, rc, st, t_drop = mtx_dropped
+    assert rc == 0
+    assert st.devices["mtx-00300101"] == "streaming" and st.devices["xm"] == "streaming"
+    after = [p for p, t in zip(out.poses, out.times, strict=True) if t > t_drop + 0.1]
+    assert not [p for p in after if p.segment == "forearm"]  # nothing more from the lost MTx
+    assert len([p for p in after if p.segment == "upper_arm"]) > 200
+    assert st.counters["pipeline_errors"] == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="found by this test (tracker/service.py): _on_sample marks an MTx lost only when its row is "
+    "NaN; an MTx that left the bus (Error 29, then InitBus without it) keeps its last state, streaming. "
+    "Remove this mark once fixed.",
+)
+def test_an_mtx_dropping_off_the_bus_is_lost_in_the_status(mtx_dropped):
+    _, _, st, _ = mtx_dropped
+    assert st.devices["mtx-00300102"] == "lost", st.devices
