@@ -1,0 +1,155 @@
+"""Faults of the coil source, injected into the simulated coil board on a pty (and its physics),
+against the in-process daemon: an open coil (reported by the board), a coil whose pulses vanish
+without a report, and a board that stops answering."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+from faults_support import Timed, sim_config, started, stop, wait_for
+
+from drivers.recording import RecordingReader
+from firmware_protocol import coil as P
+from tracker.pose import PoseFlags
+from tracker.service import Service
+
+
+def _poses_after(out: Timed, t0: float, segment: str = "upper_arm") -> list:
+    return [p for p, t in zip(out.poses, out.times, strict=True) if t > t0 and p.segment == segment]
+
+
+def _sane(poses) -> bool:
+    pos = np.array([p.position_m for p in poses])
+    return bool(np.isfinite(pos).all() and (np.linalg.norm(pos, axis=1) < 1.5).all())
+
+
+def test_open_coil_fault_is_in_the_status_and_tracking_carries_on(tmp_path):
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
+        svc.rig.board.inject_open_coil(1)  # coil Y's wire breaks
+        t0 = time.monotonic()
+        await asyncio.sleep(3.0)
+        st = svc.status()
+        return await stop(svc, task), st, t0
+
+    rc, st, t0 = asyncio.run(main())
+    assert rc == 0
+    assert any("open_coil" in f for f in st.faults), st.faults
+    assert st.counters["coil_faults"] >= 1 and st.counters["pipeline_errors"] == 0
+    after = _poses_after(out, t0)
+    assert len(after) > 300 and _sane(after)  # ~120 Hz on, no divergence
+    assert 1 in svc.pipeline._failed_coils  # the fixes go on without coil Y
+
+
+@pytest.fixture(scope="module")
+def vanished_pulses(tmp_path_factory):
+    """The board believes it fires coil Z, but no field comes (a short, not an open circuit)."""
+    out = Timed()
+    svc = Service(sim_config(tmp_path_factory.mktemp("vanish")), on_pose=out)
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
+        src = svc.rig.source
+        real = src._currents_at
+
+        def no_z(t_s):
+            i = np.array(real(t_s), dtype=float, copy=True)
+            i[..., 2] = 0.0
+            return i
+
+        src._currents_at = no_z  # the next repetitions of the scenario
+        if src._sim is not None:
+            src._sim.currents_at = no_z  # the current one
+        base = svc.status().counters
+        t0 = time.monotonic()
+        await asyncio.sleep(3.0)
+        st = svc.status()
+        return await stop(svc, task), base, st, t0
+
+    rc, base, st, t0 = asyncio.run(main())
+    return out, rc, base, st, t0
+
+
+def test_a_coil_whose_pulses_vanish_unreported_carries_on(vanished_pulses):
+    out, rc, _, st, t0 = vanished_pulses
+    assert rc == 0
+    after = _poses_after(out, t0)
+    assert len(after) > 300 and _sane(after)
+    assert st.counters["pipeline_errors"] == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="found by this test (tracker/pipeline.py, tight method): with coil Z's field gone (0.02 uT "
+    "instead of ~0.1-0.2 uT) and the board still reporting its pulses, every cycle is accepted (no "
+    "rejection, no failed fix, no flag): the silent coil failure is neither detected nor in the status. "
+    "Remove this mark once fixed.",
+)
+def test_a_coil_whose_pulses_vanish_unreported_is_detected(vanished_pulses):
+    out, _, base, st, t0 = vanished_pulses
+    c = st.counters
+    bad = (c["rejected_updates"] - base["rejected_updates"]) + (c["fixes_failed"] - base["fixes_failed"])
+    assert bad >= 3, (base, c)
+    flagged = PoseFlags.UPDATE_REJECTED | PoseFlags.MAGNETIC_MISSING | PoseFlags.MAGNETIC_DISTURBANCE
+    assert any(p.flags & flagged for p in _poses_after(out, t0)[-120:])
+
+
+@pytest.fixture(scope="module")
+def silent_board(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("silent")
+    out = Timed()
+    rec = tmp / "silent.mcap"
+    svc = Service(sim_config(tmp), on_pose=out, record_path=rec)
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
+        board = svc.rig.board
+        n_pulses = len(board.pulses)
+        board.inject_silence(True)
+        t0 = time.monotonic()
+        await asyncio.sleep(3.5)
+        st = svc.status()
+        fired_late = [p for p in board.pulses[n_pulses:] if p.t_on_s > t0 + 1.2]
+        on = board._on
+        return await stop(svc, task), st, t0, fired_late, on
+
+    rc, st, t0, fired_late, on = asyncio.run(main())
+    return out, rec, rc, st, t0, fired_late, on
+
+
+def test_a_board_that_stops_answering_goes_off_by_itself_and_tracking_goes_on_inertially(silent_board):
+    out, _, rc, st, t0, fired_late, on = silent_board
+    assert rc == 0
+    # the board's keep-alive timeout (1 s) switched the coils off: nothing fired after it
+    assert not fired_late and on is None
+    assert any(f.startswith("coil") and "does not answer" in f for f in st.faults), st.faults
+    after = _poses_after(out, t0)
+    assert len(after) > 350  # tracking went on
+    late = _poses_after(out, t0 + 2.0)
+    assert late and all(p.flags & PoseFlags.PREDICTION_ONLY for p in late)  # and says it is inertial
+    assert all(np.isfinite(p.position_m).all() for p in after)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="found by this test (tracker/service.py, drivers/coil_driver.py): when the board stops "
+    "answering, the driver only queues a KEEPALIVE_TIMEOUT fault and keeps the session: the coil stays "
+    "'armed' in the status (state 'streaming') and no STOP is sent. Remove this mark once fixed.",
+)
+def test_a_board_that_stops_answering_is_commanded_off_and_not_armed_in_the_status(silent_board):
+    _, rec, _, st, t0, _, _ = silent_board
+    assert st.devices["coil"] != "armed" and st.state == "degraded", (st.state, st.devices)
+    r = RecordingReader(rec)
+    dec = P.FrameDecoder()
+    t0_ns, t_end = int(t0 * 1e9), int((t0 + 3.0) * 1e9)  # before the test's own stop
+    stops = [t for _, t, d in r.messages("coil_host") for f in dec.feed(d) if isinstance(f.message, P.Stop)]
+    assert any(t0_ns < t < t_end for t in stops)
