@@ -89,7 +89,8 @@ class PipelineOptions:
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
     tight: TightOptions = field(default_factory=TightOptions)
-    reinit_after_rejections: int = 4  # gated cycles rejected in a row before restarting from a fix
+    reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
+    gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
     # the MTx's first-order low-pass time constants (s), undone on the inertial signals: 30 Hz and
     # 40 Hz bandwidth (reference/magnetic.md sec. 4); 0 leaves a signal as it is
     acc_lag_s: float = 1.0 / (2.0 * math.pi * 30.0)
@@ -308,7 +309,7 @@ class Pipeline:
                 seg.log.clear()
             else:
                 try:
-                    seg.filter.predict(f_s, w_s, f_mG, steps=seg_steps)
+                    self._predict(seg.filter, f_s, w_s, f_mG, seg_steps)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
@@ -502,9 +503,18 @@ class Pipeline:
         while i < j:
             i += 1
             e = log[i]
-            filt.predict(e.f_sensor, e.w_sensor, e.f_source_G, steps=e.steps)
+            self._predict(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
             snapshots[i] = copy.copy(filt)
         return i
+
+    def _predict(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
+        """One sample's predict; across a gap the held inputs are not the motion, so P widens by an
+        unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v)."""
+        filt.predict(f_s, w_s, f_mG, steps=steps)
+        if steps > 1:
+            gap_s = (steps - 1) / self.options.rate_hz
+            sigma_a = self.options.gap_accel_std_mps2
+            filt.add_uncertainty((0.5 * sigma_a * gap_s**2) ** 2, (sigma_a * gap_s) ** 2)
 
     def _commit(self, seg: _Segment, i: int, filt: FusionFilter, snapshots: dict) -> None:
         """Make the corrected filter at log position i the truth: store its snapshots, carry it to now."""

@@ -122,7 +122,7 @@ class SmoothedRun:
             seg.at_step = {}
         elif seg.filt is not None:
             try:
-                seg.filt.predict(s.f_sensor, s.w_sensor, s.f_source_G, steps=s.steps)
+                self.pipeline._predict(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
             except FilterInputError:
                 pass
         if seg.filt is None:

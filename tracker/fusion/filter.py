@@ -346,6 +346,16 @@ class FusionFilter:
             nominal = self.nominal
             self._history.append([self._step, A_full, nominal, P_new, nominal, P_new, None])
 
+    def add_uncertainty(self, position_var_m2: float = 0.0, velocity_var_m2ps2: float = 0.0) -> None:
+        """Widen P where the inputs were not what the model assumed (a gap bridged with held samples):
+        per-axis variances added to the position and velocity errors."""
+        if not (position_var_m2 >= 0 and velocity_var_m2ps2 >= 0):
+            raise FilterInputError("add_uncertainty: variances must be >= 0")
+        P = self._P.copy()
+        P[P_IDX, P_IDX] += np.eye(3) * position_var_m2
+        P[V_IDX, V_IDX] += np.eye(3) * velocity_var_m2ps2
+        self._P = P
+
     # ------------------------------------------------------------------------------------------------
     # Measurement update
     # ------------------------------------------------------------------------------------------------
