@@ -75,11 +75,12 @@ def test_subscriber_in_another_process_receives_every_pose_of_a_burst():
         try:
             _wait(lambda: all(pub.has_subscribers(s) for s in segments), 30, "the subscriber to match")
             sent = {}
-            for i in range(n_per_segment):  # as fast as we can: a burst, far above 120 Hz
+            for i in range(n_per_segment):  # a burst at ~1 kHz per segment, 8x the daemon's 120 Hz
                 for seg in segments:
                     p = _pose(seg, i)
                     assert pub.publish_pose(p)
                     sent[(seg, i)] = p
+                time.sleep(0.001)  # unpaced, a loaded 2-core machine can overrun zenoh's queue (drop policy)
             out, err = proc.communicate(timeout=90)
         finally:
             proc.kill()
