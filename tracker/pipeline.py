@@ -109,13 +109,18 @@ def method_options(name: str, base: PipelineOptions | None = None) -> PipelineOp
     base = base or PipelineOptions()
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
-    return replace(base, **METHODS[name])
+    changes = dict(METHODS[name])
+    filter_changes = changes.pop("filter", {})
+    return replace(base, filter=replace(base.filter, **filter_changes), **changes)
 
 
 METHODS: dict[str, dict] = {
-    # loosely coupled 6-DOF fix per cycle taken as static at the end of B3, constant R, Eq. 21
+    # loosely coupled 6-DOF fix per cycle taken as static at the end of B3, constant R, Eq. 21. The
+    # paper gives no R; ours is tuned for this method on the simulation (arm abduction 91 -> 69 mm RMS
+    # against R = 5 mm / 3 deg), so the comparison is with the paper's method at its best.
     "paper": dict(coupling="loose", fix_time="end", fix_covariance="constant", gate=False,
-                  xi_tilt_noise_rad=None, xi_heading_noise_rad=None),
+                  xi_tilt_noise_rad=None, xi_heading_noise_rad=None,
+                  filter=dict(mag_position_noise=0.02, mag_orientation_noise=math.radians(10.0))),
     # the paper's filter with the fix at the pulses' middle, its own r^4 covariance, gating
     "loose-plus": dict(coupling="loose", fix_time="middle", fix_covariance="solver", gate=True,
                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0)),
