@@ -127,3 +127,17 @@ def test_static_sensor_accuracy_near_the_magnetic_noise(tmp_path):
 def test_source_listed_as_segment_is_refused():
     with pytest.raises(ValueError, match="source DID"):
         Pipeline(1, {1: "x"}, PipelineOptions())
+
+
+def test_gating_contains_metal_near_the_sensor():
+    """A steel ball beside the elbow distorts the fields by up to ~7 %: the gated filter rejects the
+    distorted cycles (counted, flagged) and stays far closer to the truth than the ungated one."""
+    o = options_for_profile(method_options("tight"), "paper")
+    gated = run_scenario("arm_abduction_metal", 0, "paper", o, keep_series=True)[0]
+    ungated = run_scenario("arm_abduction_metal", 0, "paper", replace(o, gate=False))[0]
+    assert gated.position_rms_mm < ungated.position_rms_mm / 3, (gated, ungated)
+    res = generate("arm_abduction_metal", seed=0, profile="paper", keep_internal=False)
+    pl = _pipeline(res)
+    poses = list(run_records(records_of(res), pl))
+    assert pl.segment_stats()["upper_arm"].updates_rejected >= 3
+    assert any(p.flags & PoseFlags.MAGNETIC_DISTURBANCE for p in poses)
