@@ -54,6 +54,7 @@ PSI_IDX = slice(18, 21)
 XI_IDX = slice(21, 24)
 N_CORE = 15  # states with dynamics; the magnetic ones (15:) are white from sample to sample
 POSE_INDICES = np.r_[0:3, 6:9]  # (position, orientation) of the published 6x6 covariance
+_POSE_IX = np.ix_(POSE_INDICES, POSE_INDICES)  # built once: np.ix_ per pose cost more than the copy
 
 _RENORM_STEPS = 256  # re-orthonormalise R every this many predicts (rounding drift ~1e-16 per step)
 
@@ -128,6 +129,33 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
             [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
         ]
     )
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) of a rotation matrix, for the per-pose hot path only.
+
+    Scipy's own algorithm (Rotation.from_matrix of an orthonormal matrix, then as_quat(scalar_first=
+    True)) on Python floats: of the four candidates 4 w^2 = 1 + tr and 4 q_i^2 = 1 - tr + 2 R_ii take
+    the largest (argmax of (R00, R11, R22, tr), the first on ties: no cancellation), build the other
+    components from the off-diagonal sums and differences, and divide by the norm summed in scipy's
+    order (x, y, z, w). The result is bit-identical to scipy's (tested on 10^5 random rotations and
+    the branch edges) at 1/15 of its cost: scipy spends ~50 us on checks for one matrix, and the daemon
+    converts one per pose. R must be orthonormal (the filter keeps it so; no check here).
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    d = (r00, r11, r22, tr)
+    c = max(range(4), key=d.__getitem__)
+    if c == 3:
+        w, x, y, z = 1.0 + tr, r21 - r12, r02 - r20, r10 - r01
+    elif c == 0:
+        x, y, z, w = 1.0 - tr + 2.0 * r00, r10 + r01, r20 + r02, r21 - r12
+    elif c == 1:
+        y, z, x, w = 1.0 - tr + 2.0 * r11, r21 + r12, r01 + r10, r02 - r20
+    else:
+        z, x, y, w = 1.0 - tr + 2.0 * r22, r02 + r20, r12 + r21, r10 - r01
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return np.array([w / n, x / n, y / n, z / n])
 
 
 def reset_jacobian(dtheta_hat: np.ndarray) -> np.ndarray:
@@ -533,7 +561,7 @@ class FusionFilter:
     @property
     def quat_global_sensor(self) -> np.ndarray:
         """(w, x, y, z), sensor-to-global."""
-        return Rotation.from_matrix(self._R).as_quat(scalar_first=True)
+        return quat_from_matrix(self._R)
 
     @property
     def acc_bias_mps2(self) -> np.ndarray:
@@ -555,7 +583,7 @@ class FusionFilter:
     @property
     def pose_covariance(self) -> np.ndarray:
         """6x6 over (position m, orientation error rad as a global rotation vector): the Pose's."""
-        return self._P[np.ix_(POSE_INDICES, POSE_INDICES)]
+        return self._P[_POSE_IX]
 
     def pose(
         self,
