@@ -12,7 +12,6 @@ import copy
 import math
 import tomllib
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -300,12 +299,6 @@ def test_scenario_with_any_value_replaced_raises_only_scenario_error(path, value
         assert str(exc).startswith("fuzz.toml")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=UnicodeDecodeError,
-    reason="found by this test: load_scenario reads the file without catching UnicodeDecodeError "
-    "(tracker/simulation/scenario.py; load_config does catch it). Remove this mark once fixed.",
-)
 @FUZZ
 @given(st.binary(max_size=200))
 def test_scenario_file_of_random_bytes_raises_only_scenario_error(tmp_path_factory, data):

@@ -118,22 +118,26 @@ def test_bad_disturbance_and_periodic(tmp_path):
         load_scenario(write(tmp_path, text))
 
 
+TABLE_ONE = {
+    "bench",
+    "t1_flexion",
+    "t1_lateroflexion",
+    "t1_rotation",
+    "t1_walking",
+    "arm_flexion",
+    "arm_abduction",
+    "arm_walking",
+    "thigh_walking",
+}
+
+
 def test_the_library_covers_table_one():
     rows = library()
     names = {r["name"] for r in rows}
-    assert {
-        "bench",
-        "t1_flexion",
-        "t1_lateroflexion",
-        "t1_rotation",
-        "t1_walking",
-        "arm_flexion",
-        "arm_abduction",
-        "arm_walking",
-        "thigh_walking",
-    } <= names
+    assert TABLE_ONE <= names
     for r in rows:
-        assert r["paper"]["position_rms_mm"] > 0 and r["paper"]["orientation_rms_deg"] > 0, r
+        if r["name"] in TABLE_ONE:  # beyond the paper: scenarios without a row of its (arm_abduction_metal)
+            assert r["paper"]["position_rms_mm"] > 0 and r["paper"]["orientation_rms_deg"] > 0, r
         assert 20 <= r["duration_s"] <= 30, r
         assert (SCENARIO_DIR / f"{r['name']}.toml").is_file()
 

@@ -162,7 +162,10 @@ def find_scenario(name_or_path: str | Path) -> Path:
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
     path = find_scenario(name_or_path)
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(str(path), "toml", f"not UTF-8 text: byte {e.start}") from None
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
