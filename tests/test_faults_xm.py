@@ -59,15 +59,6 @@ def test_xm_link_lost_and_back_publishes_again_within_3_s_and_shows_the_gap(tmp_
     assert after.counters["pipeline_errors"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by this test (tracker/service.py): (1) _xm_loop resets the back-off only when "
-    "_xm_session returns, but a lost link ends it with an exception, so after 5 unplugs every reconnect "
-    "waits 5 s (the outage then exceeds max_gap_samples and the segment needs a new fix); (2) after an "
-    "XM restart whose counter starts again (re-anchored by the decoder, first samples dropped), "
-    "_arming_loop waits on _xm_cond for _run_sample, which _on_sample sets without notifying: the "
-    "coils are never re-armed, no fix, no pose. Remove this mark once fixed.",
-)
 def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path):
     out = Timed()
     svc = Service(sim_config(tmp_path), on_pose=out)
@@ -334,12 +325,6 @@ def test_an_mtx_dropping_off_the_bus_the_others_go_on(mtx_dropped):
     assert st.counters["pipeline_errors"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by this test (tracker/service.py): _on_sample marks an MTx lost only when its row is "
-    "NaN; an MTx that left the bus (Error 29, then InitBus without it) keeps its last state, streaming. "
-    "Remove this mark once fixed.",
-)
 def test_an_mtx_dropping_off_the_bus_is_lost_in_the_status(mtx_dropped):
     _, _, st, _ = mtx_dropped
     assert st.devices["mtx-00300102"] == "lost", st.devices

@@ -244,6 +244,7 @@ class Service:
         self._coil_wants_count = False
         self._run_first_counter: int | None = None
         self._run_sample: tuple[int, int] | None = None  # (index, counter) of the latest sample of this run
+        self._xm_streamed = False  # the current XM session reached streaming
         self._xm_info = None
         self._board_info = None
         self._coil_driver: CoilDriver | None = None
@@ -340,6 +341,12 @@ class Service:
             self._dids = s.dids
             src = int(self.cfg.devices.source_did)
             self._source_row = s.dids.index(src) if src in s.dids else None
+            # an MTx that was on the bus and is no longer (it left; the XM re-initialised without it)
+            for did in [d for d, ok in self._mtx_alive.items() if ok and d not in s.dids]:
+                self._mtx_alive[did] = False
+                if self.publisher is not None:
+                    self.publisher.device_alive(f"mtx-{did:08X}", False)
+                self.log.warning("MTx left the bus", did=f"{did:08X}", index=s.index)
         if not self._ready_sent:
             self._ready_sent = True
             self.notifier.ready(f"streaming: {len(s.dids)} MTx at {self.cfg.devices.rate_hz:g} Hz")
@@ -694,14 +701,19 @@ class Service:
             self._xm_cond.notify_all()
 
     async def _wait_xm(self, predicate, timeout: float | None = None) -> bool:
+        """Wait until ``predicate()`` holds. Phase changes notify; the sample path (synchronous, it cannot
+        notify) updates what the predicate reads too, so it is also re-checked every 50 ms."""
         assert self._xm_cond is not None
+        deadline = None if timeout is None else time.monotonic() + timeout
         async with self._xm_cond:
-            try:
-                async with asyncio.timeout(timeout):
-                    await self._xm_cond.wait_for(predicate)
-                return True
-            except TimeoutError:
-                return False
+            while not predicate():
+                left = 0.05 if deadline is None else min(0.05, deadline - time.monotonic())
+                if left <= 0:
+                    return False
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(left):
+                        await self._xm_cond.wait()
+            return True
 
     async def _backoff(self, device: str, attempt: int) -> None:
         delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
@@ -728,9 +740,9 @@ class Service:
                 data_timeout_s=1.0,
                 reopen=lambda url: self._open_tapped(url, XM_CHANNELS),
             )
-            streamed = False
+            self._xm_streamed = False
             try:
-                streamed = await self._xm_session(xm)
+                await self._xm_session(xm)
             except (XbusError, TransportError, OSError) as exc:
                 self._set_state("xm", "lost", str(exc))
             finally:
@@ -738,7 +750,9 @@ class Service:
             if self._stop.is_set():
                 break
             self.devices["xm"].reconnects += 1
-            attempt = 0 if streamed else attempt + 1
+            # a session that streamed was a good one, whatever ended it (a lost link always ends one
+            # with an exception): start the back-off again from its shortest step
+            attempt = 0 if self._xm_streamed else attempt + 1
             await self._backoff("xm", attempt)
 
     async def _xm_session(self, xm: XbusMaster) -> bool:
@@ -778,6 +792,7 @@ class Service:
             if first:
                 first = False
                 self._run_first_counter = s.counter
+                self._xm_streamed = True
                 await self._set_xm_phase("streaming")
                 self._set_state("xm", "streaming", f"{len(info.dids)} MTx, XM {info.master_did:08X}")
         return not first
