@@ -7,8 +7,8 @@ writes (every XM and coil-board byte, the pulses and the ground truth). Replay =
 run the pipeline of the paper's method, collect the poses: what ``tracker replay`` does minus printing.
 ``replay_speed_x`` = recording duration / replay wall time (median of the repeats).
 
-``replay_smoothed_speed_x``: the same with the RTS smoother; null while the pipeline exposes no
-smoothing (``tracker replay --smooth`` says "not available yet"), with a note.
+``replay_smoothed_speed_x``: the same with the RTS smoother (tracker.smoothing, `tracker replay
+--smooth`): the causal pass plus the time-ordered filter and the backward sweep.
 """
 
 from __future__ import annotations
@@ -86,7 +86,9 @@ def replay_pipeline(path: Path, method: str = "paper"):
 
 
 def run(quick: bool = False) -> dict[str, float | int | str | None]:
-    from tracker.replay import replay_recording
+    from drivers.recording import RecordingReader
+    from tracker.replay import INPUT_CHANNELS, pipeline_inputs, replay_recording
+    from tracker.smoothing import smoothed_poses
 
     duration = 60.0 if quick else 600.0
     repeats = 1 if quick else 3
@@ -103,7 +105,15 @@ def run(quick: bool = False) -> dict[str, float | int | str | None]:
             t0 = time.perf_counter()
             n_poses = sum(1 for _ in replay_recording(path, pipeline=pipeline))
             times.append(time.perf_counter() - t0)
+        smoothed_times = []
+        for _ in range(repeats):
+            pipeline = factory()
+            t0 = time.perf_counter()
+            records = RecordingReader(path).messages(*INPUT_CHANNELS)
+            sum(1 for _ in smoothed_poses(pipeline_inputs(records), pipeline))
+            smoothed_times.append(time.perf_counter() - t0)
     t = statistics.median(times)
+    ts = statistics.median(smoothed_times)
     return {
         "recording_s": round(rec_s, 1),
         "recording_MB": round(size_mb, 1),
@@ -112,8 +122,8 @@ def run(quick: bool = False) -> dict[str, float | int | str | None]:
         "replay_poses": n_poses,
         "replay_s": round(t, 2),
         "replay_speed_x": round(rec_s / t, 1),
-        "replay_smoothed_speed_x": None,
-        "replay_smoothed_note": "no RTS smoothing in the pipeline yet (tracker replay --smooth)",
+        "replay_smoothed_s": round(ts, 2),
+        "replay_smoothed_speed_x": round(rec_s / ts, 1),
     }
 
 
