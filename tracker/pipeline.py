@@ -90,6 +90,7 @@ class PipelineOptions:
     xi_heading_noise_rad: float | None = None  # about G's vertical
     tight: TightOptions = field(default_factory=TightOptions)
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
+    fixes_per_sample: int = 1  # finished pulse cycles applied per sample, at most (spreads the work)
     gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
     # the MTx's first-order low-pass time constants (s), undone on the inertial signals: 30 Hz and
     # 40 Hz bandwidth (reference/magnetic.md sec. 4); 0 leaves a signal as it is
@@ -196,6 +197,7 @@ class Pipeline:
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
         self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
+        self._pending_fixes: deque[tuple[_Segment, list[PulseField]]] = deque()
         self.last_index: int | None = None
         self.samples = 0
         self.gaps = 0
@@ -238,7 +240,7 @@ class Pipeline:
         self._coil_windows.append((event.start_index, event.end_index))
         for seg in self._segments:
             for f in self._fields_ready(seg, seg.demod.add_pulse(event)):
-                self._apply_fix(seg, f)
+                self._pending_fixes.append((seg, f))
 
     # ---- the sample path -----------------------------------------------------------------------------
     def on_sample(self, s: BusSample) -> list[Pose]:
@@ -254,6 +256,13 @@ class Pipeline:
         o = self.options
         mag_valid = not self._coil_on(s.index)
         s = self._unlag(s, steps)
+        # Finished cycles wait in a queue and at most fixes_per_sample are applied per sample (each is
+        # applied at its own sample anyway): with six segments the cycles finish on the same sample,
+        # and six at once (~5 ms each) would hold that sample's poses back by 30 ms.
+        for _ in range(min(self.options.fixes_per_sample, len(self._pending_fixes))):
+            seg, fields = self._pending_fixes.popleft()
+            if seg in self._segments:
+                self._apply_fix(seg, fields)
 
         src = self._source_row
         f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
@@ -326,7 +335,7 @@ class Pipeline:
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
         w_corr = w_s - seg.orientation.gyr_bias_radps
         for f in self._fields_ready(seg, seg.demod.add_sample(s.index, w_corr, mag_s)):
-            self._apply_fix(seg, f)
+            self._pending_fixes.append((seg, f))
         if seg.filter is None:
             return None
         return self._pose(seg, s, flags)
