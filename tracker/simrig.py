@@ -166,9 +166,6 @@ class SegmentTruth:
     quat_global_sensor: np.ndarray  # (4,) w, x, y, z
 
 
-SIM_CHUNK_SAMPLES = 12
-
-
 class SimRig:
     """The simulated XM (with the configuration's MTx) and coil board, wired by the sync line."""
 
@@ -186,10 +183,7 @@ class SimRig:
         }
         self._dir = Path(tempfile.mkdtemp(prefix="tracker-simrig-"))
         self.board = SimulatedCoilBoard(rise_tau_s=cfg.coil.rise_tau_s, link_path=self._dir / "coil")
-        # 0.1 s chunks: the simulation runs in the daemon's own event loop, and a 1 s chunk of a 7-MTx
-        # body (~100 ms of compute) stalled it once a second (the latency benchmark's p99)
-        self.source = LiveSource(self.scenario, self.seed, self.profile, currents_at=self.board.currents_at,
-                                 chunk_samples=SIM_CHUNK_SAMPLES)
+        self.source = LiveSource(self.scenario, self.seed, self.profile, currents_at=self.board.currents_at)
         limit = None if cfg.simulation.loop else self.source.samples_per_loop
         self.xm = SimulatedXbusMaster(
             self.dids,
