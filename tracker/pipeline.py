@@ -323,7 +323,7 @@ class Pipeline:
                 seg.log.clear()
             else:
                 try:
-                    self._predict(seg.filter, f_s, w_s, f_mG, seg_steps)
+                    self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
@@ -422,7 +422,7 @@ class Pipeline:
         cov_mag = cov_G if o.fix_covariance == "solver" else None
         try:
             result = filt.update(position_meas, R_gs_mag.as_quat(scalar_first=True), entry.quat_xi,
-                                 cov_mag=cov_mag, cov_xi=self._xi_cov())
+                                 cov_mag=cov_mag, cov_xi=self.xi_covariance())
         except FilterInputError:
             seg.stats.filter_errors += 1
             return
@@ -468,7 +468,7 @@ class Pipeline:
             accepted = bool(nis_values) and (
                 not o.gate or joint_gate([v / o.gate_nis_scale for v in nis_values], dofs))
             if accepted and o.xi_update:
-                apply_xi(filt, log[i].quat_xi, self._xi_cov())
+                apply_xi(filt, log[i].quat_xi, self.xi_covariance())
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
             seg.stats.filter_errors += 1
@@ -490,7 +490,7 @@ class Pipeline:
                     self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             self._commit(seg, i, filt, snapshots)
 
-    def _xi_cov(self) -> np.ndarray:
+    def xi_covariance(self) -> np.ndarray:
         """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""
         o = self.options
         tilt = o.filter.xi_noise if o.xi_tilt_noise_rad is None else o.xi_tilt_noise_rad
@@ -517,11 +517,11 @@ class Pipeline:
         while i < j:
             i += 1
             e = log[i]
-            self._predict(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
+            self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
             snapshots[i] = copy.copy(filt)
         return i
 
-    def _predict(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
+    def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
         """One sample's predict; across a gap the held inputs are not the motion, so P widens by an
         unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v)."""
         filt.predict(f_s, w_s, f_mG, steps=steps)

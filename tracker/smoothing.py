@@ -122,7 +122,7 @@ class SmoothedRun:
             seg.at_step = {}
         elif seg.filt is not None:
             try:
-                self.pipeline._predict(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
+                self.pipeline.predict_sample(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
             except FilterInputError:
                 pass
         if seg.filt is None:
@@ -135,6 +135,7 @@ class SmoothedRun:
 
     def _apply(self, seg: _Segment, due) -> None:
         o = self.pipeline.options
+        cov_xi = self.pipeline.xi_covariance()
         keep = deque()
         while seg.measurements:
             m = seg.measurements.popleft()
@@ -146,12 +147,12 @@ class SmoothedRun:
             try:
                 if kind == "fix":
                     position, q_mag, q_xi, cov_mag = data
-                    seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=self.pipeline._xi_cov())
+                    seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=cov_xi)
                 elif kind == "pulse" and s is not None:
                     apply_pulse(seg.filt, data, s.R_global_source, self._r_lever, self.pipeline.coils,
                                 pulse_current_a(data, o.magnetic), o.tight)
                 elif kind == "xi":
-                    apply_xi(seg.filt, data, self.pipeline._xi_cov())
+                    apply_xi(seg.filt, data, cov_xi)
             except FilterInputError:
                 pass
         seg.measurements = keep
