@@ -139,12 +139,6 @@ def test_a_board_that_stops_answering_goes_off_by_itself_and_tracking_goes_on_in
     assert all(np.isfinite(p.position_m).all() for p in after)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by this test (tracker/service.py, drivers/coil_driver.py): when the board stops "
-    "answering, the driver only queues a KEEPALIVE_TIMEOUT fault and keeps the session: the coil stays "
-    "'armed' in the status (state 'streaming') and no STOP is sent. Remove this mark once fixed.",
-)
 def test_a_board_that_stops_answering_is_commanded_off_and_not_armed_in_the_status(silent_board):
     _, rec, _, st, t0, _, _ = silent_board
     assert st.devices["coil"] != "armed" and st.state == "degraded", (st.state, st.devices)

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.coil_driver import BoardStatus, CoilBoardError, CoilDriver, ScheduleError, check_alignment
-from drivers.samples import BusSample, CoilFault, PulseEvent, ScheduleArmed
+from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from drivers.tap import Tap
 from drivers.transport import TransportError, open_transport
 from drivers.xbus_master import XbusError, XbusMaster
@@ -892,6 +892,12 @@ class Service:
             elif isinstance(ev, CoilFault) and ev.index == -1:
                 # faults of the link, from the driver (board-reported ones come through the decoder)
                 self._fault(f"coil link: {ev.detail}")
+                if ev.kind == CoilFaultKind.KEEPALIVE_TIMEOUT:
+                    # the board does not answer: it stops firing by itself once its keep-alive lapses;
+                    # say so, and command the coils off in case it hears us but cannot answer
+                    self._set_state("coil", "lost", "the board does not answer; tracking goes on inertially")
+                    with contextlib.suppress(Exception):
+                        await asyncio.wait_for(drv.stop(), 0.5)
 
     async def _coil_arming(self, drv: CoilDriver) -> None:
         """Arm the board for every XM run (epoch); exact while the XM is quiet, else from the index.
