@@ -89,6 +89,7 @@ class PipelineOptions:
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
     tight: TightOptions = field(default_factory=TightOptions)
+    motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
     fixes_per_sample: int = 1  # finished pulse cycles applied per sample, at most (spreads the work)
     gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
@@ -461,7 +462,7 @@ class Pipeline:
                     continue
                 i = self._advance(seg, filt, i, j, snapshots)
                 result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
-                                     pulse_current_a(f, o.magnetic), o.tight)
+                                     pulse_current_a(f, o.magnetic), self.tight_options(filt))
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
@@ -489,6 +490,22 @@ class Pipeline:
                 if o.xi_update:
                     self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             self._commit(seg, i, filt, snapshots)
+
+    def tight_options(self, filt: FusionFilter) -> TightOptions:
+        """A pulse's field changes while the sensor moves during it, and the demodulator fits one value
+        per pulse: on the dipole's r^-3, a relative speed v over a pulse of T changes the field by
+        3 v T / r, whose spread around the pulse's middle is that over sqrt(12). Added to the pulse's
+        noise (as a relative field error), so a fast swing (the thigh at ~1.5 m/s: 17 %) is trusted
+        for what it is worth instead of failing the gate cycle after cycle."""
+        o = self.options
+        r = float(np.linalg.norm(filt.position_m))
+        pulse_s = self._armed.schedule.pulse_s if self._armed is not None else 0.06
+        if r <= 0 or not o.motion_noise:
+            return o.tight
+        rel = 3.0 * float(np.linalg.norm(filt.velocity_mps)) * pulse_s / (r * math.sqrt(12.0))
+        if rel <= o.tight.relative_field_std:
+            return o.tight
+        return replace(o.tight, relative_field_std=rel)
 
     def xi_covariance(self) -> np.ndarray:
         """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""

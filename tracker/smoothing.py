@@ -150,7 +150,7 @@ class SmoothedRun:
                     seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=cov_xi)
                 elif kind == "pulse" and s is not None:
                     apply_pulse(seg.filt, data, s.R_global_source, self._r_lever, self.pipeline.coils,
-                                pulse_current_a(data, o.magnetic), o.tight)
+                                pulse_current_a(data, o.magnetic), self.pipeline.tight_options(seg.filt))
                 elif kind == "xi":
                     apply_xi(seg.filt, data, cov_xi)
             except FilterInputError:
