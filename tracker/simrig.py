@@ -169,7 +169,10 @@ class SegmentTruth:
 class SimRig:
     """The simulated XM (with the configuration's MTx) and coil board, wired by the sync line."""
 
-    def __init__(self, cfg: Config, *, realtime: bool = True):
+    def __init__(self, cfg: Config, *, realtime: bool = True, chunk_samples: int | None = None):
+        """``chunk_samples``: how many samples the physics computes at a time (default: 1 s). Smaller
+        chunks spread the compute (a benchmark sharing 2 cores with the daemon wants that) but draw a
+        different noise realisation: the embedded default keeps the default."""
         check_simulation(cfg)
         self.cfg = cfg
         self.scenario = rig_scenario(cfg)
@@ -183,7 +186,8 @@ class SimRig:
         }
         self._dir = Path(tempfile.mkdtemp(prefix="tracker-simrig-"))
         self.board = SimulatedCoilBoard(rise_tau_s=cfg.coil.rise_tau_s, link_path=self._dir / "coil")
-        self.source = LiveSource(self.scenario, self.seed, self.profile, currents_at=self.board.currents_at)
+        self.source = LiveSource(self.scenario, self.seed, self.profile, currents_at=self.board.currents_at,
+                                 chunk_samples=chunk_samples)
         limit = None if cfg.simulation.loop else self.source.samples_per_loop
         self.xm = SimulatedXbusMaster(
             self.dids,

@@ -194,7 +194,9 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     write_ns: dict[int, int] = {}
 
     async def main() -> dict:
-        rig = SimRig(sim_cfg)
+        # 0.1 s physics chunks: a 1 s chunk of a 7-MTx body is ~100 ms of CPU at once, which on 2 cores
+        # starves the daemon and shows as its latency (quick run: p99 147 -> 69 ms)
+        rig = SimRig(sim_cfg, chunk_samples=12)
         emit = rig.xm._emit
         state = {"n": None}
 
