@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import drivers.usb_transport  # noqa: F401  (registers the usb:// scheme of the coil board)
+from drivers.coil_stream import board_event, signed32
 from drivers.samples import CoilFault, CoilFaultKind, PulseEvent, PulseSchedule, ScheduleArmed
 from drivers.transport import Transport, TransportClosed, TransportError
 from firmware_protocol import coil as P
@@ -87,11 +88,6 @@ _NAK_TEXT = {
     P.NakReason.START_IN_PAST: "start sample already passed",
     P.NakReason.SYNC_UNAVAILABLE: "sync source not fitted",
 }
-
-
-def _signed32(v: int) -> int:
-    v &= P.U32_MAX
-    return v - (1 << 32) if v >= 1 << 31 else v
 
 
 def configure_message(
@@ -301,7 +297,7 @@ class CoilDriver:
             ref_count, ref_index = status.sync_count, int(now_index) + self.latency_samples
         else:
             ref_count, ref_index = int(reference[0]) & P.U32_MAX, int(reference[1])
-        now_est = ref_index + _signed32(status.sync_count - ref_count)
+        now_est = ref_index + signed32(status.sync_count - ref_count)
         if start_index is None:
             start_index = now_est + max(1, math.ceil(self.lead_s * self.schedule.rate_hz))
             if self._phase is not None:  # keep the phase of the pulses the tracker already knows
@@ -363,7 +359,7 @@ class CoilDriver:
     def index_of(self, count: int) -> int | None:
         if self._ref is None:
             return None
-        return self._ref[1] + _signed32(count - self._ref[0]) + self.index_offset
+        return self._ref[1] + signed32(count - self._ref[0]) + self.index_offset
 
     def apply_alignment(self, result: AlignmentResult) -> bool:
         """Shift event indices by a confident alignment result; emits the corrected ScheduleArmed.
@@ -502,49 +498,17 @@ class CoilDriver:
             return
         if isinstance(msg, P.Status):
             self._events.put_nowait(self._board_status(msg))
-        elif isinstance(msg, P.PulseEnded):
-            start = self.index_of(msg.start_count)
-            end = self.index_of(msg.end_count)
-            if start is None or end is None:
+        else:
+            ev = board_event(msg, self.index_of)
+            if ev is None:
                 return
-            fire_once = msg.slot == P.NO_SLOT
-            self._events.put_nowait(
-                PulseEvent(
-                    coil=msg.coil,
-                    cycle=-1 if fire_once else msg.cycle,
-                    slot=-1 if fire_once else msg.slot,
-                    start_index=start,
-                    end_index=end,
-                    duration_s=msg.on_us / 1e6,
-                    current_a=msg.current_ma / 1000,
-                )
-            )
-        elif isinstance(msg, P.Fault):
-            coil = None if msg.coil == P.NO_COIL else msg.coil
-            kind = CoilFaultKind(msg.kind)
-            if kind in (CoilFaultKind.OPEN_COIL, CoilFaultKind.OVER_CURRENT) and coil is not None:
-                self.failed_coils.add(coil)
-            if kind == CoilFaultKind.BROWN_OUT:
-                self._ref = None  # the board's count restarted: the mapping is gone until the next arm
-                self.armed = None  # (the phase is kept for the re-arm)
-            idx = self.index_of(msg.count)
-            self._events.put_nowait(
-                CoilFault(kind, -1 if idx is None else idx, coil, _fault_detail(kind, coil, msg.value))
-            )
-
-
-def _fault_detail(kind: CoilFaultKind, coil: int | None, value: int) -> str:
-    where = f"coil {'XYZ'[coil]}" if coil is not None else "board"
-    unit = {
-        CoilFaultKind.OPEN_COIL: f"{value} mA measured",
-        CoilFaultKind.OVER_CURRENT: f"{value} mA measured",
-        CoilFaultKind.OVER_TEMPERATURE: f"{value / 100:.1f} degC",
-        CoilFaultKind.BATTERY_LOW: f"{value / 1000:.2f} V",
-        CoilFaultKind.BROWN_OUT: f"{value / 1000:.2f} V at reset; configuration lost, re-arm needed",
-        CoilFaultKind.SYNC_LOST: f"{value} sync edges missed; coils off",
-        CoilFaultKind.KEEPALIVE_TIMEOUT: f"{value} ms without a command; coils off",
-    }[kind]
-    return f"{where}: {unit}"
+            if isinstance(ev, CoilFault):
+                if ev.kind in (CoilFaultKind.OPEN_COIL, CoilFaultKind.OVER_CURRENT) and ev.coil is not None:
+                    self.failed_coils.add(ev.coil)
+                if ev.kind == CoilFaultKind.BROWN_OUT:
+                    self._ref = None  # the board's count restarted: the mapping is gone until the next arm
+                    self.armed = None  # (the phase is kept for the re-arm)
+            self._events.put_nowait(ev)
 
 
 # ------------------------------------------------------------------------------------------ alignment

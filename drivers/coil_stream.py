@@ -25,6 +25,51 @@ def signed32(v: int) -> int:
     return v - (1 << 32) if v >= 1 << 31 else v
 
 
+def fault_detail(kind: CoilFaultKind, coil: int | None, value: int) -> str:
+    """A board fault's value in words (its unit depends on the kind: COIL_PROTOCOL.md, FAULT)."""
+    where = f"coil {'XYZ'[coil]}" if coil is not None else "board"
+    unit = {
+        CoilFaultKind.OPEN_COIL: f"{value} mA measured",
+        CoilFaultKind.OVER_CURRENT: f"{value} mA measured",
+        CoilFaultKind.OVER_TEMPERATURE: f"{value / 100:.1f} degC",
+        CoilFaultKind.BATTERY_LOW: f"{value / 1000:.2f} V",
+        CoilFaultKind.BROWN_OUT: f"{value / 1000:.2f} V at reset; configuration lost, re-arm needed",
+        CoilFaultKind.SYNC_LOST: f"{value} sync edges missed; coils off",
+        CoilFaultKind.KEEPALIVE_TIMEOUT: f"{value} ms without a command; coils off",
+    }[kind]
+    return f"{where}: {unit}"
+
+
+def board_event(msg, index_of) -> PulseEvent | CoilFault | None:
+    """A board event (PULSE_ENDED, FAULT) on the XM's sample index; ``index_of(count)`` maps the board's
+    sync count (None: no alignment yet, the pulse is dropped). The driver and the stream share this, so
+    the events the service acts on and the events the pipeline gets are the same."""
+    if isinstance(msg, P.PulseEnded):
+        start, end = index_of(msg.start_count), index_of(msg.end_count)
+        if start is None or end is None:
+            return None
+        fire_once = msg.slot == P.NO_SLOT
+        return PulseEvent(
+            coil=msg.coil,
+            cycle=-1 if fire_once else msg.cycle,
+            slot=-1 if fire_once else msg.slot,
+            start_index=start,
+            end_index=end,
+            duration_s=msg.on_us / 1e6,
+            current_a=msg.current_ma / 1000,
+        )
+    if isinstance(msg, P.Fault):
+        try:
+            kind = CoilFaultKind(msg.kind)
+        except ValueError:
+            return None
+        coil = None if msg.coil == P.NO_COIL else msg.coil
+        # a brown-out's count is of the board's restarted counter: it maps onto nothing
+        idx = None if kind == CoilFaultKind.BROWN_OUT else index_of(msg.count)
+        return CoilFault(kind, -1 if idx is None else idx, coil, fault_detail(kind, coil, msg.value))
+    return None
+
+
 def schedule_of(msg: P.Configure) -> PulseSchedule:
     """The PulseSchedule a CONFIGURE describes (the inverse of coil_driver.configure_message)."""
     rate = msg.rate_mhz / 1000.0
@@ -101,32 +146,15 @@ class CoilEventStream:
         elif isinstance(msg, P.Nak):
             self.counters.naks += 1
             self._sent_arms.pop(msg.ref_seq, None)
-        elif isinstance(msg, P.PulseEnded):
-            start, end = self.index_of(msg.start_count), self.index_of(msg.end_count)
-            if start is None or end is None:
-                self.counters.unmapped += 1
+        elif isinstance(msg, (P.PulseEnded, P.Fault)):
+            ev = board_event(msg, self.index_of)
+            if ev is None:
+                self.counters.unmapped += isinstance(msg, P.PulseEnded)
                 return []
-            fire_once = msg.slot == P.NO_SLOT
-            return [PulseEvent(
-                coil=msg.coil,
-                cycle=-1 if fire_once else msg.cycle,
-                slot=-1 if fire_once else msg.slot,
-                start_index=start,
-                end_index=end,
-                duration_s=msg.on_us / 1e6,
-                current_a=msg.current_ma / 1000,
-            )]
-        elif isinstance(msg, P.Fault):
-            try:
-                kind = CoilFaultKind(msg.kind)
-            except ValueError:
-                return []
-            coil = None if msg.coil == P.NO_COIL else msg.coil
-            idx = self.index_of(msg.count)
-            if kind == CoilFaultKind.BROWN_OUT:
+            if isinstance(ev, CoilFault) and ev.kind == CoilFaultKind.BROWN_OUT:
                 self._ref = None  # the board's count restarted: no mapping until the next ARM
                 self.armed = None
-            return [CoilFault(kind, -1 if idx is None else idx, coil, f"value {msg.value}")]
+            return [ev]
         return []
 
     # ---- alignment -----------------------------------------------------------------------------------
