@@ -566,10 +566,7 @@ class Pipeline:
         o = self.options
         filt = seg.filter
         R_gm = self._R_gm
-        lever_G = R_gm @ self._r_lever
-        p = filt.position_m + lever_G
-        w_G = R_gm @ self._w_m
-        v = filt.velocity_mps + np.cross(w_G, lever_G)
+        p, v = relative_to_coil_centre(filt.position_m, filt.velocity_mps, R_gm, self._w_m, self._r_lever)
         since = (s.index - seg.last_update_index) / o.rate_hz if seg.last_update_index is not None else np.inf
         flags |= seg.flags
         if since > o.stale_after_s:
@@ -625,6 +622,13 @@ class Pipeline:
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}
+
+
+def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_radps, r_lever_m):
+    """The filter's p', v' (relative to the source MTx) -> the sensor relative to the coil centre, in G:
+    p = p' + R_GM r, v = v' + w_G x (R_GM r), with the source's rate w_G = R_GM w_M (module notes)."""
+    lever_G = R_global_source @ r_lever_m
+    return position_m + lever_G, velocity_mps + np.cross(R_global_source @ w_source_radps, lever_G)
 
 
 def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):

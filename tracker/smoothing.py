@@ -20,10 +20,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord
+from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord, quat_from_matrix
 from tracker.fusion.smoother import ChunkedSmoother, SmoothedStep
 from tracker.fusion.tight import apply_pulse, pulse_current_a
-from tracker.pipeline import Pipeline, apply_xi
+from tracker.pipeline import Pipeline, apply_xi, relative_to_coil_centre
 from tracker.pose import Pose, PoseFlags
 
 WINDOW_S = 2.0  # smoother chunk (s)
@@ -172,11 +172,9 @@ class SmoothedRun:
             if s is None:
                 continue  # a step bridging a gap: no sample of its own
             R_gm = s.R_global_source
-            lever_G = R_gm @ self._r_lever
             n = st.nominal
-            p = n.position_m + lever_G
-            v = n.velocity_mps + np.cross(R_gm @ s.w_source, lever_G)
-            q = _quat_wxyz(n.R_global_sensor)
+            p, v = relative_to_coil_centre(n.position_m, n.velocity_mps, R_gm, s.w_source, self._r_lever)
+            q = quat_from_matrix(n.R_global_sensor)
             out.append(Pose(
                 segment=name, index=s.index, time_s=s.index / self.rate_hz, position_m=p,
                 position_source_m=R_gm.T @ p, velocity_mps=v, quat_global_sensor=q,
@@ -184,12 +182,6 @@ class SmoothedRun:
                 covariance=st.pose_covariance, flags=PoseFlags.SMOOTHED,
             ))
         return out
-
-
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat(scalar_first=True)
 
 
 def smoothed_poses(items: Iterable, pipeline: Pipeline, **kw) -> Iterator[Pose]:
