@@ -85,14 +85,13 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
         raise ValueError(f"{reader.path}: source MTx {source_name!r} not among the devices {names}")
     if options is None:
         recorded = _json_value(meta, "pipeline_options", None)
-        if recorded is not None:
-            options = _options_from_json(recorded, reader.path)
-        else:  # a simulated recording: the defaults, on the hemisphere its mounting implies
-            options = PipelineOptions()
-            hemisphere = _json_value(meta, "hemisphere", None)
-            if hemisphere is not None:
-                options = replace(options, magnetic=replace(
-                    options.magnetic, hemisphere=tuple(float(v) for v in hemisphere)))
+        options = PipelineOptions() if recorded is None else _options_from_json(recorded, reader.path)
+    # a simulated recording says which hemisphere its mounting implies: it replaces the default one
+    # (as the daemon's simulated rig does, tracker.service.pipeline_options), never a chosen one
+    hemisphere = _json_value(meta, "hemisphere", None)
+    if hemisphere is not None and options.magnetic.hemisphere == type(options.magnetic)().hemisphere:
+        options = replace(options, magnetic=replace(
+            options.magnetic, hemisphere=tuple(float(v) for v in hemisphere)))
     offset = _json_value(meta, "source_imu_offset_m", None)
     if offset is not None:
         options = replace(options, source_imu_offset_m=tuple(float(v) for v in offset))

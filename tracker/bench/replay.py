@@ -65,23 +65,15 @@ def write_long_recording(path: Path, duration_s: float) -> float:
 
 
 def replay_pipeline(path: Path, method: str = "paper"):
-    """A factory of the pipeline a user would configure for this recording: the devices from its
-    metadata (tracker.replay.pipeline_for_recording), the hemisphere of its first sample."""
-    from dataclasses import replace
-
-    import numpy as np
-
+    """A factory of the pipeline a user would configure for this recording: the devices and the
+    hemisphere from its metadata (tracker.replay.pipeline_for_recording), the given method."""
     from drivers.recording import RecordingReader
     from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
     from tracker.replay import pipeline_for_recording
 
     r = RecordingReader(path)
-    sensor = r.metadata_json("sensors")[0]
-    first_truth = next(r.json("truth"))[1]
-    q0 = np.asarray(first_truth["sensors"][sensor]["relative_position_source_m"])
     o = options_for_profile(method_options(method), "paper")
-    o = replace(o, magnetic=replace(o.magnetic, hemisphere=tuple(q0 / np.linalg.norm(q0))))
     return lambda: pipeline_for_recording(r, o)
 
 
