@@ -24,6 +24,7 @@ from tracker.pipeline import Pipeline, PipelineOptions
 from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
+from tracker.simulation.profiles import get_profile
 from tracker.smoothing import SmoothedRun
 
 WARMUP_S = 2.0  # the first fix initialises the filter; its first cycles are not the steady state
@@ -47,16 +48,13 @@ class RunResult:
     series: dict = field(default_factory=dict, repr=False)
 
 
-PROFILE_MAG_NOISE_T = {"paper": 6.0e-9, "datasheet": 50e-9, "noiseless": 1e-9}
-
-
 def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptions:
-    """What a user would configure for the sensors at hand: the magnetometer noise of the profile
-    (and no magnetometer lag for the ideal, unfiltered ``noiseless`` MTx)."""
-    noise_T = PROFILE_MAG_NOISE_T.get(profile, options.magnetic.mag_noise_T)
-    mag = replace(options.magnetic, mag_noise_T=noise_T)
-    if profile == "noiseless":
-        mag = replace(mag, mag_lag_tau_s=0.0)
+    """What a user would configure for the sensors at hand, read off the simulation's noise profile:
+    the magnetometer's noise per sample (floored at 1 nT: the solver weighs by it) and the time
+    constant of its low-pass (none for the ideal ``noiseless`` MTx)."""
+    mag_model = get_profile(profile).mag
+    lag_s = 0.0 if mag_model.bandwidth_hz is None else 1.0 / (2.0 * math.pi * mag_model.bandwidth_hz)
+    mag = replace(options.magnetic, mag_noise_T=max(mag_model.noise_rms, 1e-9), mag_lag_tau_s=lag_s)
     return replace(options, magnetic=mag)
 
 
