@@ -41,8 +41,9 @@ def main(args) -> int:
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
         return 2
-    total = sum(1 for ch, _, _ in reader.messages(XM_CHANNEL))
     show = not args.quiet and sys.stderr.isatty()
+    # a progress bar needs the length: one more pass over the XM channel, only when one is shown
+    total = sum(1 for _ in reader.messages(XM_CHANNEL)) if show else 0
     out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
     n = 0
     try:
