@@ -86,20 +86,13 @@ def test_a_coil_whose_pulses_vanish_unreported_carries_on(vanished_pulses):
     assert st.counters["pipeline_errors"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by this test (tracker/pipeline.py, tight method): with coil Z's field gone (0.02 uT "
-    "instead of ~0.1-0.2 uT) and the board still reporting its pulses, every cycle is accepted (no "
-    "rejection, no failed fix, no flag): the silent coil failure is neither detected nor in the status. "
-    "Remove this mark once fixed.",
-)
 def test_a_coil_whose_pulses_vanish_unreported_is_detected(vanished_pulses):
     out, _, base, st, t0 = vanished_pulses
+    assert any("coil silent: coil Z" in f for f in st.faults), st.faults
+    # the fixes go on with coils X and Y: accepted updates, no run of failures
     c = st.counters
-    bad = (c["rejected_updates"] - base["rejected_updates"]) + (c["fixes_failed"] - base["fixes_failed"])
-    assert bad >= 3, (base, c)
-    flagged = PoseFlags.UPDATE_REJECTED | PoseFlags.MAGNETIC_MISSING | PoseFlags.MAGNETIC_DISTURBANCE
-    assert any(p.flags & flagged for p in _poses_after(out, t0)[-120:])
+    assert c["updates_accepted"] - base["updates_accepted"] >= 3, (base, c)
+    assert c["fixes_failed"] - base["fixes_failed"] <= 1, (base, c)
 
 
 @pytest.fixture(scope="module")

@@ -76,12 +76,14 @@ def test_monitor_raises_on_a_run_and_clears_after_accepts():
 
 
 def test_monitor_ignores_the_gates_own_false_alarms():
-    """1 % isolated rejections (a consistent filter at a 99 % gate) never raise a 3-in-5 flag."""
+    """1 % isolated rejections (a consistent filter at a 99 % gate) seldom raise the 3-in-15 flag: at
+    most the binomial rate, P(>= 3 of 15) = 4.3e-4 per cycle (about 2 in these 5000 cycles)."""
     rng = np.random.default_rng(5)
     m = DisturbanceMonitor()
     outcomes = rng.random(5000) > 0.01
-    assert not any(m.record(bool(a)) for a in outcomes)
-    assert m.raised == 0 and m.rejected == int((~outcomes).sum()) > 20
+    flagged = [m.record(bool(a)) for a in outcomes]
+    assert m.raised <= 5 and sum(flagged) < 0.01 * len(outcomes)
+    assert m.rejected == int((~outcomes).sum()) > 20
 
 
 def test_monitor_refuses_bad_settings_and_resets():

@@ -14,6 +14,7 @@ from tracker.magnetic.demodulation import (
     PulseFlags,
     demodulate_cycle,
     demodulate_pulse,
+    plateau_current_a,
     pulse_shape,
 )
 from tracker.magnetic.options import MagneticOptions
@@ -197,7 +198,8 @@ def test_streaming_equals_the_pure_function_and_waits_for_the_baseline():
         last_off = max(e.start_index + e.duration_s * 120 for e in ev)
         first_emit = min(i for c, i in emitted_at if c == cycle)
         assert first_emit >= last_off + (opts.decay_s + opts.baseline_post_s) * 120 - 2
-        sel = (rec.index >= ev[0].start_index - 12) & (rec.index <= last_off + 22)
+        # the pure function on the samples the stream held when it emitted
+        sel = (rec.index >= ev[0].start_index - 13) & (rec.index <= first_emit)
         pure = demodulate_cycle(rec.index[sel], rec.gyr_radps[sel], rec.mag_norm[sel], ev, opts)
         for a, b in zip(pure, [f for f in out if f.cycle == cycle], strict=True):
             np.testing.assert_array_equal(a.field_T, b.field_T)
@@ -230,7 +232,7 @@ def test_a_coil_fault_marks_its_pulses():
 
 
 def test_gyro_noise_is_not_integrated_for_a_still_sensor_and_is_in_the_covariance_when_turning():
-    opts = MagneticOptions(mag_noise_T=6e-9)
+    opts = MagneticOptions(mag_noise_T=6e-9, mag_calibration_rel_std=0.0)  # an ideally calibrated MTx
     z2_still, z2_turn = [], []
     for seed in range(25):
         for omega, out in ((None, z2_still), (np.radians([30.0, 0.0, 20.0]), z2_turn)):
@@ -244,3 +246,44 @@ def test_gyro_noise_is_not_integrated_for_a_still_sensor_and_is_in_the_covarianc
                 out.append(d @ np.linalg.solve(f.cov_T2, d) / 3.0)
     assert np.mean(z2_still) == pytest.approx(1.0, abs=0.35)  # the magnetometer noise alone
     assert 0.3 < np.mean(z2_turn) < 2.0  # the gyro's random walk is accounted for
+
+
+def test_the_boards_mean_current_becomes_the_plateau_current_the_field_is_scaled_by():
+    # the mean of I (1 - e^(-s/r)) over the on-time, by quadrature, against the closed form
+    for duration_s, tau_s in ((0.060, 0.5e-3), (0.020, 0.5e-3), (0.010, 2e-3)):
+        s = np.linspace(0.0, duration_s, 200001)
+        mean = np.trapezoid(1.0 - np.exp(-s / tau_s), s) / duration_s
+        assert plateau_current_a(1.5 * mean, duration_s, tau_s) == pytest.approx(1.5, rel=1e-6)
+    assert plateau_current_a(0.0, 0.06, 0.5e-3) == 0.0  # no current (open coil) stays none
+    assert plateau_current_a(1.2, 0.06, 0.0) == 1.2  # an ideal coil: the mean is the plateau
+    # through the demodulator and the solver: a static sensor's fix from the board's report is exact
+    rec = static_sensor_recording(Q, ROT, COILS)
+    assert all(e.current_a < 1.5 for e in rec.events)  # the board's mean, below the set-point
+    opts = MagneticOptions(mag_noise_T=1e-9)
+    fields = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events[:3], opts)
+    assert [f.current_a for f in fields] == pytest.approx([1.5] * 3, rel=1e-9)
+    fix = solve_fields(fields, COILS, dataclasses.replace(opts, hemisphere=tuple(Q)))
+    assert np.linalg.norm(fix.q_source_m - Q) < 1e-6
+
+
+def test_a_turning_sensors_calibration_error_is_in_the_covariance():
+    """The magnetometer's scale and hard-iron errors turn with the sensor, so the earth-field baseline
+    leaves them in the pulses of a turning sensor: without them in the covariance (mag_calibration_rel_std
+    0) the normalised error is several times too large; with them it is covered (conservatively for
+    this steady turn, whose error the baseline's drift term partly absorbs; in walking the thigh's
+    pulses come out at 3-4 per 3 axes, tracker/magnetic/options.py)."""
+    z2: dict[float, list] = {0.0: [], 0.0015: []}
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, mag_noise_T=6e-9,
+                                      omega_sensor_radps=np.radians([200.0, 0.0, 150.0]), rng=rng)
+        # the magnetometer 0.1 % off in scale on one axis and with a 0.1 uT hard-iron bias
+        rec.mag_norm[:] = rec.mag_norm * np.array([1.001, 1.0, 1.0]) + 0.1e-6 / 48.9e-6
+        for cal, out in z2.items():
+            opts = MagneticOptions(mag_noise_T=6e-9, mag_calibration_rel_std=cal, gyr_noise_radps=0.0)
+            for f in demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts):
+                rot = rec.R_source_sensor[int(np.flatnonzero(rec.index == f.index)[0])]
+                d = f.field_T - _truth_sensor(Q, rot, f.coil)
+                out.append(d @ np.linalg.solve(f.cov_T2, d) / 3.0)
+    assert np.mean(z2[0.0]) > 5.0
+    assert np.mean(z2[0.0015]) < 1.5

@@ -144,7 +144,9 @@ def test_two_coils_solve_with_a_prediction(missing):
     for q, rot in zip(qs, rots, strict=True):
         m = _measure(coils, q, rot)
         m[:, missing] = np.nan  # the coil failed
-        pred = Prediction(q + 0.01, cov_m2=np.eye(3) * 0.02**2, R_source_sensor=rot)
+        # two coils cannot tell a position from its mirror image in the plane of their axes; only a
+        # prediction nearer the truth than the mirror can (some poses lie 8 mm from the plane)
+        pred = Prediction(q + 0.002, cov_m2=np.eye(3) * 0.005**2, R_source_sensor=rot)
         fix = solve_matrix(m, None, coils, prediction=pred)
         e_m, e_deg = _errors(fix, q, rot)
         assert fix.ok and fix.flags & MagneticFlags.COIL_MISSING

@@ -131,11 +131,14 @@ def test_source_listed_as_segment_is_refused():
 
 def test_gating_contains_metal_near_the_sensor():
     """A steel ball beside the elbow distorts the fields by up to ~7 %: the gated filter rejects the
-    distorted cycles (counted, flagged) and stays far closer to the truth than the ungated one."""
+    distorted cycles (counted, flagged) and, applying them down-weighted (soft gating), stays closer
+    to the truth than the ungated filter and than one that drops them and drifts meanwhile."""
     o = options_for_profile(method_options("tight"), "paper")
     gated = run_scenario("arm_abduction_metal", 0, "paper", o, keep_series=True)[0]
     ungated = run_scenario("arm_abduction_metal", 0, "paper", replace(o, gate=False))[0]
-    assert gated.position_rms_mm < ungated.position_rms_mm / 3, (gated, ungated)
+    dropped = run_scenario("arm_abduction_metal", 0, "paper", replace(o, soft_gate=False))[0]
+    assert gated.position_rms_mm < 0.9 * min(ungated.position_rms_mm, dropped.position_rms_mm), (
+        gated, ungated, dropped)
     res = generate("arm_abduction_metal", seed=0, profile="paper", keep_internal=False)
     pl = _pipeline(res)
     poses = list(run_records(records_of(res), pl))

@@ -41,7 +41,7 @@ from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
 from tracker.magnetic.calibration import coil_set_from_options
-from tracker.magnetic.demodulation import PulseDemodulator, PulseField
+from tracker.magnetic.demodulation import PulseDemodulator, PulseField, PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import OrientationEstimator, OrientationOptions
@@ -78,11 +78,14 @@ class PipelineOptions:
     # measurement at its own sample (issue 7), the fix only initialises.
     coupling: Coupling = "loose"
     gate: bool = False  # joint chi-square gate (99 %) on each cycle's update(s); the paper has none
-    # The gate sees NIS / gate_nis_scale: in fast movement the filter's NIS runs 2-3 times its nominal
-    # chi-square (motion within a 60 ms pulse, the magnetometer-lag model), and a gate at the nominal
-    # level then rejects clean cycles until the filter diverges (t1_walking: 24 of 40 cycles rejected,
-    # 338 mm RMS; with the scale: 0 rejected). Metal near a sensor gives NIS in the thousands.
-    gate_nis_scale: float = 3.0
+    # The gate sees NIS / gate_nis_scale. The scale was 3 while the pulse covariance left out the
+    # magnetometer's calibration error (MagneticOptions.mag_calibration_rel_std), which made fast
+    # movement's NIS run 2-3 times its nominal chi-square; with it the walking NIS is nominal, and
+    # 1.5 keeps a margin for the motion within a 60 ms pulse. Metal near a sensor gives NIS of 40-1000.
+    gate_nis_scale: float = 1.5
+    # tight: a cycle the gate rejects is still applied, its noise scaled by the factor it failed by
+    # (counted and flagged as rejected all the same); False: rejected cycles are dropped
+    soft_gate: bool = True
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -93,6 +96,12 @@ class PipelineOptions:
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
     fixes_per_sample: int = 1  # finished pulse cycles applied per sample, at most (spreads the work)
     gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
+    # Without an accepted correction for hold_after_s (rejected cycles near metal, a silent source),
+    # the relative velocity decays to zero with hold_tau_s: a wrong velocity held for seconds drifts
+    # by metres, a body segment stays within reach of the source (arm_abduction_metal, 2 seeds, with
+    # rejected cycles dropped: 183 -> 147 mm RMS). None: the velocity is held.
+    hold_after_s: float = 0.9
+    hold_tau_s: float | None = 0.3
     # the MTx's first-order low-pass time constants (s), undone on the inertial signals: 30 Hz and
     # 40 Hz bandwidth (reference/magnetic.md sec. 4); 0 leaves a signal as it is
     acc_lag_s: float = 1.0 / (2.0 * math.pi * 30.0)
@@ -100,6 +109,14 @@ class PipelineOptions:
     stale_after_s: float = 1.5  # since the last accepted fix longer than this -> PREDICTION_ONLY
     history_s: float = 1.5  # how far back a late fix may still be applied (filter snapshots kept)
     max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
+    # A reported pulse whose field strength is below silent_field_ratio of the predicted one, where
+    # the prediction stands silent_min_snr pulse-noise sigmas above zero, while another coil of the
+    # cycle is heard as predicted, is a silent coil: not used. A position error cannot do that: the
+    # strength goes as r^-3, so 0.3 of it takes a 49 % range error. At 3 sigma, noise alone cuts a
+    # pulse's strength to 0.3 about 1 % of the time (that pulse is left out; it carries little anyway).
+    silent_field_ratio: float = 0.3
+    silent_min_snr: float = 3.0
+    silent_after_cycles: int = 3  # pulses in a row before the coil is reported silent
     filter: FilterOptions = field(default_factory=FilterOptions)
     magnetic: MagneticOptions = field(default_factory=MagneticOptions)
     orientation: OrientationOptions = field(default_factory=lambda: TRACKER_ORIENTATION)
@@ -197,6 +214,8 @@ class Pipeline:
         self._armed: ScheduleArmed | None = None
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
+        self._silent_runs: dict[int, int] = {}  # coil -> pulses in a row heard far below prediction
+        self.silent_coils: set[int] = set()
         self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_fixes: deque[tuple[_Segment, list[PulseField]]] = deque()
         self.last_index: int | None = None
@@ -370,10 +389,49 @@ class Pipeline:
         """One finished pulse cycle of one segment: initialise, or correct loosely or tightly."""
         if seg.filter is None:
             self._apply_loose(seg, fields, initialise=True)
-        elif self.options.coupling == "tight":
+            return
+        fields = self._screen_silent(seg, fields)
+        if self.options.coupling == "tight":
             self._apply_tight(seg, fields)
         else:
             self._apply_loose(seg, fields)
+
+    def _screen_silent(self, seg: _Segment, fields: list[PulseField]) -> list[PulseField]:
+        """Flag pulses the board reported but whose field is missing (a shorted coil, a broken lead
+        after the current sense): the field strength, which no orientation error changes, against the
+        one the state predicts. Judged only against a coil of the same cycle that is heard as predicted:
+        when no coil is, the state is wrong, not the coils. A coil silent ``silent_after_cycles``
+        times in a row is in ``silent_coils`` (the service reports it) until it is clearly heard again."""
+        o = self.options
+        ratio = o.silent_field_ratio
+        judged = []  # (field, expected_T, heard_T, floor_T) of the pulses a prediction exists for
+        for f in fields:
+            i = self._position(seg, f.index) if f.ok else None
+            snap = seg.log[i].snapshot if i is not None else None
+            if snap is None:
+                continue
+            R_gm = seg.log[i].R_global_source
+            p_source = R_gm.T @ (snap.position_m + R_gm @ self._r_lever)
+            expected_T = float(np.linalg.norm(
+                self.coils.field_T(p_source, f.coil, pulse_current_a(f, o.magnetic))))
+            floor_T = o.silent_min_snr * math.sqrt(max(float(np.trace(f.cov_T2)) / 3.0, 0.0))
+            judged.append((f, expected_T, float(np.linalg.norm(f.field_T)), floor_T))
+        # heard as predicted: within 25 % of the predicted strength (8 % in range, the r^-3)
+        as_predicted = [f.coil for f, e, h, _ in judged if 0.75 * e <= h <= e / 0.75]
+        silent = {}
+        for f, expected_T, heard_T, floor_T in judged:
+            others_heard = any(c != f.coil for c in as_predicted)
+            if others_heard and expected_T > floor_T and heard_T < ratio * expected_T:
+                silent[id(f)] = True
+                n = self._silent_runs.get(f.coil, 0) + 1
+                self._silent_runs[f.coil] = n
+                if n >= o.silent_after_cycles:
+                    self.silent_coils.add(f.coil)
+            elif heard_T > floor_T and f.coil in as_predicted:  # clearly heard: the coil works
+                self._silent_runs[f.coil] = 0
+                self.silent_coils.discard(f.coil)
+        return [replace(f, flags=f.flags | PulseFlags.COIL_SILENT) if id(f) in silent else f
+                for f in fields]
 
     def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged,
                use_prediction: bool = True) -> MagneticFix:
@@ -393,7 +451,8 @@ class Pipeline:
             seg.flags &= ~PoseFlags.MAGNETIC_MISSING
         return fix
 
-    def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False) -> None:
+    def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False,
+                     restart: bool = False) -> None:
         """The paper's way: a 6-DOF fix of the cycle compared with the inertial state at its instant."""
         o = self.options
         ref = self._ref_index(fields)
@@ -405,6 +464,10 @@ class Pipeline:
         fix = self._solve(seg, fields, entry, use_prediction=not initialise)
         if not fix.ok:
             return
+        if restart and fix.residual_nis > o.gate_nis_scale * chi2_gate(max(3 * len(fix.coils_used) - 6, 1)):
+            # the fields fit no pose of the coils (metal distorts them): keep predicting rather than
+            # restart from a wrong fix
+            return
         R_gm = entry.R_global_source
         lever_G = R_gm @ self._r_lever
         q_G, R_gs_mag, cov_G = fix_to_global(fix, Rotation.from_matrix(R_gm))
@@ -414,6 +477,7 @@ class Pipeline:
         if initialise or entry.snapshot is None:
             if initialise or seg.filter is None:
                 filt = FusionFilter(o.rate_hz, position_meas, entry.quat_xi, options=o.filter)
+                seg.stats.reinitialisations += int(restart)
                 if self.capture is not None:
                     self.capture("init", seg.name, entry.index, (position_meas, entry.quat_xi))
                 seg.last_update_index = entry.index
@@ -451,24 +515,40 @@ class Pipeline:
             seg.stats.late_fixes += 1
             return
         log = seg.log
-        filt = copy.copy(log[i0].snapshot)
-        snapshots: dict[int, FusionFilter] = {}
-        i = i0
-        nis_values, dofs = [], []
-        try:
+
+        def run_cycle(noise_scale: float):
+            filt = copy.copy(log[i0].snapshot)
+            snapshots: dict[int, FusionFilter] = {}
+            i = i0
+            nis_values, dofs = [], []
             for f in usable:
                 j = self._position(seg, f.index)
                 if j is None:
                     continue
                 i = self._advance(seg, filt, i, j, snapshots)
                 result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
-                                     pulse_current_a(f, o.magnetic), self.tight_options(filt))
+                                     pulse_current_a(f, o.magnetic), self.tight_options(filt),
+                                     noise_scale=noise_scale)
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
-            accepted = bool(nis_values) and (
-                not o.gate or joint_gate([v / o.gate_nis_scale for v in nis_values], dofs))
-            if accepted and o.xi_update:
+            return filt, snapshots, i, nis_values, dofs
+
+        try:
+            noise_scale = 1.0
+            filt, snapshots, i, nis_values, dofs = run_cycle(noise_scale)
+            scaled = [v / o.gate_nis_scale for v in nis_values]
+            accepted = bool(nis_values) and (not o.gate or joint_gate(scaled, dofs))
+            applied = accepted
+            if not accepted and nis_values and o.gate and o.soft_gate:
+                # Rejected, but applied with its noise scaled by how far it failed the gate: a cycle
+                # that metal distorts by a few per cent still holds the position better than 0.6 s more
+                # of prediction, whose velocity the previous cycles may have bent (the gated filter of
+                # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
+                noise_scale = sum(scaled) / chi2_gate(sum(dofs))
+                filt, snapshots, i, _, _ = run_cycle(noise_scale)
+                applied = True
+            if applied and o.xi_update:
                 apply_xi(filt, log[i].quat_xi, self.xi_covariance())
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
@@ -478,15 +558,14 @@ class Pipeline:
         if not accepted and seg.rejected_in_a_row >= o.reinit_after_rejections:
             # The state no longer explains the fields (a bad state gates out good data for ever):
             # start again from this cycle's own 6-DOF fix, on the configured hemisphere.
-            seg.stats.reinitialisations += 1
-            self._apply_loose(seg, fields, initialise=True)
+            self._apply_loose(seg, fields, initialise=True, restart=True)
             return
-        if accepted:
+        if applied:
             seg.stats.fixes += 1
             seg.last_update_index = log[i].index
             if self.capture is not None:
                 for f in usable:
-                    self.capture("pulse", seg.name, f.index, f)
+                    self.capture("pulse", seg.name, f.index, (f, noise_scale))
                 if o.xi_update:
                     self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             self._commit(seg, i, filt, snapshots)
@@ -542,6 +621,10 @@ class Pipeline:
         """One sample's predict; across a gap the held inputs are not the motion, so P widens by an
         unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v)."""
         filt.predict(f_s, w_s, f_mG, steps=steps)
+        o = self.options
+        since = filt.steps_since_update
+        if o.hold_tau_s is not None and since is not None and since > o.hold_after_s * o.rate_hz:
+            filt.damp_velocity(math.exp(-steps / (o.hold_tau_s * o.rate_hz)))
         if steps > 1:
             gap_s = (steps - 1) / self.options.rate_hz
             sigma_a = self.options.gap_accel_std_mps2

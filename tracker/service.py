@@ -1050,6 +1050,9 @@ class Service:
         if self.recorder is not None:
             counters["recorded_messages"] = self.recorder.messages
         faults = tuple(text for t, text in self._faults if now - t < 60.0)
+        if self.pipeline is not None:
+            faults += tuple(f"coil silent: coil {'XYZ'[c]} reported firing, but no field is heard"
+                            for c in sorted(self.pipeline.silent_coils))
         states = {d.state for d in self.devices.values()}
         if self._stop.is_set():
             state = "stopping"

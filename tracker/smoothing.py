@@ -149,8 +149,10 @@ class SmoothedRun:
                     position, q_mag, q_xi, cov_mag = data
                     seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=cov_xi)
                 elif kind == "pulse" and s is not None:
-                    apply_pulse(seg.filt, data, s.R_global_source, self._r_lever, self.pipeline.coils,
-                                pulse_current_a(data, o.magnetic), self.pipeline.tight_options(seg.filt))
+                    field, noise_scale = data
+                    apply_pulse(seg.filt, field, s.R_global_source, self._r_lever, self.pipeline.coils,
+                                pulse_current_a(field, o.magnetic), self.pipeline.tight_options(seg.filt),
+                                noise_scale=noise_scale)
                 elif kind == "xi":
                     apply_xi(seg.filt, data, cov_xi)
             except FilterInputError:

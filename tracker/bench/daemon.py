@@ -87,9 +87,13 @@ def subscriber_main(argv: list[str]) -> int:
             r.ok.payload.to_bytes().decode() for r in session.get(f"{base}/{name}", timeout=2.0) if r.ok
         ]
         queries[name] = replies[0] if replies else None
-    alive_now = sorted(
-        str(r.ok.key_expr) for r in session.liveliness().get(f"{base}/**", timeout=2.0) if r.ok
-    )
+    alive_now: list[str] = []
+    for _ in range(3):  # on a loaded machine a get may time out before the daemon's tokens answer
+        alive_now = sorted(
+            str(r.ok.key_expr) for r in session.liveliness().get(f"{base}/**", timeout=2.0) if r.ok
+        )
+        if alive_now or daemon_gone():
+            break
     print("collected" if len(poses) >= n else "timeout", flush=True)
     while time.monotonic() < deadline and not daemon_gone():
         time.sleep(0.01)

@@ -51,11 +51,15 @@ class RunResult:
 def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptions:
     """What a user would configure for the sensors at hand, read off the simulation's noise profile:
     the magnetometer's noise per sample (floored at 1 nT: the solver weighs by it) and the time
-    constant of its low-pass (none for the ideal ``noiseless`` MTx)."""
-    mag_model = get_profile(profile).mag
-    lag_s = 0.0 if mag_model.bandwidth_hz is None else 1.0 / (2.0 * math.pi * mag_model.bandwidth_hz)
-    mag = replace(options.magnetic, mag_noise_T=max(mag_model.noise_rms, 1e-9), mag_lag_tau_s=lag_s)
-    return replace(options, magnetic=mag)
+    constants of the three low-passes (none for the ideal ``noiseless`` MTx: un-lagging a signal that
+    was never filtered adds its derivative as an error)."""
+    prof = get_profile(profile)
+
+    def lag_s(triad) -> float:
+        return 0.0 if triad.bandwidth_hz is None else 1.0 / (2.0 * math.pi * triad.bandwidth_hz)
+
+    mag = replace(options.magnetic, mag_noise_T=max(prof.mag.noise_rms, 1e-9), mag_lag_tau_s=lag_s(prof.mag))
+    return replace(options, magnetic=mag, acc_lag_s=lag_s(prof.acc), gyr_lag_s=lag_s(prof.gyr))
 
 
 def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:

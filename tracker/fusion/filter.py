@@ -374,6 +374,16 @@ class FusionFilter:
             nominal = self.nominal
             self._history.append([self._step, A_full, nominal, P_new, nominal, P_new, None])
 
+    def damp_velocity(self, factor: float) -> None:
+        """Scale the nominal velocity by ``factor`` (0..1), P unchanged: the fallback of a filter that
+        has gone without corrections for long (module of the caller). Two points on one body move
+        relative to each other by bounded amounts and back, so without aiding a relative velocity
+        towards zero predicts better than one held for seconds; the covariance, which says how
+        little the velocity is known, stays as the prediction grew it."""
+        if not 0.0 <= factor <= 1.0:
+            raise FilterInputError(f"damp_velocity: factor must lie in [0, 1], got {factor!r}")
+        self._v = self._v * factor
+
     def add_uncertainty(self, position_var_m2: float = 0.0, velocity_var_m2ps2: float = 0.0) -> None:
         """Widen P where the inputs were not what the model assumed (a gap bridged with held samples):
         per-axis variances added to the position and velocity errors."""

@@ -90,12 +90,15 @@ class DisturbanceMonitor:
     updates; clears it after ``clear_after`` consecutive accepted updates.
 
     One gate rejection in a hundred is what a 99 % gate does to clean data; several close together
-    are not chance (with window 5 and 3 rejections: P = 1e-5 for a consistent filter). The flag is
-    raised only by a rejection, so the old rejections still inside the window cannot re-raise it
-    after it cleared.
+    are not chance (3 rejections within 15 cycles: P = 4.3e-4 per cycle for a consistent filter, a
+    false alarm in some 40 minutes at 1.67 Hz). The window is 15 cycles (9 s) and not 5 because metal
+    passed by a moving arm distorts one cycle per pass, and a filter that keeps tracking through it
+    (soft gating) sees those rejections a few cycles apart, not in a row (arm abduction past a steel
+    ball: one every 5-6 cycles). The flag is raised only by a rejection, so the old rejections still
+    inside the window cannot re-raise it after it cleared.
     """
 
-    def __init__(self, reject_count: int = 3, window: int = 5, clear_after: int = 3) -> None:
+    def __init__(self, reject_count: int = 3, window: int = 15, clear_after: int = 3) -> None:
         for name, value in (("reject_count", reject_count), ("window", window), ("clear_after", clear_after)):
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"DisturbanceMonitor: {name} must be a positive integer, got {value!r}")

@@ -188,13 +188,17 @@ def apply_pulse(
     current_a: float,
     options: TightOptions | None = None,
     gate_chi2: float | None = None,
+    noise_scale: float = 1.0,
 ) -> UpdateResult:
     """Update ``filt`` (a FusionFilter at sample ``field.index``) with one pulse's field.
 
     gate_chi2: reject (without touching the filter) when the innovation's NIS exceeds it, e.g.
     gating.chi2_gate(3) = 11.34; the filter's own options.gate_chi2 applies as well.
+    noise_scale: the pulse's R times this (a down-weighted pulse of a cycle that failed the gate).
     """
     m = pulse_measurement(field, filt.nominal, R_global_source, r_lever_source_m, coils, current_a, options)
+    if noise_scale != 1.0:
+        m = m._replace(R_T2=m.R_T2 * noise_scale)
     nu = np.asarray(field.field_T, dtype=float) - m.predicted_T
     if gate_chi2 is not None:
         P = filt.covariance[:N_CORE, :N_CORE]

@@ -23,6 +23,7 @@ Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
@@ -44,6 +45,7 @@ class PulseFlags(IntFlag):
     BASELINE_MISSING = 32  # no baseline samples on either side of the cycle
     BASELINE_ONE_SIDED = 64  # baseline from one side only (no drift term); informational
     EVENT_MISSING = 128  # the schedule says the coil fired but no PulseEvent came; modelled, not used
+    COIL_SILENT = 256  # the board reported the pulse, but its field is far below the predicted one
 
 
 UNUSABLE_PULSE = (
@@ -53,6 +55,7 @@ UNUSABLE_PULSE = (
     | PulseFlags.COIL_FAILED
     | PulseFlags.BASELINE_MISSING
     | PulseFlags.EVENT_MISSING
+    | PulseFlags.COIL_SILENT
 )
 
 
@@ -63,7 +66,9 @@ class PulseField:
     ``field_T`` is in the sensor frame at sample ``index`` (the sample nearest the pulse's middle;
     ``time_s`` is the exact middle on the sample clock). ``field_cycle_T`` is the same vector in the
     sensor frame at the cycle's reference sample ``cycle_index`` (so the three pulses of a cycle share
-    one frame for the 6-DOF fix). ``current_a`` is the board's measured current (0: unknown / open).
+    one frame for the 6-DOF fix). ``current_a`` is the coil's plateau current, the amplitude the pulse
+    shape is normalised to: the board's measured mean over the on-time corrected for the current's rise
+    (``plateau_current_a``), or the schedule's set-point for a modelled missing event (0: unknown / open).
     """
 
     coil: int
@@ -81,6 +86,26 @@ class PulseField:
     @property
     def ok(self) -> bool:
         return not (self.flags & UNUSABLE_PULSE) and bool(np.all(np.isfinite(self.field_T)))
+
+
+def rise_mean_factor(duration_s: float, rise_tau_s: float) -> float:
+    """Mean over a pulse's on-time D of its current as a fraction of the plateau: the current rises as
+    I (1 - e^(-s/r)), so the mean is I (1 - (r / D) (1 - e^(-D/r)))."""
+    if rise_tau_s <= 0 or duration_s <= 0:
+        return 1.0
+    return 1.0 - (rise_tau_s / duration_s) * (1.0 - math.exp(-duration_s / rise_tau_s))
+
+
+def plateau_current_a(mean_current_a: float, duration_s: float, rise_tau_s: float) -> float:
+    """The plateau current of a pulse whose board reports the mean over its on-time (A).
+
+    The demodulator's A_k is the field at the plateau; scaling the coil model by the mean instead
+    shortens every range by a third of the shortfall: a 60 ms pulse with r = 0.5 ms reports 0.8 % less
+    current than flows, 0.3 % of range, 1.2 mm at 45 cm (the still fixes of the noiseless arm abduction).
+    """
+    if mean_current_a <= 0:
+        return float(mean_current_a)
+    return float(mean_current_a) / rise_mean_factor(duration_s, rise_tau_s)
 
 
 def pulse_shape(t_s: np.ndarray, t_on_s: float, duration_s: float, options: MagneticOptions) -> np.ndarray:
@@ -201,12 +226,17 @@ def demodulate_cycle(
     saturated = finite_mag & np.any(np.abs(mag_clean) >= options.saturation_norm, axis=1)
     good = finite_mag & ~saturated
 
+    def current_of(p: PulseEvent, is_miss: bool) -> float:
+        # a modelled missing event carries the schedule's set-point, already a plateau current
+        return float(p.current_a) if is_miss else plateau_current_a(p.current_a, p.duration_s,
+                                                                      options.coil_rise_tau_s)
+
     def nan_field(p, flags, is_miss, n_used=0):
         k_mid = int(round((p.start_index / rate + p.duration_s / 2) * rate))
         return PulseField(
             p.coil, p.cycle, k_mid, p.start_index / rate + p.duration_s / 2, np.full(3, np.nan),
             np.full((3, 3), np.nan), n_used, flags | (PulseFlags.EVENT_MISSING if is_miss else 0),
-            float(p.current_a), np.full(3, np.nan), int(round(cycle_time * rate)),
+            current_of(p, is_miss), np.full(3, np.nan), int(round(cycle_time * rate)),
         )
 
     # which coils fire: an open coil (no current) contributes nothing and gets no regressor
@@ -239,6 +269,7 @@ def demodulate_cycle(
     # threshold lets a slow turn through: 1 deg/s over a 0.6 s cycle turns a 49 uT earth field by
     # ~0.5 uT, a hundred times the paper profile's pulse noise.)
     compensate = False
+    angle = 0.0
     if options.rotation_compensation and finite_gyr.any():
         dt = 1.0 / rate
         cum = np.cumsum(np.where(finite_gyr[:, None], gyr, 0.0), axis=0) * dt
@@ -276,8 +307,9 @@ def demodulate_cycle(
     cols = [np.ones(n)]
     names: list = ["b"]
     if drift:
-        cols.append(t - t[ref_pos])
-        names.append("d")
+        for power in range(1, options.baseline_order + 1):
+            cols.append((t - t[ref_pos]) ** power)
+            names.append(f"d{power}")
     col_of_event: dict[int, int] = {}
     for j, (p, a, f) in enumerate(zip(events, t_on, fired, strict=True)):
         if f:
@@ -351,13 +383,19 @@ def demodulate_cycle(
             var_theta = (options.gyr_noise_radps / rate) ** 2 * (n_a * n_b / max(n_a + n_b, 1.0))
             b_vec = beta[0]
             cov_cyc = cov_cyc + var_theta * (float(b_vec @ b_vec) * np.eye(3) - np.outer(b_vec, b_vec))
+        if compensate and options.mag_calibration_rel_std > 0:
+            # what the magnetometer's calibration leaves (scale, non-orthogonality, hard iron, its
+            # alignment with the gyroscope) turns with the sensor instead of staying with the earth
+            # field: an error of about cal |b| times the angle turned over the window, per pulse
+            cal_T = options.mag_calibration_rel_std * float(np.linalg.norm(beta[0])) * angle
+            cov_cyc = cov_cyc + np.eye(3) * cal_T**2 / 3.0
         pos = int(np.argmin(np.abs(t - t_mid[j])))
         q_i = q_rot[pos]  # sensor(at pulse) -> sensor(at ref)
         a_pulse = q_i.T @ a_cyc
         out.append(
             PulseField(
                 p.coil, p.cycle, int(idx[pos]), float(t_mid[j]), a_pulse, q_i.T @ cov_cyc @ q_i,
-                int(sel.sum()), fl, float(p.current_a), a_cyc, cycle_index,
+                int(sel.sum()), fl, current_of(p, miss), a_cyc, cycle_index,
             )
         )
     return out

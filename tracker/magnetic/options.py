@@ -37,12 +37,19 @@ class MagneticOptions:
     """Pulse-off samples used before the cycle's first pulse for the earth-field baseline (s)."""
     baseline_post_s: float = 0.100
     """Pulse-off samples used after the cycle's last pulse has decayed (s)."""
-    decay_s: float = 0.080
-    """After a switch-off, samples within this time are not baseline (the lag's tail; 5 tau)."""
+    decay_s: float = 0.0
+    """After a switch-off, samples within this time are not baseline. 0: the lag's tail is in the
+    fitted pulse shape, so the samples right after the last pulse are baseline too (the window is
+    80 ms shorter, and the gyroscope's rotation compensation errs less over it: arm abduction,
+    magnetic-only 39.3 -> 34.8 mm, `tracker eval --method paper`); 5 tau = 80 ms if the lag model
+    is not trusted."""
     min_baseline_samples: int = 3
     """At least this many baseline samples on each side of the cycle, else baseline flagged missing."""
     baseline_drift: bool = True
     """Fit a linear drift of the baseline over the cycle (residual gyro bias, slow disturbances)."""
+    baseline_order: int = 1
+    """Degree of the polynomial in time the baseline may follow over the cycle (with baseline_drift):
+    what the gyroscope's rotation compensation leaves of a turning earth field is smooth in time."""
     rotation_compensation: bool = True
     """Turn every sample into the sensor frame at the pulse's reference instant with the gyroscope."""
     rest_angle_sigma: float = 3.0
@@ -53,6 +60,13 @@ class MagneticOptions:
     noise per pulse)."""
     rest_angle_rad: float = 1e-4
     """...and below this angle (rad) in any case: 0.1 mrad turns a 49 uT field by 5 nT."""
+    mag_calibration_rel_std: float = 0.0015
+    """What the magnetometer's calibration leaves, as a fraction of the earth field: scale (0.1 %),
+    non-orthogonality and alignment with the gyroscope (0.1 deg = 0.17 %), hard iron (0.1 uT = 0.2 %).
+    A still sensor's baseline absorbs it; a turning one's does not (the thigh in walking: pulse errors
+    of 45 nT against a claimed 23 nT, NEES 34 per 3 axes; with this term 3.1-4.2), so it enters the
+    pulse covariance with the angle turned. 0.003 covers the datasheet sum but over-covers walking
+    (NEES 1.1) and costs the bench row 30 mm; 0: an ideally calibrated magnetometer."""
     gyr_noise_radps: float = 0.011
     """Gyroscope white noise per sample (0.63 deg/s): the random walk it integrates to over the cycle is
     added to the pulse covariance when the rotation is compensated (the part across the earth field)."""
@@ -101,6 +115,7 @@ class MagneticOptions:
             "rest_angle_sigma": self.rest_angle_sigma >= 0,
             "rest_angle_rad": self.rest_angle_rad >= 0,
             "gyr_noise_radps": self.gyr_noise_radps >= 0,
+            "mag_calibration_rel_std": self.mag_calibration_rel_std >= 0,
             "coil_model": self.coil_model in ("loop", "dipole"),
             "coil_turns": self.coil_turns > 0,
             "coil_radius_m": self.coil_radius_m > 0,

@@ -268,7 +268,6 @@ def solve_matrix(
     choice, hemi_flags = _choose(candidates, prediction, options, len(k_av))
     flags |= hemi_flags
     q0, r0 = candidates[choice]
-
     model_coils = coils if coils.model == options.coil_model else coils.with_model(options.coil_model)
     whiten = [np.linalg.inv(np.linalg.cholesky(cov_cols[k])) for k in k_av]
     meas = m[:, k_av]
@@ -285,13 +284,27 @@ def solve_matrix(
             model_coils, x[:3], rot_t_of(x[3:]), currents, k_av, whiten, _left_jacobian(x[3:])
         )
 
-    x0 = np.concatenate([q0, np.zeros(3)])
+    starts = [q0]
+    if len(k_av) == 2 and prediction is not None and np.all(np.isfinite(prediction.q_source_m)):
+        # Two coils leave the position's mirror image about the plane of their axes; the closed form
+        # lands on that plane when the sensor is near it, and the refinement may then converge to the
+        # mirror (a sensor 2 cm off the plane came out 4 cm wrong). Start on the prediction's side
+        # of the plane too, and keep the solution nearer the prediction.
+        (missing,) = set(range(3)) - set(k_av)
+        a = coils.axes[:, missing]
+        starts.append(q0 + a * float((np.asarray(prediction.q_source_m, dtype=float) - q0) @ a))
     try:
         with np.errstate(all="ignore"):
-            res = least_squares(
-                residual, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                max_nfev=options.max_nfev,
-            )
+            runs = [
+                least_squares(
+                    residual, np.concatenate([q_start, np.zeros(3)]), jac=jac, method="lm",
+                    xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=options.max_nfev,
+                )
+                for q_start in starts
+            ]
+        res = min(runs, key=lambda r: (2.0 * r.cost + _score(r.x[:3], Rotation.from_rotvec(r.x[3:]) * r0,
+                                                             prediction, options))
+                  if len(runs) > 1 else 0.0)
         x = res.x
         q = x[:3].copy()
         rot = Rotation.from_rotvec(x[3:]) * r0

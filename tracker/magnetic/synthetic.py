@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import PulseEvent, PulseSchedule
 from tracker.coil_model import CoilSet
+from tracker.magnetic.demodulation import rise_mean_factor
 
 EARTH_GLOBAL_T = 48.9e-6 * np.array([np.cos(np.radians(67.3)), 0.0, -np.sin(np.radians(67.3))])
 
@@ -88,6 +89,7 @@ def static_sensor_recording(
     for c in range(n_cycles):
         for slot, coil in enumerate(sched.order):
             st = sched.pulse_start(start_index, c, slot)
-            events.append(PulseEvent(coil, c, slot, st, st + sched.pulse_samples, sched.pulse_s,
-                                     sched.current_a[coil]))
+            # the board reports the mean current over the on-time (COIL_PROTOCOL.md, PULSE_ENDED)
+            mean_a = sched.current_a[coil] * rise_mean_factor(sched.pulse_s, rise_tau_s)
+            events.append(PulseEvent(coil, c, slot, st, st + sched.pulse_samples, sched.pulse_s, mean_a))
     return SyntheticRecording(idx, gyr, mag_norm, events, rot_fine[::oversample])
