@@ -318,6 +318,19 @@ def test_reset_jacobian_matches_numerical():
     assert np.abs(J - np.eye(3)).max() > 0.03  # and the term matters at this size
 
 
+def test_hot_path_quaternion_matrix_and_cross_equal_scipy_and_numpy():
+    from tracker.fusion.filter import cross3, matrix_from_quat
+
+    rng = np.random.default_rng(11)
+    for q in list(Rotation.random(2000, random_state=3).as_quat(scalar_first=True)) + [
+        np.array([1.0, 0, 0, 0]), np.array([0, 1.0, 0, 0]), np.array([0.5, 0.5, 0.5, 0.5]) * 1.001,
+    ]:
+        np.testing.assert_allclose(matrix_from_quat(q), Rotation.from_quat(q, scalar_first=True).as_matrix(),
+                                   atol=2e-15, rtol=0)
+    for a, b in rng.normal(size=(2000, 2, 3)) * 10.0:
+        assert np.array_equal(cross3(a, b), np.cross(a, b))
+
+
 def test_exp_so3_equals_scipy():
     from tracker.fusion.filter import exp_so3
 

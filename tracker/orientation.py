@@ -100,6 +100,9 @@ _C = math.sqrt(0.5)
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
     """(N, 4) or (4,) sensor-to-ENU quaternions (w, x, y, z) -> sensor-to-G (north, west, up)."""
     q = np.asarray(quat_enu_sensor, dtype=float)
+    if q.shape == (4,):  # the daemon's case, one MTx per sample: np.stack costs more than the sums
+        w, x, y, z = q.tolist()
+        return np.array((_C * (w + z), _C * (x + y), _C * (y - x), _C * (z - w)))
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return _C * np.stack((w + z, x + y, y - x, z - w), axis=-1)
 

@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter
+from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter, cross3, matrix_from_quat
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
@@ -290,7 +290,7 @@ class Pipeline:
         if source_ok:
             for _ in range(min(steps, o.max_gap_samples)):
                 q_gm = self._source_orientation.update(w_m, f_m, mag_m, mag_valid)
-            R_gm = Rotation.from_quat(q_gm, scalar_first=True).as_matrix()
+            R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
         poses = []
         for seg in self._segments:
@@ -315,7 +315,8 @@ class Pipeline:
         # a row that was NaN before (a device back after a drop-out) is taken as it is
         acc = np.where(np.isfinite(acc), acc, s.acc_mps2)
         gyr = np.where(np.isfinite(gyr), gyr, s.gyr_radps)
-        return replace(s, acc_mps2=acc, gyr_radps=gyr)
+        # BusSample(...) rather than dataclasses.replace: a third of the cost, once per sample
+        return BusSample(s.index, s.counter, s.dids, acc, gyr, s.mag_norm, s.host_time_ns, s.gap)
 
     def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
         o = self.options
@@ -711,13 +712,13 @@ def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_
     """The filter's p', v' (relative to the source MTx) -> the sensor relative to the coil centre, in G:
     p = p' + R_GM r, v = v' + w_G x (R_GM r), with the source's rate w_G = R_GM w_M (module notes)."""
     lever_G = R_global_source @ r_lever_m
-    return position_m + lever_G, velocity_mps + np.cross(R_global_source @ w_source_radps, lever_G)
+    return position_m + lever_G, velocity_mps + cross3(R_global_source @ w_source_radps, lever_G)
 
 
 def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):
     """Correct the filter's orientation with an MTx's own fused orientation Xi (an orientation-only
     measurement: z = Log(Xi R^T) = dtheta + Xi's error, a global rotation vector)."""
-    xi = Rotation.from_quat(quat_xi_wxyz, scalar_first=True).as_matrix()
+    xi = matrix_from_quat(quat_xi_wxyz)
     z = Rotation.from_matrix(xi @ filt.R_global_sensor.T).as_rotvec()
     H = np.zeros((3, N_CORE))
     H[:, 6:9] = np.eye(3)
