@@ -419,11 +419,11 @@ class Pipeline:
             judged.append((f, expected_T, float(np.linalg.norm(f.field_T)), floor_T))
         # heard as predicted: within 25 % of the predicted strength (8 % in range, the r^-3)
         as_predicted = [f.coil for f, e, h, _ in judged if 0.75 * e <= h <= e / 0.75]
-        silent = {}
+        silent: set[int] = set()  # id() of the pulses judged silent
         for f, expected_T, heard_T, floor_T in judged:
             others_heard = any(c != f.coil for c in as_predicted)
             if others_heard and expected_T > floor_T and heard_T < ratio * expected_T:
-                silent[id(f)] = True
+                silent.add(id(f))
                 n = self._silent_runs.get(f.coil, 0) + 1
                 self._silent_runs[f.coil] = n
                 if n >= o.silent_after_cycles:
