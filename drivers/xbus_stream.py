@@ -117,6 +117,11 @@ class SampleAssembler:
         self._struct = layout.struct
         self._payload_size = layout.size
 
+    @property
+    def payload_size(self) -> int:
+        """Bytes of one MTData payload in this layout."""
+        return self._payload_size
+
     def reset_unwrap(self) -> None:
         self.unwrapper.reset()
 
@@ -152,6 +157,7 @@ class XbusSampleStream:
 
     def __init__(self, configuration: Configuration | None = None) -> None:
         self.decoder = FrameDecoder()
+        self.decoder.accept = self._plausible
         self.counters = AssemblyCounters()
         self.unconfigured = 0
         self.bad_configuration = 0
@@ -173,6 +179,13 @@ class XbusSampleStream:
         else:
             self._assembler.set_layout(layout, cfg.dids)
             self._assembler.rate_hz = self._assembler.unwrapper.rate_hz = rate
+
+    def _plausible(self, bid: int, mid: int, length: int) -> bool:
+        """An XM's MTData has its layout's length: another one is a damaged frame that passed the
+        checksum by chance, and its bytes are searched again (see FrameDecoder.accept). The layout is
+        the one known when the chunk arrived (a Configuration in the same chunk counts from the next)."""
+        a = self._assembler
+        return not (mid == MID.MTDATA and bid == BID_MASTER and a is not None and length != a.payload_size)
 
     def feed(self, data: bytes, host_time_ns: int = 0) -> list[BusSample]:
         out: list[BusSample] = []

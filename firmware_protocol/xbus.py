@@ -10,6 +10,7 @@ Pure: no I/O, no asyncio, no numpy, so the real drivers and the simulated device
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -202,10 +203,16 @@ class FrameDecoder:
     """
 
     __slots__ = ("max_data_length", "_buf", "frames", "bytes_in", "bytes_skipped", "checksum_failures",
-                 "length_errors")
+                 "length_errors", "accept", "rejected")
 
     def __init__(self, max_data_length: int = MAX_DATA_LENGTH) -> None:
         self.max_data_length = max_data_length
+        # accept(bid, mid, data_length) -> False: a frame whose checksum passed but that cannot be what
+        # it says (an MTData of another length than the layout's) is treated like a bad checksum, one
+        # byte dropped and the search resumed: a damaged length byte whose frame passes the 8-bit
+        # checksum by chance (1 in 256) would otherwise swallow the real frame that follows it.
+        self.accept: Callable[[int, int, int], bool] | None = None
+        self.rejected = 0  # checksum-valid frames refused by ``accept``
         self._buf = bytearray()
         self.frames = 0  # good frames returned
         self.bytes_in = 0
@@ -225,6 +232,7 @@ class FrameDecoder:
             "bytes_skipped": self.bytes_skipped,
             "checksum_failures": self.checksum_failures,
             "length_errors": self.length_errors,
+            "rejected": self.rejected,
         }
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
@@ -282,6 +290,11 @@ class FrameDecoder:
                 continue
             if sum(buf[pos + 1:end]) & 0xFF:
                 self.checksum_failures += 1
+                self.bytes_skipped += 1
+                pos += 1
+                continue
+            if self.accept is not None and not self.accept(buf[pos + 1], buf[pos + 2], length):
+                self.rejected += 1
                 self.bytes_skipped += 1
                 pos += 1
                 continue

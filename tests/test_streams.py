@@ -34,6 +34,31 @@ def test_xm_stream_learns_the_layout_from_the_stream_and_decodes_every_sample():
     assert abs(samples[100].acc_mps2 - res.acc_mps2[100]).max() < 1e-5  # float32 on the wire
 
 
+def test_a_damaged_length_that_passes_the_checksum_does_not_swallow_the_next_frame():
+    """A length byte 40 too large whose frame passes the 8-bit checksum by chance (1 in 256): the
+    false frame takes 40 bytes of the next, real one. It cannot be an MTData of this layout, so its
+    bytes are searched again and the real frame is found (the fault suite met this once in a CI run)."""
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    frames = [data for _, data in xm_frames(res)]
+    k = next(i for i, d in enumerate(frames) if d[2] == 0x32 and i > 10)  # an MTData frame
+    bad = bytearray(frames[k])
+    bad[3] += 40
+    nxt = frames[k + 1]
+    # the false frame: all of the damaged one, then the next frame's first 39 bytes as data and its
+    # 40th as checksum; one more damaged data byte makes that checksum pass
+    bad[10] = (bad[10] - (sum(bad[1:]) + sum(nxt[:40]))) & 0xFF
+    assert (sum(bad[1:]) + sum(nxt[:40])) & 0xFF == 0
+    dec = InputDecoder()
+    samples = []
+    for data in frames[:k] + [bytes(bad)] + frames[k + 1:]:  # frame by frame, as a pty delivers them
+        samples += dec.feed("xbus_master", data)
+    counters = [int.from_bytes(f[4:6], "big") for f in frames if f[2] == 0x32]
+    got = [s.counter for s in samples]
+    lost = int.from_bytes(frames[k][4:6], "big")
+    assert got == [c for c in counters if c != lost]  # every frame but the damaged one
+    assert dec.xm.decoder.rejected >= 1
+
+
 def test_xm_stream_drops_mtdata_before_any_configuration():
     res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
     frames = xm_frames(res)

@@ -307,9 +307,8 @@ def demodulate_cycle(
     cols = [np.ones(n)]
     names: list = ["b"]
     if drift:
-        for power in range(1, options.baseline_order + 1):
-            cols.append((t - t[ref_pos]) ** power)
-            names.append(f"d{power}")
+        cols.append(t - t[ref_pos])
+        names.append("d")
     col_of_event: dict[int, int] = {}
     for j, (p, a, f) in enumerate(zip(events, t_on, fired, strict=True)):
         if f:

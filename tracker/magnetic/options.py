@@ -47,9 +47,6 @@ class MagneticOptions:
     """At least this many baseline samples on each side of the cycle, else baseline flagged missing."""
     baseline_drift: bool = True
     """Fit a linear drift of the baseline over the cycle (residual gyro bias, slow disturbances)."""
-    baseline_order: int = 1
-    """Degree of the polynomial in time the baseline may follow over the cycle (with baseline_drift):
-    what the gyroscope's rotation compensation leaves of a turning earth field is smooth in time."""
     rotation_compensation: bool = True
     """Turn every sample into the sensor frame at the pulse's reference instant with the gyroscope."""
     rest_angle_sigma: float = 3.0
