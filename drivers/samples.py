@@ -35,6 +35,15 @@ class BusSample:
     gap: int = 0
 
 
+def rise_mean_factor(duration_s: float, rise_tau_s: float) -> float:
+    """Mean over a pulse's on-time D of the current of :meth:`PulseSchedule.currents_at`, as a fraction
+    of its plateau: the current rises as I (1 - e^(-s/r)), so the mean is I (1 - (r / D) (1 - e^(-D/r))).
+    What a board that reports the mean measured current reports (COIL_PROTOCOL.md, PULSE_ENDED)."""
+    if rise_tau_s <= 0 or duration_s <= 0:
+        return 1.0
+    return 1 - rise_tau_s / duration_s * (1 - math.exp(-duration_s / rise_tau_s))
+
+
 @dataclass(frozen=True, slots=True)
 class PulseSchedule:
     """When the coils fire, on the sample clock.

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.samples import rise_mean_factor
 from firmware_protocol import coil as P
 
 SYNC_LOST_EDGES = 3  # missed edges (ticks the board did not see) before ARMED/RUNNING stops
@@ -303,7 +304,7 @@ class SimulatedCoilBoard:
         end_count = (p.start_count + (on_us * rate_mhz + 10**9 - 1) // 10**9) & P.U32_MAX
         tau = self.rise_tau_s
         dur = p.t_off_s - p.t_on_s
-        mean_a = p.amps * (1 - tau / dur * (1 - math.exp(-dur / tau))) if dur > 0 and tau > 0 else p.amps
+        mean_a = p.amps * rise_mean_factor(dur, tau)
         mean_ma = round(mean_a * 1000) if dur > 0 else 0
         cycle = p.cycle & P.U32_MAX
         self._send(P.PulseEnded(p.coil, p.slot, cycle, p.start_count, end_count, on_us, mean_ma))

@@ -23,7 +23,6 @@ Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
@@ -31,7 +30,7 @@ from enum import IntFlag
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from drivers.samples import BusSample, PulseEvent, PulseSchedule, ScheduleArmed
+from drivers.samples import BusSample, PulseEvent, PulseSchedule, ScheduleArmed, rise_mean_factor
 from tracker.magnetic.options import MagneticOptions
 
 
@@ -86,14 +85,6 @@ class PulseField:
     @property
     def ok(self) -> bool:
         return not (self.flags & UNUSABLE_PULSE) and bool(np.all(np.isfinite(self.field_T)))
-
-
-def rise_mean_factor(duration_s: float, rise_tau_s: float) -> float:
-    """Mean over a pulse's on-time D of its current as a fraction of the plateau: the current rises as
-    I (1 - e^(-s/r)), so the mean is I (1 - (r / D) (1 - e^(-D/r)))."""
-    if rise_tau_s <= 0 or duration_s <= 0:
-        return 1.0
-    return 1.0 - (rise_tau_s / duration_s) * (1.0 - math.exp(-duration_s / rise_tau_s))
 
 
 def plateau_current_a(mean_current_a: float, duration_s: float, rise_tau_s: float) -> float:

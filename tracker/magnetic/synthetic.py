@@ -17,9 +17,8 @@ import numpy as np
 from scipy.signal import lfilter, lfilter_zi
 from scipy.spatial.transform import Rotation
 
-from drivers.samples import PulseEvent, PulseSchedule
+from drivers.samples import PulseEvent, PulseSchedule, rise_mean_factor
 from tracker.coil_model import CoilSet
-from tracker.magnetic.demodulation import rise_mean_factor
 
 EARTH_GLOBAL_T = 48.9e-6 * np.array([np.cos(np.radians(67.3)), 0.0, -np.sin(np.radians(67.3))])
 

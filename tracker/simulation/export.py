@@ -16,11 +16,11 @@ of length T rising with time constant tau is I (1 - tau / T (1 - exp(-T / tau)))
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from drivers import recording as R
 from drivers.recording import RecordingWriter
+from drivers.samples import rise_mean_factor
 from firmware_protocol import coil as C
 from firmware_protocol.xbus import BID_MASTER, MID, encode_frame
 from firmware_protocol.xbus_messages import (
@@ -107,7 +107,7 @@ def coil_frames(res: SimResult) -> tuple[list[tuple[int, bytes]], list[tuple[int
     ]
     tau = sc.rise_tau_s
     T = pulse_us * 1e-6
-    mean_factor = 1 - tau / T * (1 - math.exp(-T / tau)) if tau > 0 else 1.0
+    mean_factor = rise_mean_factor(T, tau)
     events = []
     reported: set[CoilFailure] = set()
     failures = [d for d in sc.disturbances if isinstance(d, CoilFailure)]
