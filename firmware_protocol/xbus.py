@@ -212,7 +212,7 @@ class FrameDecoder:
         # byte dropped and the search resumed: a damaged length byte whose frame passes the 8-bit
         # checksum by chance (1 in 256) would otherwise swallow the real frame that follows it.
         self.accept: Callable[[int, int, int], bool] | None = None
-        self.rejected = 0  # checksum-valid frames refused by ``accept``
+        self.rejected = 0  # checksum-valid frames refused: by ``accept``, or holding their own header
         self._buf = bytearray()
         self.frames = 0  # good frames returned
         self.bytes_in = 0
@@ -293,7 +293,12 @@ class FrameDecoder:
                 self.bytes_skipped += 1
                 pos += 1
                 continue
-            if self.accept is not None and not self.accept(buf[pos + 1], buf[pos + 2], length):
+            if buf.find(buf[pos:pos + header], pos + 1, end) >= 0 or (
+                self.accept is not None and not self.accept(buf[pos + 1], buf[pos + 2], length)
+            ):
+                # Its own header again inside it: a truncated frame that took the start of the next one
+                # of its kind and passed the 8-bit checksum by chance (1 in 256); a real frame's data
+                # repeats its 4-byte header with odds of 2^-32. Searched again like a bad checksum.
                 self.rejected += 1
                 self.bytes_skipped += 1
                 pos += 1

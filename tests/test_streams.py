@@ -59,6 +59,27 @@ def test_a_damaged_length_that_passes_the_checksum_does_not_swallow_the_next_fra
     assert dec.xm.decoder.rejected >= 1
 
 
+def test_a_truncated_frame_that_passes_the_checksum_with_the_next_ones_bytes_is_refused():
+    """A frame cut off after 65 bytes, completed by the first 14 bytes of the next one, whose checksum
+    passes by chance: it holds the next frame's header, so it is refused and the next frame is found
+    (the fault suite lost frame 174 this way under load, and took the false frame as a sample)."""
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    frames = [data for _, data in xm_frames(res)]
+    k = next(i for i, d in enumerate(frames) if d[2] == 0x32 and i > 10)
+    nxt = frames[k + 1]
+    cut = bytearray(frames[k][:65])
+    need = len(frames[k]) - len(cut)  # bytes of the next frame the false frame takes
+    cut[20] = (cut[20] - (sum(cut[1:]) + sum(nxt[:need]))) & 0xFF  # so that its checksum passes
+    dec = InputDecoder()
+    samples = []
+    for data in frames[:k] + [bytes(cut)] + frames[k + 1:]:
+        samples += dec.feed("xbus_master", data)
+    counters = [int.from_bytes(f[4:6], "big") for f in frames if f[2] == 0x32]
+    lost = int.from_bytes(frames[k][4:6], "big")
+    assert [s.counter for s in samples] == [c for c in counters if c != lost]
+    assert dec.xm.decoder.rejected >= 1
+
+
 def test_xm_stream_drops_mtdata_before_any_configuration():
     res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
     frames = xm_frames(res)
