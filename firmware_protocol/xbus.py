@@ -197,8 +197,9 @@ class FrameDecoder:
 
     It never raises on input. Bytes before a preamble are skipped; on an impossible length or a bad
     checksum it drops one byte (the preamble) and searches for the next 0xFA, as the vendor library
-    does: skipping the claimed length would lose a real frame hidden inside it. Everything skipped is
-    counted. The buffer keeps at most one incomplete frame (at most ``max_data_length + 7`` bytes)
+    does: skipping the claimed length would lose a real frame hidden inside it. The same happens to a
+    frame whose checksum passes but that holds its own header again, or that ``accept`` refuses (the
+    8-bit checksum passes one damaged frame in 256). Everything skipped is counted. The buffer keeps at most one incomplete frame (at most ``max_data_length + 7`` bytes)
     between calls, beyond the chunk being fed.
     """
 
