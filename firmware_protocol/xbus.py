@@ -199,8 +199,9 @@ class FrameDecoder:
     checksum it drops one byte (the preamble) and searches for the next 0xFA, as the vendor library
     does: skipping the claimed length would lose a real frame hidden inside it. The same happens to a
     frame whose checksum passes but that holds its own header again, or that ``accept`` refuses (the
-    8-bit checksum passes one damaged frame in 256). Everything skipped is counted. The buffer keeps at most one incomplete frame (at most ``max_data_length + 7`` bytes)
-    between calls, beyond the chunk being fed.
+    8-bit checksum passes one damaged frame in 256). Everything skipped is counted. The buffer keeps
+    at most one incomplete frame (at most ``max_data_length + 7`` bytes) between calls, beyond the
+    chunk being fed.
     """
 
     __slots__ = ("max_data_length", "_buf", "frames", "bytes_in", "bytes_skipped", "checksum_failures",

@@ -411,8 +411,7 @@ class Pipeline:
             snap = seg.log[i].snapshot if i is not None else None
             if snap is None:
                 continue
-            R_gm = seg.log[i].R_global_source
-            p_source = R_gm.T @ (snap.position_m + R_gm @ self._r_lever)
+            p_source = self._predicted_source_frame_m(seg.log[i])
             expected_T = float(np.linalg.norm(
                 self.coils.field_T(p_source, f.coil, pulse_current_a(f, o.magnetic))))
             floor_T = o.silent_min_snr * math.sqrt(max(float(np.trace(f.cov_T2)) / 3.0, 0.0))
@@ -434,14 +433,19 @@ class Pipeline:
         return [replace(f, flags=f.flags | PulseFlags.COIL_SILENT) if id(f) in silent else f
                 for f in fields]
 
+    def _predicted_source_frame_m(self, entry: _Logged) -> np.ndarray:
+        """The sensor's predicted position relative to the coil centre, in the source frame, at a
+        logged sample (which must hold a snapshot): M^T (p' + R_GM r)."""
+        R_gm = entry.R_global_source
+        return R_gm.T @ (entry.snapshot.position_m + R_gm @ self._r_lever)
+
     def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged,
                use_prediction: bool = True) -> MagneticFix:
         R_gm = entry.R_global_source
         prediction = None
         if use_prediction and entry.snapshot is not None:
-            p_centre = entry.snapshot.position_m + R_gm @ self._r_lever
             cov = entry.snapshot.pose_covariance[:3, :3]
-            prediction = Prediction(R_gm.T @ p_centre, R_gm.T @ cov @ R_gm)
+            prediction = Prediction(self._predicted_source_frame_m(entry), R_gm.T @ cov @ R_gm)
         fix = solve_fields(fields, self.coils, self.options.magnetic, prediction)
         seg.stats.last_fix = fix
         if not fix.ok:

@@ -302,9 +302,8 @@ def solve_matrix(
                 )
                 for q_start in starts
             ]
-        res = min(runs, key=lambda r: (2.0 * r.cost + _score(r.x[:3], Rotation.from_rotvec(r.x[3:]) * r0,
-                                                             prediction, options))
-                  if len(runs) > 1 else 0.0)
+        res = runs[0] if len(runs) == 1 else min(runs, key=lambda r: 2.0 * r.cost + _score(
+            r.x[:3], Rotation.from_rotvec(r.x[3:]) * r0, prediction, options))
         x = res.x
         q = x[:3].copy()
         rot = Rotation.from_rotvec(x[3:]) * r0
