@@ -53,34 +53,33 @@ def _loop_local(rho_m: np.ndarray, z_m: np.ndarray, a_m: float, n_turns_current:
         B0''' = 15 mu0 N I a^2 z (3 a^2 - 4 z^2) / (2 s^4.5)
     """
     a2 = a_m * a_m
-    r2 = rho_m * rho_m + z_m * z_m
-    s = a2 + z_m * z_m
-    near = rho_m < _NEAR_AXIS_FRACTION * np.sqrt(s)
-
-    # series (used where near)
-    k0 = MU0_T_M_PER_A * n_turns_current * a2 / 2.0
-    b0 = k0 / s**1.5
-    d1 = -3.0 * k0 * z_m / s**2.5
-    d2 = 3.0 * k0 * (4.0 * z_m * z_m - a2) / s**3.5
-    d3 = 15.0 * k0 * z_m * (3.0 * a2 - 4.0 * z_m * z_m) / s**4.5
+    zz = z_m * z_m
     rho2 = rho_m * rho_m
-    bz_series = b0 - rho2 / 4.0 * d2
-    g_series = -0.5 * d1 + rho2 / 16.0 * d3
-
-    # exact (evaluated with a safe rho where near, then discarded there)
-    rho_safe = np.where(near, 1.0, rho_m)
-    r2_safe = np.where(near, a2 + 1.0 + z_m * z_m, r2)
-    alpha2 = a2 + r2_safe - 2.0 * a_m * rho_safe
-    beta2 = a2 + r2_safe + 2.0 * a_m * rho_safe
+    r2 = rho2 + zz
+    s = a2 + zz
+    near = rho2 < _NEAR_AXIS_FRACTION**2 * s
+    any_near = bool(near.any())
+    if any_near:  # the exact formula at a safe rho there, replaced by the series below
+        rho_m = np.where(near, 1.0, rho_m)
+        r2 = np.where(near, a2 + 1.0 + zz, r2)
+    two_a_rho = 2.0 * a_m * rho_m
+    alpha2 = a2 + r2 - two_a_rho
+    beta2 = a2 + r2 + two_a_rho
     with np.errstate(divide="ignore", invalid="ignore"):
-        m = 1.0 - alpha2 / beta2
+        m = 2.0 * two_a_rho / beta2  # = 1 - alpha^2 / beta^2, without its cancellation far away
         kk = ellipk(m)
         ee = ellipe(m)
-        beta = np.sqrt(beta2)
-        c = MU0_T_M_PER_A * n_turns_current / np.pi
-        bz_exact = c / (2.0 * alpha2 * beta) * ((a2 - r2_safe) * ee + alpha2 * kk)
-        g_exact = c * z_m / (2.0 * alpha2 * beta * rho_safe**2) * ((a2 + r2_safe) * ee - alpha2 * kk)
-    return np.where(near, bz_series, bz_exact), np.where(near, g_series, g_exact)
+        common = MU0_T_M_PER_A * n_turns_current / (2.0 * np.pi * alpha2 * np.sqrt(beta2))
+        bz = common * ((a2 - r2) * ee + alpha2 * kk)
+        g = common * z_m / (rho_m * rho_m) * ((a2 + r2) * ee - alpha2 * kk)
+    if not any_near:
+        return bz, g
+    k0 = MU0_T_M_PER_A * n_turns_current * a2 / 2.0
+    d2 = 3.0 * k0 * (4.0 * zz - a2) / s**3.5  # B0''
+    d3 = 15.0 * k0 * z_m * (3.0 * a2 - 4.0 * zz) / s**4.5  # B0'''
+    bz_series = k0 / s**1.5 - rho2 / 4.0 * d2
+    g_series = 1.5 * k0 * z_m / s**2.5 + rho2 / 16.0 * d3  # -B0' / 2 + rho^2 / 16 B0'''
+    return np.where(near, bz_series, bz), np.where(near, g_series, g)
 
 
 class CoilSet:
@@ -174,7 +173,24 @@ class CoilSet:
         cur = np.asarray(current_a, dtype=float)
         if cur.shape[-1:] != (3,):
             raise ValueError(f"CoilSet.field_matrix_T: current_a needs one value per coil, not {cur.shape}")
-        return np.stack([self.field_T(r_source_m, k, cur[..., k]) for k in range(3)], axis=-1)
+        if self.model == "dipole":
+            return np.stack([self.field_T(r_source_m, k, cur[..., k]) for k in range(3)], axis=-1)
+        r = np.asarray(r_source_m, dtype=float)
+        return np.swapaxes(self._loop_fields_each(r[..., None, :], cur), -1, -2)
+
+    def _loop_fields_each(self, r_m: np.ndarray, current_a: np.ndarray) -> np.ndarray:
+        """Loop model, all coils in one evaluation: the field of coil k at ``r_m[..., k, :]`` for each k.
+
+        r_m (..., 3, 3) [coil, xyz] (broadcast), current_a (..., 3) -> (..., 3, 3) [coil, xyz]. The
+        solver and the tight update evaluate three coils at seven points per Jacobian; one vectorised
+        call instead of 21 scalar ones is what makes a 6-DOF fix cost ~1 ms instead of ~25 ms.
+        """
+        n = self.axes.T  # (coil, xyz)
+        z = np.sum(r_m * n, axis=-1)
+        rho_vec = r_m - z[..., None] * n
+        rho = np.sqrt(np.sum(rho_vec * rho_vec, axis=-1))
+        bz, g = _loop_local(rho, z, self.radius_m, self.gain * self.turns * current_a)
+        return bz[..., None] * n + g[..., None] * rho_vec
 
     # ---- Jacobians -------------------------------------------------------------------------------
     def jacobian_T_per_m(
@@ -202,27 +218,37 @@ class CoilSet:
             c = MU0_T_M_PER_A / (4 * np.pi)
             with np.errstate(divide="ignore", invalid="ignore"):
                 return 3 * c / r2**2.5 * (rm * eye + rmT + np.swapaxes(rmT, -1, -2) - 5 * rm * rr / r2)
-        n = self.axes[:, coil]
-        z = r @ n
-        rho = np.linalg.norm(r - z[..., None] * n, axis=-1)
-        dist_wire = np.sqrt((rho - self.radius_m) ** 2 + z**2)
-        h = _JACOBIAN_REL_STEP * dist_wire  # (...)
-        cols = []
-        for j in range(3):
-            e = np.zeros(3)
-            e[j] = 1.0
-            step = h[..., None] * e
-            cols.append((self.field_T(r + step, coil, current) - self.field_T(r - step, coil, current))
-                        / (2.0 * h[..., None]))
-        jac = np.stack(cols, axis=-1)
+        h = self._jacobian_step_m(r)[..., coil]
+        step = h[..., None, None] * np.eye(3)  # (..., j, xyz)
+        pts = r[..., None, :] + np.concatenate([step, -step], axis=-2)  # (..., 6, 3)
+        b = self.field_T(pts, coil, current[..., None])
+        jac = np.swapaxes(b[..., :3, :] - b[..., 3:, :], -1, -2) / (2.0 * h[..., None, None])
         return 0.5 * (jac + np.swapaxes(jac, -1, -2))
+
+    def _jacobian_step_m(self, r_m: np.ndarray) -> np.ndarray:
+        """Central-difference step per coil (..., 3): proportional to the distance to coil k's wire."""
+        n = self.axes
+        z = r_m @ n
+        rho_vec = r_m[..., None, :] - z[..., :, None] * n.T
+        rho = np.sqrt(np.sum(rho_vec * rho_vec, axis=-1))
+        return _JACOBIAN_REL_STEP * np.sqrt((rho - self.radius_m) ** 2 + z**2)
 
     def field_matrix_jacobian_T_per_m(
         self, r_source_m: np.ndarray, current_a: tuple[float, float, float] | np.ndarray = (1.5, 1.5, 1.5)
     ) -> np.ndarray:
         """d S / d r: (..., 3, 3, 3), element [i, k, j] = d S_ik / d r_j (coil k's field component i)."""
         cur = np.asarray(current_a, dtype=float)
-        return np.stack([self.jacobian_T_per_m(r_source_m, k, cur[..., k]) for k in range(3)], axis=-2)
+        if self.model == "dipole":
+            return np.stack([self.jacobian_T_per_m(r_source_m, k, cur[..., k]) for k in range(3)], axis=-2)
+        r = np.asarray(r_source_m, dtype=float)
+        h = self._jacobian_step_m(r)  # (..., coil)
+        step = h[..., None, :, None] * np.eye(3)[:, None, :]  # (..., j, coil, xyz)
+        pts = r[..., None, None, :] + np.concatenate([step, -step], axis=-3)  # (..., 6, coil, xyz)
+        b = self._loop_fields_each(pts, cur[..., None, :])  # (..., 6, coil, i)
+        d = (b[..., :3, :, :] - b[..., 3:, :, :]) / (2.0 * h[..., None, :, None])  # (..., j, coil, i)
+        jac = np.moveaxis(d, -3, -1)  # (..., coil, i, j)
+        jac = 0.5 * (jac + np.swapaxes(jac, -1, -2))
+        return np.swapaxes(jac, -3, -2)  # (..., i, coil, j)
 
     @staticmethod
     def _check_coil(coil: int) -> None:
