@@ -250,7 +250,7 @@ class OrientationEstimator:
             raise ValueError(
                 f"OrientationEstimator.update: gyr and acc must be (3,), got {g.shape}, {a.shape}"
             )
-        if not (np.isfinite(g).all() and np.isfinite(a).all()):
+        if not math.isfinite(sum(g.tolist()) + sum(a.tolist())):  # NaN, inf (or absurdly large)
             raise ValueError(f"OrientationEstimator.update: gyr {g} or acc {a} is not finite")
         if mag_valid:
             self._since_invalid += 1
@@ -262,7 +262,7 @@ class OrientationEstimator:
             m = np.ascontiguousarray(mag, dtype=np.float64)
             if m.shape != (3,):
                 raise ValueError(f"OrientationEstimator.update: mag must be (3,), got {m.shape}")
-            use = self._since_invalid > self._holdoff and bool(np.isfinite(m).all())
+            use = self._since_invalid > self._holdoff and math.isfinite(sum(m.tolist()))
         self._mag_used = use
         self._vqf.update(g, a, m if use else self._zero)
         if self._static_gyr is not None:

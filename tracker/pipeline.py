@@ -218,6 +218,9 @@ class Pipeline:
         self.silent_coils: set[int] = set()
         self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_fixes: deque[tuple[_Segment, list[PulseField]]] = deque()
+        # what the last sample still owes once its poses are out (run_deferred): its demodulator inputs
+        self._owed_demod: list[tuple[_Segment, int, np.ndarray, np.ndarray]] = []
+        self._owes_work = False
         self.last_index: int | None = None
         self.samples = 0
         self.gaps = 0
@@ -231,6 +234,7 @@ class Pipeline:
     # ---- inputs --------------------------------------------------------------------------------------
     def feed(self, item) -> list[Pose]:
         """Any input record, in arrival order: BusSample, PulseEvent, ScheduleArmed or CoilFault."""
+        self.run_deferred()
         if isinstance(item, BusSample):
             return self.on_sample(item)
         if isinstance(item, PulseEvent):
@@ -244,6 +248,31 @@ class Pipeline:
     def run(self, items: Iterable) -> Iterable[Pose]:
         for item in items:
             yield from self.feed(item)
+        self.run_deferred()
+
+    def run_deferred(self) -> None:
+        """Finish the last sample: the work its poses do not depend on (the demodulators' share of it,
+        and at most ``fixes_per_sample`` finished pulse cycles applied, ~1-5 ms each).
+
+        Logically this is the end of that sample, before any later input: :meth:`feed` runs it first
+        if nobody did, so the poses are the same whenever it runs. The daemon calls it once a chunk's
+        poses are published, so the costly part waits in the idle time between samples instead of in
+        front of the next sample's poses (PX4's estimator likewise keeps its updates off the output
+        path)."""
+        if not self._owes_work:
+            return
+        self._owes_work = False
+        for seg, index, w_corr, mag in self._owed_demod:
+            for f in self._fields_ready(seg, seg.demod.add_sample(index, w_corr, mag)):
+                self._pending_fixes.append((seg, f))
+        self._owed_demod.clear()
+        # Finished cycles wait in a queue and at most fixes_per_sample are applied per sample (each is
+        # applied at its own sample anyway): with six segments the cycles finish on the same sample,
+        # and six at once (~5 ms each) would hold the next sample's poses back by 30 ms.
+        for _ in range(min(self.options.fixes_per_sample, len(self._pending_fixes))):
+            seg, fields = self._pending_fixes.popleft()
+            if seg in self._segments:
+                self._apply_fix(seg, fields)
 
     def on_armed(self, armed: ScheduleArmed) -> None:
         self._armed = armed
@@ -276,22 +305,18 @@ class Pipeline:
         o = self.options
         mag_valid = not self._coil_on(s.index)
         s = self._unlag(s, steps)
-        # Finished cycles wait in a queue and at most fixes_per_sample are applied per sample (each is
-        # applied at its own sample anyway): with six segments the cycles finish on the same sample,
-        # and six at once (~5 ms each) would hold that sample's poses back by 30 ms.
-        for _ in range(min(self.options.fixes_per_sample, len(self._pending_fixes))):
-            seg, fields = self._pending_fixes.popleft()
-            if seg in self._segments:
-                self._apply_fix(seg, fields)
-
+        self._owes_work = True
         src = self._source_row
         f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
-        source_ok = bool(np.isfinite(f_m).all() and np.isfinite(w_m).all())
+        source_ok = math.isfinite(sum(f_m.tolist()) + sum(w_m.tolist()))  # one NaN makes the sum NaN
         if source_ok:
             for _ in range(min(steps, o.max_gap_samples)):
                 q_gm = self._source_orientation.update(w_m, f_m, mag_m, mag_valid)
             R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
+            # shared by every segment of this sample: the source's acceleration in G and its lever arm
+            self._f_mG = R_gm @ f_m
+            self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
         poses = []
         for seg in self._segments:
             pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
@@ -312,16 +337,17 @@ class Pipeline:
             return s
         acc = s.acc_mps2 + (o.acc_lag_s * o.rate_hz) * (s.acc_mps2 - prev[0])
         gyr = s.gyr_radps + (o.gyr_lag_s * o.rate_hz) * (s.gyr_radps - prev[1])
-        # a row that was NaN before (a device back after a drop-out) is taken as it is
-        acc = np.where(np.isfinite(acc), acc, s.acc_mps2)
-        gyr = np.where(np.isfinite(gyr), gyr, s.gyr_radps)
+        if not math.isfinite(float(acc.sum() + gyr.sum())):
+            # a row that was NaN before (a device back after a drop-out) is taken as it is
+            acc = np.where(np.isfinite(acc), acc, s.acc_mps2)
+            gyr = np.where(np.isfinite(gyr), gyr, s.gyr_radps)
         # BusSample(...) rather than dataclasses.replace: a third of the cost, once per sample
         return BusSample(s.index, s.counter, s.dids, acc, gyr, s.mag_norm, s.host_time_ns, s.gap)
 
     def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
         o = self.options
         f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
-        sensor_ok = bool(np.isfinite(f_s).all() and np.isfinite(w_s).all())
+        sensor_ok = math.isfinite(sum(f_s.tolist()) + sum(w_s.tolist()))
         flags = PoseFlags.NONE
         if s.gap or steps > 1:
             flags |= PoseFlags.GAP
@@ -337,7 +363,7 @@ class Pipeline:
             seg.flags |= PoseFlags.SOURCE_LOST
             return None
         seg.flags &= ~PoseFlags.SOURCE_LOST
-        f_mG = self._R_gm @ s.acc_mps2[self._source_row]
+        f_mG = self._f_mG
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
                 seg.filter = None  # too long in the dark: start again from the next fix
@@ -354,9 +380,7 @@ class Pipeline:
             self.capture("sample", seg.name, entry, (self._q_gm, self._w_m))
         # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
-        w_corr = w_s - seg.orientation.gyr_bias_radps
-        for f in self._fields_ready(seg, seg.demod.add_sample(s.index, w_corr, mag_s)):
-            self._pending_fixes.append((seg, f))
+        self._owed_demod.append((seg, s.index, w_s - seg.orientation.gyr_bias_radps, mag_s))
         if seg.filter is None:
             return None
         return self._pose(seg, s, flags)
@@ -654,7 +678,8 @@ class Pipeline:
         o = self.options
         filt = seg.filter
         R_gm = self._R_gm
-        p, v = relative_to_coil_centre(filt.position_m, filt.velocity_mps, R_gm, self._w_m, self._r_lever)
+        p = filt.position_m + self._lever_G  # relative_to_coil_centre, its per-sample part done once
+        v = filt.velocity_mps + self._lever_vel_G
         since = (s.index - seg.last_update_index) / o.rate_hz if seg.last_update_index is not None else np.inf
         flags |= seg.flags
         if since > o.stale_after_s:
@@ -715,8 +740,14 @@ class Pipeline:
 def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_radps, r_lever_m):
     """The filter's p', v' (relative to the source MTx) -> the sensor relative to the coil centre, in G:
     p = p' + R_GM r, v = v' + w_G x (R_GM r), with the source's rate w_G = R_GM w_M (module notes)."""
+    lever_G, lever_vel_G = coil_centre_offset(R_global_source, w_source_radps, r_lever_m)
+    return position_m + lever_G, velocity_mps + lever_vel_G
+
+
+def coil_centre_offset(R_global_source, w_source_radps, r_lever_m):
+    """What relative_to_coil_centre adds to p' and v': R_GM r and w_G x (R_GM r)."""
     lever_G = R_global_source @ r_lever_m
-    return position_m + lever_G, velocity_mps + cross3(R_global_source @ w_source_radps, lever_G)
+    return lever_G, cross3(R_global_source @ w_source_radps, lever_G)
 
 
 def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):

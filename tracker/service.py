@@ -298,22 +298,33 @@ class Service:
                 continue
             try:
                 poses = pipeline.feed(item)
-            except (
-                Exception
-            ) as exc:  # a bug, or input the pipeline cannot take: counted, logged, never silent
-                self.counters.pipeline_errors += 1
-                if self.counters.pipeline_errors <= 3 or self.counters.pipeline_errors % 1000 == 0:
-                    self.log.error(
-                        "pipeline error",
-                        error=repr(exc),
-                        item=type(item).__name__,
-                        count=self.counters.pipeline_errors,
-                        traceback="".join(traceback.format_exception(exc)),
-                    )
+            except Exception as exc:  # a bug, or input the pipeline cannot take
+                self._pipeline_error(exc, type(item).__name__)
                 continue
             for pose in poses:
                 self._publish(pose, t_ns)
+        if pipeline is not None:
+            self._run_deferred(pipeline)
         self._watchdog()
+
+    def _run_deferred(self, pipeline: Pipeline) -> None:
+        """The chunk's poses are out: do the work they did not wait for (demodulation, fixes)."""
+        try:
+            pipeline.run_deferred()
+        except Exception as exc:
+            self._pipeline_error(exc, "deferred work")
+
+    def _pipeline_error(self, exc: Exception, item: str) -> None:
+        """Counted, logged (the first three, then every 1000th), never silent; the data path goes on."""
+        self.counters.pipeline_errors += 1
+        if self.counters.pipeline_errors <= 3 or self.counters.pipeline_errors % 1000 == 0:
+            self.log.error(
+                "pipeline error",
+                error=repr(exc),
+                item=item,
+                count=self.counters.pipeline_errors,
+                traceback="".join(traceback.format_exception(exc)),
+            )
 
     def _publish(self, pose: Pose, t_ns: int) -> None:
         self.counters.poses += 1

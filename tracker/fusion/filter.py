@@ -295,6 +295,8 @@ class FusionFilter:
         if opts.uses_xi:
             mag_var[6:9] = opts.xi_noise**2
         self._mag_cov_default = np.diag(mag_var)
+        self._P_predicted_template = np.zeros((n, n))
+        self._P_predicted_template[N_CORE:, N_CORE:] = self._mag_cov_default
 
         # ---- A = I + dt F, Eq. 10-17; constant blocks set once, two blocks per step ----
         # F (continuous, error = truth - nominal, global orientation error), derived from
@@ -376,15 +378,11 @@ class FusionFilter:
         A = self._A_core
         A[V_IDX, TH_IDX] = (-0.5 * dt) * skew(fG0 + fG1)  # -dt [f_G x]
         A[TH_IDX, BW_IDX] = (-0.5 * dt) * (R0 + R1)  # -dt R
-        P = self._P
-        Pc = P[:N_CORE, :N_CORE]
-        P_new = np.empty_like(P)
-        core = A @ Pc @ A.T + self._Q_core
+        core = A @ self._P[:N_CORE, :N_CORE] @ A.T + self._Q_core
+        # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far (the
+        # template holds their default block and zero cross terms).
+        P_new = self._P_predicted_template.copy()
         P_new[:N_CORE, :N_CORE] = 0.5 * (core + core.T)  # exactly symmetric despite rounding
-        # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far.
-        P_new[:N_CORE, N_CORE:] = 0.0
-        P_new[N_CORE:, :N_CORE] = 0.0
-        P_new[N_CORE:, N_CORE:] = self._mag_cov_default
         self._P = P_new
 
         self._R, self._p, self._v = R1, p1, v1

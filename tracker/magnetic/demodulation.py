@@ -402,6 +402,9 @@ def demodulate_pulse(
     return demodulate_cycle(index, gyr_radps, mag_norm, [pulse], options)[0]
 
 
+_TRIM_EVERY = 32  # samples between trims of the demodulator's sample buffer
+
+
 class PulseDemodulator:
     """Streaming demodulation for one remote sensor: feed samples and pulse events, get PulseFields.
 
@@ -422,6 +425,8 @@ class PulseDemodulator:
         self._gyr: list[np.ndarray] = []
         self._mag: list[np.ndarray] = []
         self._pending: dict[int, list[PulseEvent]] = {}
+        self._window_end: dict[int, tuple[int, float]] = {}  # cycle -> (events seen, window end s)
+        self._since_trim = 0
         self._failed_coils: set[int] = set()
         self._armed: ScheduleArmed | None = None
         self._done_cycles: set[int] = set()
@@ -430,6 +435,7 @@ class PulseDemodulator:
     # ---- inputs --------------------------------------------------------------------------------------
     def arm(self, armed: ScheduleArmed) -> None:
         self._armed = armed
+        self._window_end.clear()
         self.pulses_per_cycle = len(armed.schedule.order)
         self.cycle_period_s = armed.schedule.period_s
 
@@ -487,9 +493,13 @@ class PulseDemodulator:
             return False
         o = self.options
         t_last = self.last_index / o.rate_hz
-        all_events = events + self._expected_missing(cycle, events)
-        end_s = self._last_off_s(all_events) + o.decay_s + o.baseline_post_s
-        if t_last < end_s - 1.5 / o.rate_hz:
+        # the end of the cycle's window, recomputed only when its events change (this runs per sample)
+        known = self._window_end.get(cycle)
+        if known is None or known[0] != len(events):
+            all_events = events + self._expected_missing(cycle, events)
+            known = (len(events), self._last_off_s(all_events) + o.decay_s + o.baseline_post_s)
+            self._window_end[cycle] = known
+        if t_last < known[1] - 1.5 / o.rate_hz:
             return False
         if len(events) >= self.pulses_per_cycle or self._armed is not None:
             return True
@@ -507,6 +517,7 @@ class PulseDemodulator:
 
     def _demodulate(self, cycle: int) -> list[PulseField]:
         events = self._pending.pop(cycle)
+        self._window_end.pop(cycle, None)
         self._done_cycles.add(cycle)
         if len(self._done_cycles) > 64:
             self._done_cycles = set(sorted(self._done_cycles)[-32:])
@@ -542,6 +553,10 @@ class PulseDemodulator:
         o = self.options
         if self.last_index is None:
             return
+        self._since_trim += 1
+        if self._since_trim < _TRIM_EVERY:  # the window selection ignores extra samples: trim in batches
+            return
+        self._since_trim = 0
         keep_s = 2.0 * self.cycle_period_s + o.baseline_pre_s + o.decay_s + o.baseline_post_s + 0.1
         lo = self.last_index - keep_s * o.rate_hz
         if self._pending:
