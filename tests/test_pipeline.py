@@ -11,7 +11,7 @@ from tracker.evaluation.table import options_for_profile, records_of, run_scenar
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import Pipeline, PipelineOptions, method_options
 from tracker.pose import PoseFlags
-from tracker.replay import XM_CHANNEL, run_records
+from tracker.replay import XM_CHANNEL, InputDecoder, run_records
 from tracker.simulation.generate import generate
 
 STATIC = """
@@ -70,6 +70,26 @@ def test_same_bytes_same_poses_bit_for_bit_in_any_chunking(sim):
             pieces.append((ch, t, data[a:b]))
     assert _payloads(run_records(records, _pipeline(sim))) == first
     assert _payloads(run_records(pieces, _pipeline(sim))) == first
+
+
+def test_deferred_work_may_run_any_time_before_the_next_input(sim):
+    """The daemon takes a sample's poses one by one (feed_iter) and runs the work they do not wait for
+    (demodulation, fixes) once they are published (run_deferred); replay leaves that to the next
+    feed. The poses are the same bit for bit, and the fixes are really applied in both."""
+    decoder = InputDecoder()
+    items = [item for ch, t, data in records_of(sim) for item in decoder.feed(ch, data, t)]
+    replayed = _pipeline(sim)
+    first = [pose for item in items for pose in replayed.feed(item)]
+    live = _pipeline(sim)
+    second = []
+    for item in items:
+        second += live.feed_iter(item)
+        live.run_deferred()
+        live.run_deferred()  # a second call owes nothing
+    assert _payloads(second) == _payloads(first)
+    (stats,) = live.segment_stats().values()
+    assert stats.updates_accepted > 20
+    assert stats.updates_accepted == next(iter(replayed.segment_stats().values())).updates_accepted
 
 
 def test_gaps_duplicates_and_lost_rows_never_break_the_clock(sim):

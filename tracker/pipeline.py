@@ -27,7 +27,7 @@ import copy
 import math
 from bisect import bisect_right
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -234,16 +234,21 @@ class Pipeline:
     # ---- inputs --------------------------------------------------------------------------------------
     def feed(self, item) -> list[Pose]:
         """Any input record, in arrival order: BusSample, PulseEvent, ScheduleArmed or CoilFault."""
+        return list(self.feed_iter(item))
+
+    def feed_iter(self, item) -> Iterator[Pose]:
+        """:meth:`feed`, each pose yielded as soon as its segment is done (the daemon publishes it
+        then, instead of after the sample's last segment). Consume it whole before the next input."""
         self.run_deferred()
         if isinstance(item, BusSample):
-            return self.on_sample(item)
+            yield from self._sample_poses(item)
+            return
         if isinstance(item, PulseEvent):
             self.on_pulse(item)
         elif isinstance(item, ScheduleArmed):
             self.on_armed(item)
         elif isinstance(item, CoilFault):
             self.on_fault(item)
-        return []
 
     def run(self, items: Iterable) -> Iterable[Pose]:
         for item in items:
@@ -293,8 +298,11 @@ class Pipeline:
 
     # ---- the sample path -----------------------------------------------------------------------------
     def on_sample(self, s: BusSample) -> list[Pose]:
+        return list(self._sample_poses(s))
+
+    def _sample_poses(self, s: BusSample) -> Iterator[Pose]:
         if self.last_index is not None and s.index <= self.last_index:
-            return []  # the clock only goes forward (the driver drops duplicates too)
+            return  # the clock only goes forward (the driver drops duplicates too)
         if self._dids != s.dids:
             self._bind(s.dids)
         self.samples += 1
@@ -317,12 +325,10 @@ class Pipeline:
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
             self._f_mG = R_gm @ f_m
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
-        poses = []
         for seg in self._segments:
             pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
             if pose is not None:
-                poses.append(pose)
-        return poses
+                yield pose
 
     def _unlag(self, s: BusSample, steps: int) -> BusSample:
         """Undo the MTx's first-order low-pass on acc and gyr: x = y + tau dy/dt.

@@ -297,12 +297,11 @@ class Service:
             if pipeline is None:
                 continue
             try:
-                poses = pipeline.feed(item)
+                # each pose goes out as soon as its segment is done, not after the sample's last one
+                for pose in pipeline.feed_iter(item):
+                    self._publish(pose, t_ns)
             except Exception as exc:  # a bug, or input the pipeline cannot take
                 self._pipeline_error(exc, type(item).__name__)
-                continue
-            for pose in poses:
-                self._publish(pose, t_ns)
         if pipeline is not None:
             self._run_deferred(pipeline)
         self._watchdog()
