@@ -162,17 +162,16 @@ def _model(coils: CoilSet, q: np.ndarray, rot_t: np.ndarray, currents: np.ndarra
 
 
 def _whitened_jacobian(coils, q, rot_t, currents, k_av, whiten, jl=None):
-    """Jacobian of the whitened residual -(W (m - h)) w.r.t. (q, delta): W dh/dx."""
-    s = coils.field_matrix_T(q, currents)
-    ds = coils.field_matrix_jacobian_T_per_m(q, currents)  # [i, k, j]
-    rows = []
-    for n, k in enumerate(k_av):
-        dq = rot_t @ ds[:, k, :]
-        dd = rot_t @ _skew(s[:, k])
-        if jl is not None:
-            dd = dd @ jl
-        rows.append(whiten[n] @ np.hstack([dq, dd]))
-    return np.vstack(rows)
+    """Jacobian of the whitened residual -(W (m - h)) w.r.t. (q, delta): W dh/dx, rows coil by coil.
+
+    ``whiten`` (K, 3, 3): one whitening matrix per used coil. For coil k, h_k = R^T S_k(q), so
+    dh_k/dq = R^T dS_k/dq and dh_k/ddelta = R^T [S_k x] (J_l when the rotation is Exp(delta) R0)."""
+    s = coils.field_matrix_T(q, currents)[:, k_av].T  # (K, 3): the used columns
+    ds = np.moveaxis(coils.field_matrix_jacobian_T_per_m(q, currents)[:, k_av, :], 1, 0)  # (K, i, j)
+    dd = rot_t @ _skew(s)
+    if jl is not None:
+        dd = dd @ jl
+    return (whiten @ np.concatenate([rot_t @ ds, dd], axis=-1)).reshape(-1, 6)
 
 
 def _score(cand_q, cand_r, pred: Prediction, options: MagneticOptions) -> float:
@@ -269,7 +268,7 @@ def solve_matrix(
     flags |= hemi_flags
     q0, r0 = candidates[choice]
     model_coils = coils if coils.model == options.coil_model else coils.with_model(options.coil_model)
-    whiten = [np.linalg.inv(np.linalg.cholesky(cov_cols[k])) for k in k_av]
+    whiten = np.linalg.inv(np.linalg.cholesky(cov_cols[k_av]))  # (K, 3, 3)
     meas = m[:, k_av]
 
     def rot_t_of(delta):
@@ -277,7 +276,7 @@ def solve_matrix(
 
     def residual(x):
         h, _ = _model(model_coils, x[:3], rot_t_of(x[3:]), currents, k_av)
-        return np.concatenate([whiten[n] @ (h[:, n] - meas[:, n]) for n in range(len(k_av))])
+        return (whiten @ (h - meas).T[..., None]).reshape(-1)
 
     def jac(x):
         return _whitened_jacobian(
