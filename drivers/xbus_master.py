@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 from drivers.samples import BusSample
 from drivers.transport import Transport, open_transport, with_query
-from drivers.xbus_stream import AssemblyCounters, SampleAssembler
+from drivers.xbus_stream import AssemblyCounters, SampleAssembler, mtdata_plausible
 from firmware_protocol.xbus import BID_MASTER, MID, Frame, FrameDecoder, encode_frame, error_meaning
 from firmware_protocol.xbus_messages import (
     Configuration,
@@ -81,6 +81,7 @@ class XbusCounters:
     bytes_skipped: int = 0
     checksum_failures: int = 0
     length_errors: int = 0
+    frames_rejected: int = 0  # checksum-valid but implausible (an MTData of another length): searched again
     device_errors: int = 0
     other_frames: int = 0  # frames no step was waiting for (MTData while configuring, stray acks)
 
@@ -117,6 +118,7 @@ class XbusMaster:
         self._reopen = reopen or open_transport
         self._rng = rng or random.Random()
         self._decoder = FrameDecoder()
+        self._decoder.accept = self._plausible
         self._pending: deque[tuple[Frame, int]] = deque()
         self._reading = False
         self._counters = XbusCounters()
@@ -132,7 +134,11 @@ class XbusMaster:
         d = self._decoder
         c.frames, c.bytes_in, c.bytes_skipped = d.frames, d.bytes_in, d.bytes_skipped
         c.checksum_failures, c.length_errors = d.checksum_failures, d.length_errors
+        c.frames_rejected = d.rejected
         return asdict(c) | asdict(self._sample_counters)
+
+    def _plausible(self, bid: int, mid: int, length: int) -> bool:
+        return mtdata_plausible(self._assembler, bid, mid, length)
 
     # ------------------------------------------------------------------ frame I/O
 
@@ -310,10 +316,11 @@ def _error_of(frame: Frame) -> tuple[int, int | None]:
 
 
 def _carry(old: FrameDecoder) -> FrameDecoder:
-    """A fresh decoder (nothing held back from the old port) that keeps the counters running."""
+    """A fresh decoder (nothing held back from the old port) that keeps the counters and the hook."""
     new = FrameDecoder(old.max_data_length)
     new.frames, new.bytes_in, new.bytes_skipped = old.frames, old.bytes_in, old.bytes_skipped
     new.checksum_failures, new.length_errors = old.checksum_failures, old.length_errors
+    new.accept, new.rejected = old.accept, old.rejected
     return new
 
 

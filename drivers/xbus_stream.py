@@ -147,6 +147,13 @@ class SampleAssembler:
                          mag_norm=mag, host_time_ns=t_ns, gap=r[1])
 
 
+def mtdata_plausible(assembler: SampleAssembler | None, bid: int, mid: int, length: int) -> bool:
+    """FrameDecoder.accept for an XM stream: its MTData has the layout's length, and another one is a
+    damaged frame that passed the 8-bit checksum by chance, whose bytes are searched again."""
+    return not (mid == MID.MTDATA and bid == BID_MASTER and assembler is not None
+                and length != assembler.payload_size)
+
+
 class XbusSampleStream:
     """Raw bytes from an XM (any chunking) -> BusSamples, learning the layout from the stream.
 
@@ -181,11 +188,9 @@ class XbusSampleStream:
             self._assembler.rate_hz = self._assembler.unwrapper.rate_hz = rate
 
     def _plausible(self, bid: int, mid: int, length: int) -> bool:
-        """An XM's MTData has its layout's length: another one is a damaged frame that passed the
-        checksum by chance, and its bytes are searched again (see FrameDecoder.accept). The layout is
-        the one known when the chunk arrived (a Configuration in the same chunk counts from the next)."""
-        a = self._assembler
-        return not (mid == MID.MTDATA and bid == BID_MASTER and a is not None and length != a.payload_size)
+        """The layout is the one known when the chunk arrived (a Configuration in the same chunk
+        counts from the next)."""
+        return mtdata_plausible(self._assembler, bid, mid, length)
 
     def feed(self, data: bytes, host_time_ns: int = 0) -> list[BusSample]:
         out: list[BusSample] = []

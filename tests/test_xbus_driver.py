@@ -444,3 +444,37 @@ def test_unwrap_drops_stale_frames_and_re_anchors_a_restarted_counter():
     got = [unwrapper.unwrap(k) for k in (10, 11, 12, 13)]
     assert got == [None, None, (69540, 0), (69541, 0)]
     assert c.restarts == 1
+
+
+def test_a_damaged_length_that_passes_the_checksum_does_not_swallow_the_next_sample():
+    """The live driver refuses an MTData whose damaged length byte (40 too large) passes the 8-bit
+    checksum by chance, as the replay decoder does: the 40 bytes it took from the next frame are searched
+    again, so only the damaged sample is lost (tests/test_streams.py has the same case for replay)."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=1000) as sim:
+            emit, held = sim._emit, []
+
+            def damage(data: bytes) -> None:
+                is_mtdata = len(data) > 45 and data[0] == 0xFA and data[2] == MID.MTDATA
+                if held:  # the false frame: all of frame 500, then 40 bytes of this one
+                    bad = held.pop()
+                    bad[3] += 40
+                    bad[10] = (bad[10] - (sum(bad[1:]) + sum(data[:40]))) & 0xFF  # checksum passes
+                    emit(bytes(bad))
+                elif is_mtdata and int.from_bytes(data[4:6], "big") == 500:
+                    held.append(bytearray(data))
+                    return
+                emit(data)
+
+            sim._emit = damage
+            xm = await _connect(sim)
+            await xm.start()
+            samples = await _collect(xm, 999)
+            await xm.stop()
+            await xm.close()
+            return samples, xm.counters()
+
+    samples, c = run(main())
+    assert [s.counter for s in samples] == [n for n in range(1000) if n != 500]
+    assert c["frames_rejected"] >= 1
