@@ -45,3 +45,15 @@ def test_arm_abduction_magnetic_only_on_the_simulation():
     assert r["fixes"] >= 30 and r["still_cycles"] >= 8
     assert 2.0 < r["position_rms_still_mm"] < 12.0
     assert r["position_rms_moving_mm"] > r["position_rms_still_mm"]
+
+
+@pytest.mark.slow
+def test_scenario_fixes_take_the_boards_mean_current():
+    """The simulation's pulse events carry the plateau set-point; the board reports the mean over the
+    on-time (which the demodulator turns back into the plateau). Fed the set-point, the still fixes of
+    the noiseless abduction were 0.28 % of range too long: 1.1 mm at 38 cm (3.5 mm with 20 ms pulses)."""
+    from tracker.commands.eval_magnetic import evaluate_scenario
+
+    r = evaluate_scenario("arm_abduction", "noiseless", seed=5)["sensors"]["upper_arm"]
+    assert r["still_cycles"] >= 8
+    assert r["position_rms_still_mm"] < 0.5

@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from drivers.samples import rise_mean_factor
 from tracker.coil_model import CoilSet
 from tracker.magnetic.demodulation import demodulate_cycle
 from tracker.magnetic.options import MagneticOptions
@@ -154,7 +156,10 @@ def evaluate_scenario(name: str, profile: str = "paper", seed: int = 0) -> dict:
         row = res.imu_names.index(sname)
         demod = PulseDemodulator(opts)
         demod.arm(res.schedule)
-        pulses = sorted(res.pulses, key=lambda e: e.end_index)
+        # the board reports each pulse's mean current over its on-time (COIL_PROTOCOL.md, PULSE_ENDED;
+        # tracker.simulation.export.coil_frames), the simulation's events carry the plateau set-point
+        pulses = sorted((replace(e, current_a=e.current_a * rise_mean_factor(e.duration_s, sc.rise_tau_s))
+                         for e in res.pulses), key=lambda e: e.end_index)
         fields = []
         # The demodulator turns the earth field with the gyroscope, so it wants the bias removed (the
         # pipeline hands it VQF's bias-corrected rate). Here: the mean rate over the scenario's first
