@@ -287,3 +287,66 @@ def test_a_turning_sensors_calibration_error_is_in_the_covariance():
                 out.append(d @ np.linalg.solve(f.cov_T2, d) / 3.0)
     assert np.mean(z2[0.0]) > 5.0
     assert np.mean(z2[0.0015]) < 1.5
+
+
+def test_walk_weights_are_the_angle_the_rotation_compensation_integrates():
+    """walk_weights(idx, ref) @ w is the rotation vector of _rotations_to_ref for small rates, on both
+    sides of the reference and across a missing sample."""
+    from tracker.magnetic.demodulation import _rotations_to_ref, walk_weights
+
+    rng = np.random.default_rng(3)
+    idx = np.r_[np.arange(100, 120), np.arange(121, 140)]  # sample 120 lost
+    gyr = 1e-4 * rng.standard_normal((len(idx), 3))
+    ref = 17
+    q = _rotations_to_ref(idx, gyr, ref, 120.0)
+    angles = Rotation.from_matrix(q).as_rotvec()
+    np.testing.assert_allclose(walk_weights(idx, ref, 120.0) @ gyr, angles, atol=1e-10)
+
+
+def _turning_errors(opts, seeds, omega_dps=(30.0, 0.0, 20.0), gyr_noise=0.011, mag_noise=6e-9):
+    err, z2 = [], []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, mag_noise_T=mag_noise,
+                                      gyr_noise_radps=gyr_noise, omega_sensor_radps=np.radians(omega_dps),
+                                      rng=rng)
+        for f in demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts):
+            rot = rec.R_source_sensor[int(np.flatnonzero(rec.index == f.index)[0])]
+            d = f.field_T - _truth_sensor(Q, rot, f.coil)
+            err.append(d)
+            z2.append(d @ np.linalg.solve(f.cov_T2, d) / 3.0)
+    return np.sqrt(np.mean(np.square(err))), float(np.mean(z2))
+
+
+def test_walk_weighting_and_gap_samples_cut_the_gyro_walk_in_a_turning_sensors_pulses():
+    """The gyro's random walk across the earth field dominates a turning sensor's pulses (the paper
+    profile: 0.63 deg/s per sample, 6 nT magnetometer). Weighting the fit by it and using the samples
+    between the pulses brings the error down by more than a third, and the covariance still covers it."""
+    base = MagneticOptions(mag_noise_T=6e-9, mag_calibration_rel_std=0.0)
+    seeds = range(30)
+    rms_ols, nees_ols = _turning_errors(base, seeds)
+    weighted = dataclasses.replace(base, walk_weighting=True, gap_samples=True)
+    rms_gls, nees_gls = _turning_errors(weighted, seeds)
+    assert rms_gls < 0.65 * rms_ols
+    assert 0.6 < nees_gls < 1.5  # 90 draws of chi-square(3)/3: standard error 0.09
+    assert 0.3 < nees_ols < 2.0
+
+
+def test_gap_samples_and_walk_weighting_keep_noiseless_fields_exact():
+    opts = MagneticOptions(walk_weighting=True, gap_samples=True)
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    still = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts)
+    assert all(f.ok and f.n_used == 5 for f in still)
+    assert max(_rel_err(f, rec) for f in still) < 2e-5  # the lagged tails between the pulses fit
+    # a still sensor is not rotation-compensated: the weighting does not apply, the result is the
+    # ordinary fit's with the same samples
+    plain = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events,
+                             dataclasses.replace(opts, walk_weighting=False))
+    for a, b in zip(still, plain, strict=True):
+        np.testing.assert_array_equal(a.field_T, b.field_T)
+        np.testing.assert_array_equal(a.cov_T2, b.cov_T2)
+    omega = np.radians([40.0, -25.0, 60.0])
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1, omega_sensor_radps=omega)
+    turning = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts)
+    assert all(f.ok for f in turning)
+    assert max(_rel_err(f, rec) for f in turning) < 1e-3

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tracker.evaluation.table import options_for_profile, records_of, run_scenario
+from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import Pipeline, PipelineOptions, method_options
 from tracker.pose import PoseFlags
@@ -111,6 +112,28 @@ def test_tight_coupling_beats_the_papers_method_on_a_moving_arm():
     paper = run_scenario("arm_abduction", 2, "paper", o_paper)[0]
     tight = run_scenario("arm_abduction", 2, "paper", o_tight)[0]
     assert tight.position_rms_mm < 0.6 * paper.position_rms_mm, (tight, paper)
+
+
+def test_the_tight_walk_method_sets_its_demodulation_and_keeps_the_rest_of_the_magnetic_options():
+    base = PipelineOptions(magnetic=MagneticOptions(mag_noise_T=7e-9, baseline_pre_s=0.12))
+    tight = method_options("tight-walk", base).magnetic
+    assert tight.walk_weighting and tight.gap_samples and tight.baseline_post_s < 0.1
+    assert tight.mag_noise_T == 7e-9 and tight.baseline_pre_s == 0.12
+    for name in ("paper", "tight"):
+        assert method_options(name, base).magnetic == base.magnetic
+
+
+def test_walk_weighted_demodulation_cuts_the_causal_error_of_a_walking_arm():
+    """Issue 7's causal error budget: a turning sensor's pulses carry the gyro's random walk across the
+    earth field; weighting the demodulation by it, with the samples between the pulses, and applying
+    the cycle 50 ms sooner cut the walking arm's causal position error by a third (seeds 0-8: 27.2 ->
+    18.7 mm; this seed 28 -> 17 mm)."""
+    o = options_for_profile(method_options("tight-walk"), "paper")
+    old = options_for_profile(method_options("tight"), "paper")
+    new = run_scenario("arm_walking", 3, "paper", o)[0]
+    before = run_scenario("arm_walking", 3, "paper", old)[0]
+    assert new.position_rms_mm < 0.8 * before.position_rms_mm, (new, before)
+    assert new.orientation_rms_deg < 1.1 * before.orientation_rms_deg, (new, before)
 
 
 def test_static_sensor_accuracy_near_the_magnetic_noise(tmp_path):

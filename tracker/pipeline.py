@@ -130,7 +130,9 @@ def method_options(name: str, base: PipelineOptions | None = None) -> PipelineOp
         raise ValueError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
     changes = dict(METHODS[name])
     filter_changes = changes.pop("filter", {})
-    return replace(base, filter=replace(base.filter, **filter_changes), **changes)
+    magnetic_changes = changes.pop("magnetic", {})
+    return replace(base, filter=replace(base.filter, **filter_changes),
+                   magnetic=replace(base.magnetic, **magnetic_changes), **changes)
 
 
 METHODS: dict[str, dict] = {
@@ -146,6 +148,17 @@ METHODS: dict[str, dict] = {
     # each pulse its own measurement at its own time, gated per cycle, then Xi (tilt-weighted)
     "tight": dict(coupling="tight", gate=True, xi_update=True,
                   xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0)),
+    # "tight" with its pulses demodulated under the gyro walk's covariance, with the samples between
+    # the pulses (MagneticOptions.walk_weighting, gap_samples): each pulse's baseline is anchored
+    # close by, so 50 ms of baseline after the last pulse suffice and a cycle is applied 50 ms
+    # sooner. Issue 7's causal error budget: the turning sensor's gyro walk was the largest part of
+    # the pulse errors (arm abduction 10 -> 6.4 nT per axis); position RMS 11-32 % lower on every
+    # Table I row over seeds 0-8 (arm walking 27.2 -> 18.7 mm). Not the default: on seeds 0-2 the arm
+    # abduction's orientation RMS is 0.06 deg higher (0.03 over seeds 0-8, within their scatter).
+    # These fields override the [magnetic] configuration's for this method.
+    "tight-walk": dict(coupling="tight", gate=True, xi_update=True,
+                       xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
+                       magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
 DEFAULT_METHOD = "tight"
 

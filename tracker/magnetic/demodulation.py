@@ -12,8 +12,15 @@ coil current's exponential rise (L/R) passed through the magnetometer's first-or
 15.9 ms). Fitting that shape instead of averaging "settled" samples removes the bias a 60 ms pulse
 leaves (1 - exp(-60/15.9) = 97.7 % at the last sample) and the tail of one pulse in the next (8 % at
 40 ms). Used samples: during each pulse from ``settle_s`` after switch-on, and the pulse-off samples
-before the cycle's first pulse and after the last pulse has decayed (the baseline on both sides).
-Linear least squares, one design matrix for the three axes; cov(A_k) = sigma^2 [(X^T X)^-1]_kk I.
+before the cycle's first pulse and after the last pulse has decayed (the baseline on both sides),
+with ``gap_samples`` also those between the pulses. Linear least squares, one design matrix for the
+three axes; cov(A_k) = sigma^2 [(X^T X)^-1]_kk I.
+
+The gyroscope's white noise makes the rotated baseline a random walk across the earth field: a turning
+sensor's 49 uT turned by the walk's ~0.3 mrad over a cycle is ~15 nT, several times the paper
+profile's 3 nT per pulse. With ``walk_weighting`` the fit is generalised least squares under that
+walk's covariance (``_walk_weighted_fit``): each pulse's baseline then comes mostly from the samples
+next to it, which with ``gap_samples`` lie 40 ms either side instead of up to 0.3 s away.
 
 Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x = current / I):
     on:  x = 1 - e^(-s/r),  m y' = x - y, y(0) = 0  ->  y = 1 - (m e^(-s/m) - r e^(-s/r)) / (m - r)
@@ -169,6 +176,72 @@ def _rotation_lag_term(t, gyr, mag_T, q_rot, tau):
     return c
 
 
+def walk_weights(idx: np.ndarray, ref_pos: int, rate_hz: float) -> np.ndarray:
+    """W (n, n): the angle the gyro rotation of _rotations_to_ref accumulates from the reference sample
+    to sample i is sum_j W_ij w_j (w_j the rate samples, rad/s; small angles), i.e. the trapezoid
+    steps h (w_s + w_(s+1)) / 2, with the sign of the direction from the reference (W_ref = 0)."""
+    n = len(idx)
+    h = np.diff(np.asarray(idx, dtype=float)) / rate_hz
+    weights = np.zeros((n, n))
+    for i in range(ref_pos + 1, n):
+        weights[i] = weights[i - 1]
+        weights[i, i - 1] += 0.5 * h[i - 1]
+        weights[i, i] += 0.5 * h[i - 1]
+    for i in range(ref_pos - 1, -1, -1):
+        weights[i] = weights[i + 1]
+        weights[i, i + 1] -= 0.5 * h[i]
+        weights[i, i] -= 0.5 * h[i]
+    return weights
+
+
+def _walk_weighted_fit(idx, ref_pos, use, x, y, b_vec, options):
+    """Generalised least squares of the cycle's fit under the gyroscope's random walk (walk_weighting).
+
+    The rotated sample i is y_i = Exp(-dtheta_i) (b + pulses) + noise, dtheta_i the gyro's white noise
+    (sigma_g per sample) integrated by the same trapezoid steps as the rotations, from the reference
+    sample to i: dtheta_i = sum_j W_ij n_j, cov(dtheta_i, dtheta_j) = sigma_g^2 (W W^T)_ij I. Its effect
+    b x dtheta_i lies across the earth field b: in a basis (u1, u2 across b, u3 along b) the three
+    components are independent, across b with covariance sigma_m^2 I + |b|^2 sigma_g^2 W W^T, along b
+    sigma_m^2 I. So one design matrix, two weightings. ``x`` (m, p) and ``y`` (m, 3) are the used
+    rows, ``b_vec`` the ordinary fit's baseline (T). Returns (beta (p, 3), cov (p, 3, 3)) in the
+    reference frame, or None when the weighting cannot be formed (then the ordinary fit stands).
+    """
+    from scipy.linalg import cho_factor, cho_solve
+
+    b_norm = float(np.linalg.norm(b_vec))
+    if not (np.isfinite(b_norm) and b_norm > 0):
+        return None
+    w_used = walk_weights(idx, ref_pos, options.rate_hz)[use]
+    sigma2 = options.mag_noise_T**2
+    m = len(y)
+    cov_across = sigma2 * np.eye(m) + (b_norm * options.gyr_noise_radps) ** 2 * (w_used @ w_used.T)
+    u3 = np.asarray(b_vec, dtype=float) / b_norm
+    helper = np.eye(3)[int(np.argmin(np.abs(u3)))]
+    u1 = np.cross(u3, helper)
+    u1 /= np.linalg.norm(u1)
+    u2 = np.cross(u3, u1)
+    basis = np.stack([u1, u2, u3], axis=1)  # columns: across, across, along b
+    yu = y @ basis
+    try:
+        factor = cho_factor(cov_across, lower=True)
+        wx = cho_solve(factor, x)  # Sigma^-1 X
+        info_across = x.T @ wx
+        cov_a = np.linalg.inv(info_across)
+        beta_a = cov_a @ (wx.T @ yu[:, :2])
+        info_along = x.T @ x
+        cov_b = np.linalg.inv(info_along)
+        beta_b = cov_b @ (x.T @ yu[:, 2])
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not (np.isfinite(beta_a).all() and np.isfinite(beta_b).all()):
+        return None
+    beta_u = np.column_stack([beta_a, beta_b])  # (p, 3) in the basis
+    var_a = np.diag(cov_a)
+    var_b = np.diag(cov_b) * sigma2
+    cov = np.einsum("ik,pk,jk->pij", basis, np.column_stack([var_a, var_a, var_b]), basis)
+    return beta_u @ basis.T, cov
+
+
 def demodulate_cycle(
     index: np.ndarray,
     gyr_radps: np.ndarray,
@@ -241,6 +314,12 @@ def demodulate_cycle(
     post_start = last_off + options.decay_s
     post = good & (t >= post_start - 1e-9) & (t < post_start + options.baseline_post_s - 1e-9)
     n_pre, n_post = int(pre.sum()), int(post.sum())
+    gap = np.zeros(n, dtype=bool)
+    if options.gap_samples:  # pulse-off samples between the pulses, past decay_s after a switch-off
+        on_any = np.zeros(n, dtype=bool)
+        for a, b in zip(t_on, t_off, strict=True):
+            on_any |= (t >= a - 1e-9) & (t < b + options.decay_s - 1e-9)
+        gap = good & (t > first_on) & (t < post_start - 1e-9) & ~on_any
 
     if n == 0 or (n_pre < options.min_baseline_samples and n_post < options.min_baseline_samples):
         return [
@@ -276,7 +355,7 @@ def demodulate_cycle(
         y = y - _rotation_lag_term(t, gyr, mag_clean * options.earth_field_T, q_rot, options.mag_lag_tau_s)
 
     pulse_flags = []
-    use = pre | post
+    use = pre | post | gap
     for mask, f in zip(on_masks, fired, strict=True):
         fl = common
         if not f:
@@ -332,6 +411,13 @@ def demodulate_cycle(
     beta[keep_cols] = beta_k
     var = np.full(x.shape[1], np.nan)
     var[keep_cols] = np.diag(cov_k) * sigma2
+    cov3: dict[int, np.ndarray] | None = None  # per column: the 3x3 covariance of the walk-weighted fit
+    if compensate and options.walk_weighting and options.gyr_noise_radps > 0:
+        gls = _walk_weighted_fit(idx, ref_pos, use, x[:, keep_cols], yy, beta_k[0], options)
+        if gls is not None:
+            beta_k, cov3_k = gls
+            beta[keep_cols] = beta_k
+            cov3 = {int(c): cov3_k[j] for j, c in enumerate(keep_cols)}
 
     # baseline stability: the drift across the cycle, and the baseline samples' scatter
     resid = yy - x[:, keep_cols] @ beta_k
@@ -363,8 +449,8 @@ def demodulate_cycle(
             out.append(nan_field(p, fl, False, int(sel.sum())))
             continue
         a_cyc = beta[col]
-        cov_cyc = np.eye(3) * var[col]
-        if compensate and options.gyr_noise_radps > 0:
+        cov_cyc = np.eye(3) * var[col] if cov3 is None else cov3[col]
+        if compensate and options.gyr_noise_radps > 0 and cov3 is None:
             # the gyro's random walk between the baseline and this pulse turns the earth field b by an
             # angle error of variance ~ (sigma_g dt)^2 n_bridge, n_bridge = steps from the nearer
             # end of the window (a Brownian bridge: n_a n_b / (n_a + n_b)); its effect is b x dtheta

@@ -67,6 +67,18 @@ class MagneticOptions:
     gyr_noise_radps: float = 0.011
     """Gyroscope white noise per sample (0.63 deg/s): the random walk it integrates to over the cycle is
     added to the pulse covariance when the rotation is compensated (the part across the earth field)."""
+    gap_samples: bool = False
+    """Use the pulse-off samples between the pulses of a cycle as well (each pulse's lagged tail is in
+    its fitted shape): baseline samples next to every pulse instead of only before the first and
+    after the last."""
+    walk_weighting: bool = False
+    """When the rotation is compensated, fit by generalised least squares with the covariance the
+    gyroscope's random walk (``gyr_noise_radps``) gives the rotated earth field: a sample's baseline
+    error is b x dtheta_i, dtheta_i the gyro noise integrated from the reference sample, so the
+    samples near a pulse weigh most for its baseline. Ordinary least squares with a linear drift
+    spreads the walk of the whole window over every pulse (arm abduction, paper profile: pulse
+    errors 10 nT per axis against a 3 nT noise floor, two thirds of it this walk); the covariance
+    of the fields is the fit's own (the Brownian-bridge term is then not added)."""
     baseline_max_change_T: float = 1.0e-6
     """Baseline drift across the cycle larger than this -> baseline unstable (T)."""
     baseline_max_rms_sigma: float = 5.0
