@@ -153,14 +153,14 @@ METHODS: dict[str, dict] = {
     # close by, so 50 ms of baseline after the last pulse suffice and a cycle is applied 50 ms
     # sooner. Issue 7's causal error budget: the turning sensor's gyro walk was the largest part of
     # the pulse errors (arm abduction 10 -> 6.4 nT per axis); position RMS 11-32 % lower on every
-    # Table I row over seeds 0-8 (arm walking 27.2 -> 18.7 mm). Not the default: on seeds 0-2 the arm
-    # abduction's orientation RMS is 0.06 deg higher (0.03 over seeds 0-8, within their scatter).
+    # Table I row over seeds 0-8 (arm walking 27.2 -> 18.7 mm); the default since 2026-12-18 (the
+    # arm abduction's orientation RMS is 0.03 deg higher over seeds 0-8, within their scatter).
     # These fields override the [magnetic] configuration's for this method.
     "tight-walk": dict(coupling="tight", gate=True, xi_update=True,
                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
-DEFAULT_METHOD = "tight"
+DEFAULT_METHOD = "tight-walk"
 
 
 @dataclass(slots=True)

@@ -2,8 +2,8 @@
 
 Input: a simulated run (tracker.simulation.generate of ``arm_walking``, seed 0: 26 s, one remote MTx)
 turned into the byte records the devices would send (tracker.evaluation.table.records_of), i.e. what
-the daemon's taps hand to the decoder. Each method (``paper`` and ``tight`` of tracker.pipeline) runs
-the whole recording ``repeats`` times; the figures are medians.
+the daemon's taps hand to the decoder. Each method (``paper``, ``tight`` and ``tight-walk`` of
+tracker.pipeline) runs the whole recording ``repeats`` times; the figures are medians.
 
 Normalisation: microseconds per IMU sample per remote sensor (the cost grows with the remote MTx; the
 source MTx's orientation and the decoding are shared, so with one remote sensor the figure is the cost
@@ -31,7 +31,7 @@ from dataclasses import replace
 NAME = "pipeline"
 DESCRIPTION = "pipeline per IMU sample per remote sensor (decode, orientation, predict, update, publish)"
 SCENARIO = "arm_walking"
-METHODS_MEASURED = ("paper", "tight")
+METHODS_MEASURED = ("paper", "tight", "tight-walk")
 STAGES = ("decode", "orientation", "predict", "update", "demod", "pose", "other", "publish")
 
 
