@@ -310,9 +310,6 @@ class Pipeline:
                 self._pending_fixes.append((seg, f))
 
     # ---- the sample path -----------------------------------------------------------------------------
-    def on_sample(self, s: BusSample) -> list[Pose]:
-        return list(self._sample_poses(s))
-
     def _sample_poses(self, s: BusSample) -> Iterator[Pose]:
         if self.last_index is not None and s.index <= self.last_index:
             return  # the clock only goes forward (the driver drops duplicates too)
