@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tracker.fusion.filter import FusionFilter, quat_from_matrix
+from tracker.fusion.filter import FusionFilter
+from tracker.so3 import quat_from_matrix
 
 
 def _edges() -> list[np.ndarray]:

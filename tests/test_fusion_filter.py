@@ -319,7 +319,7 @@ def test_reset_jacobian_matches_numerical():
 
 
 def test_hot_path_quaternion_matrix_and_cross_equal_scipy_and_numpy():
-    from tracker.fusion.filter import cross3, matrix_from_quat
+    from tracker.so3 import cross3, matrix_from_quat
 
     rng = np.random.default_rng(11)
     for q in list(Rotation.random(2000, random_state=3).as_quat(scalar_first=True)) + [
@@ -332,7 +332,7 @@ def test_hot_path_quaternion_matrix_and_cross_equal_scipy_and_numpy():
 
 
 def test_exp_so3_equals_scipy():
-    from tracker.fusion.filter import exp_so3
+    from tracker.so3 import exp_so3
 
     rng = np.random.default_rng(5)
     for phi in [

@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter, cross3, matrix_from_quat
+from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
@@ -46,6 +46,7 @@ from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
+from tracker.so3 import cross3, matrix_from_quat
 
 # VQF with its own defaults plus the static start (OrientationOptions.static_init_s): the MTx's gyro
 # bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated

@@ -20,11 +20,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord, quat_from_matrix
+from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord
 from tracker.fusion.smoother import ChunkedSmoother, SmoothedStep
 from tracker.fusion.tight import apply_pulse, pulse_current_a
 from tracker.pipeline import Pipeline, apply_xi, relative_to_coil_centre
 from tracker.pose import Pose, PoseFlags
+from tracker.so3 import quat_from_matrix
 
 WINDOW_S = 2.0  # smoother chunk (s)
 LAG_S = 6.0  # future each smoothed step sees at least (s): the bias states remember for seconds

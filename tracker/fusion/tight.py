@@ -50,11 +50,11 @@ from tracker.fusion.filter import (
     FusionFilter,
     NominalState,
     UpdateResult,
-    skew,
 )
 from tracker.fusion.gating import nis
 from tracker.magnetic.demodulation import PulseField
 from tracker.magnetic.options import MagneticOptions
+from tracker.so3 import skew
 
 
 @dataclass(frozen=True, slots=True)

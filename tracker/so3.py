@@ -1,0 +1,99 @@
+"""Rotation helpers for the per-sample hot path, on Python floats.
+
+scipy's Rotation is the project's rotation algebra; it spends tens of microseconds on checks and
+broadcasting for a single rotation, which the daemon would pay several times per sensor and sample.
+These do the same arithmetic for one 3-vector or one 3x3 matrix (each tested against scipy or numpy
+to rounding, most bit for bit). Used by the fusion filter, the pipeline and the magnetic solver.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v x]: skew(v) @ u == cross(v, u)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector phi (Rodrigues), for the per-sample hot path only.
+
+    R = I + a [phi x] + b [phi x]^2 with a = sin(t) / t, b = (1 - cos t) / t^2, t = |phi|; Taylor
+    series below t = 1e-4 (a = 1 - t^2/6, b = 1/2 - t^2/24, error < 1e-17). It equals scipy's
+    Rotation.from_rotvec(phi).as_matrix() to rounding (tested) at a quarter of its cost, which the
+    daemon pays once per sensor per sample.
+    """
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) of a rotation matrix, for the per-pose hot path only.
+
+    Scipy's own algorithm (Rotation.from_matrix of an orthonormal matrix, then as_quat(scalar_first=
+    True)) on Python floats: of the four candidates 4 w^2 = 1 + tr and 4 q_i^2 = 1 - tr + 2 R_ii take
+    the largest (argmax of (R00, R11, R22, tr), the first on ties: no cancellation), build the other
+    components from the off-diagonal sums and differences, and divide by the norm summed in scipy's
+    order (x, y, z, w). The result is bit-identical to scipy's (tested on 10^5 random rotations and
+    the branch edges) at 1/15 of its cost: scipy spends ~50 us on checks for one matrix, and the daemon
+    converts one per pose. R must be orthonormal (the filter keeps it so; no check here).
+    """
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    d = (r00, r11, r22, tr)
+    c = max(range(4), key=d.__getitem__)
+    if c == 3:
+        w, x, y, z = 1.0 + tr, r21 - r12, r02 - r20, r10 - r01
+    elif c == 0:
+        x, y, z, w = 1.0 - tr + 2.0 * r00, r10 + r01, r20 + r02, r21 - r12
+    elif c == 1:
+        y, z, x, w = 1.0 - tr + 2.0 * r11, r21 + r12, r01 + r10, r02 - r20
+    else:
+        z, x, y, w = 1.0 - tr + 2.0 * r22, r02 + r20, r12 + r21, r10 - r01
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return np.array([w / n, x / n, y / n, z / n])
+
+
+def matrix_from_quat(q_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (w, x, y, z), for the per-sample hot path only.
+
+    The standard product form on Python floats after normalising; scipy's Rotation.from_quat(...)
+    .as_matrix() gives the same matrix to rounding (tested) at a twentieth of its cost, which the
+    daemon pays once per sample for the source's orientation.
+    """
+    w, x, y, z = (float(c) for c in q_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    )
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors on Python floats: numpy's cross costs ~25 us for one pair (it handles
+    broadcasting and axes), this a microsecond; the same products and differences as numpy's."""
+    a0, a1, a2 = (float(v) for v in a)
+    b0, b1, b2 = (float(v) for v in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
