@@ -161,6 +161,27 @@ def test_gap_bridging_equals_single_steps():
     )
 
 
+def test_a_copy_is_independent_of_the_original():
+    """The pipeline snapshots a filter with copy.copy at every sample and re-propagates from there:
+    predicting or updating either one afterwards must leave the other as it was."""
+    import copy
+
+    u = (np.array([0.3, -0.2, 9.7]), np.array([0.4, 0.1, -0.3]), np.array([0.1, 0.0, 9.8]))
+    a = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0])
+    a.predict(*u)
+    b = copy.copy(a)
+    snap_b = snapshot(b)
+    a.predict(*u)
+    a.update([0.31, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+    a.add_uncertainty(1e-4, 1e-3)
+    assert_unchanged(b, snap_b)
+    b.predict(*u)
+    c = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0])
+    c.predict(*u)
+    c.predict(*u)
+    assert np.array_equal(b.position_m, c.position_m) and np.array_equal(b.covariance, c.covariance)
+
+
 def snapshot(flt: FusionFilter):
     return (flt.position_m, flt.velocity_mps, flt.R_global_sensor, flt.covariance, flt.step)
 

@@ -22,12 +22,18 @@ def skew(v: np.ndarray) -> np.ndarray:
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrix of the rotation vector phi (Rodrigues), for the per-sample hot path only.
 
-    R = I + a [phi x] + b [phi x]^2 with a = sin(t) / t, b = (1 - cos t) / t^2, t = |phi|; Taylor
-    series below t = 1e-4 (a = 1 - t^2/6, b = 1/2 - t^2/24, error < 1e-17). It equals scipy's
-    Rotation.from_rotvec(phi).as_matrix() to rounding (tested) at a quarter of its cost, which the
-    daemon pays once per sensor per sample.
+    It equals scipy's Rotation.from_rotvec(phi).as_matrix() to rounding (tested) at a quarter of its
+    cost, which the daemon pays once per sensor per sample.
     """
-    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    return np.array(exp_so3_rows(float(phi[0]), float(phi[1]), float(phi[2])))
+
+
+def exp_so3_rows(x: float, y: float, z: float) -> tuple[tuple[float, float, float], ...]:
+    """:func:`exp_so3` of (x, y, z) as three row tuples of Python floats (no array).
+
+    R = I + a [phi x] + b [phi x]^2 with a = sin(t) / t, b = (1 - cos t) / t^2, t = |phi|; Taylor
+    series below t = 1e-4 (a = 1 - t^2/6, b = 1/2 - t^2/24, error < 1e-17).
+    """
     t2 = x * x + y * y + z * z
     if t2 < 1e-8:
         a = 1.0 - t2 / 6.0
@@ -36,12 +42,10 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
         t = math.sqrt(t2)
         a = math.sin(t) / t
         b = (1.0 - math.cos(t)) / t2
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-        ]
+    return (
+        (1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y),
+        (b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x),
+        (b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)),
     )
 
 

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from tracker.fusion.options import FilterOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import exp_so3, quat_from_matrix, skew
+from tracker.so3 import exp_so3_rows, quat_from_matrix, skew
 
 # Error-state indices.
 P_IDX = slice(0, 3)
@@ -57,6 +57,9 @@ N_CORE = 15  # states with dynamics; the magnetic ones (15:) are white from samp
 POSE_INDICES = np.r_[0:3, 6:9]  # (position, orientation) of the published 6x6 covariance
 _POSE_IX = np.ix_(POSE_INDICES, POSE_INDICES)  # built once: np.ix_ per pose cost more than the copy
 
+# Flat indices (into the 15x15 A) of its two blocks that change every step: A[V, TH], A[TH, BW].
+_A_VARYING = np.array([r * N_CORE + c for r in range(3, 6) for c in range(6, 9)]
+                      + [r * N_CORE + c for r in range(6, 9) for c in range(12, 15)])
 _RENORM_STEPS = 256  # re-orthonormalise R every this many predicts (rounding drift ~1e-16 per step)
 
 
@@ -118,6 +121,20 @@ def _vec3(value, name: str) -> np.ndarray:
     if not math.isfinite(x + y + z):  # a NaN or inf anywhere (or an overflow: garbage too)
         raise FilterInputError(f"{name} is not finite: {a}")
     return a
+
+
+_F3 = tuple[float, float, float]
+
+
+def _floats3(value, name: str) -> _F3:
+    """A finite 3-vector as Python floats (the predict's inputs), or FilterInputError naming it."""
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,):
+        raise FilterInputError(f"{name} must be a 3-vector, got shape {a.shape}")
+    x, y, z = a.tolist()
+    if not math.isfinite(x + y + z):  # a NaN or inf anywhere (or an overflow: garbage too)
+        raise FilterInputError(f"{name} is not finite: {a}")
+    return x, y, z
 
 
 def _rotation_matrix(value, name: str) -> np.ndarray:
@@ -231,6 +248,7 @@ class FusionFilter:
         A[BA_IDX, BA_IDX] = self._decay_a * np.eye(3)
         A[BW_IDX, BW_IDX] = self._decay_w * np.eye(3)
         self._A_core = A
+        self._A_flat = A.reshape(-1)  # a view: the per-step writes go through it
 
         # ---- initial covariance ----
         P = np.zeros((n, n))
@@ -244,7 +262,7 @@ class FusionFilter:
         P[N_CORE:, N_CORE:] = self._mag_cov_default
         self._P = P
 
-        self._prev_inputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._prev_inputs: tuple[_F3, _F3, _F3] | None = None
         self._step = 0
         self._steps_since_update: int | None = None  # None: no accepted update yet
         self._last_nis = float("nan")
@@ -263,36 +281,71 @@ class FusionFilter:
         acc_sensor_mps2: remote accelerometer (specific force), sensor frame; gyr_sensor_radps: remote
         gyroscope, sensor frame; f_source_global_mps2: R_GM f_M, the source accelerometer rotated to G.
         """
-        f_s = _vec3(acc_sensor_mps2, "acc_sensor_mps2")
-        w_s = _vec3(gyr_sensor_radps, "gyr_sensor_radps")
-        f_m = _vec3(f_source_global_mps2, "f_source_global_mps2")
+        f_s = _floats3(acc_sensor_mps2, "acc_sensor_mps2")
+        w_s = _floats3(gyr_sensor_radps, "gyr_sensor_radps")
+        f_m = _floats3(f_source_global_mps2, "f_source_global_mps2")
         if not (isinstance(steps, int) and steps >= 1):
             raise FilterInputError(f"steps must be a positive integer, got {steps!r}")
         for _ in range(steps):
             self._predict_one(f_s, w_s, f_m)
 
-    def _predict_one(self, f_s: np.ndarray, w_s: np.ndarray, f_m: np.ndarray) -> None:
+    def _predict_one(self, f_s: _F3, w_s: _F3, f_m: _F3) -> None:
+        # The nominal state is a handful of 3-vectors and one 3x3 matrix: on Python floats it costs a
+        # third of the same arithmetic in numpy, whose ~1 us per call dominates at this size (and the
+        # float products are the same on every CPU, unlike a BLAS kernel's). The 15x15 covariance
+        # step stays in numpy.
         dt = self.dt
-        f_prev, w_prev, fm_prev = self._prev_inputs if self._prev_inputs is not None else (f_s, w_s, f_m)
-        R0, p0, v0 = self._R, self._p, self._v
+        h = 0.5 * dt
+        (fp0, fp1, fp2), (wp0, wp1, wp2), (mp0, mp1, mp2) = self._prev_inputs or (f_s, w_s, f_m)
+        f0, f1, f2 = f_s
+        w0, w1, w2 = w_s
+        m0, m1, m2 = f_m
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R.tolist()
+        bw0, bw1, bw2 = self._bw.tolist()
+        ba0, ba1_, ba2 = self._ba.tolist()
+        p0, p1, p2 = self._p.tolist()
+        v0, v1, v2 = self._v.tolist()
 
         # Nominal, trapezoid between samples k-1 and k. Orientation, Eq. 1: R_k = R_(k-1) Exp(w dt) with
         # the mean bias-corrected rate (exact for a constant rate).
-        w_mean = 0.5 * (w_prev + w_s) - self._bw
-        R1 = R0 @ exp_so3(w_mean * dt)
-        ba1 = self._decay_a * self._ba  # E[b_(k+1)] of the Markov model
+        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = exp_so3_rows(
+            (0.5 * (wp0 + w0) - bw0) * dt, (0.5 * (wp1 + w1) - bw1) * dt, (0.5 * (wp2 + w2) - bw2) * dt
+        )
+        n00 = r00 * e00 + r01 * e10 + r02 * e20
+        n01 = r00 * e01 + r01 * e11 + r02 * e21
+        n02 = r00 * e02 + r01 * e12 + r02 * e22
+        n10 = r10 * e00 + r11 * e10 + r12 * e20
+        n11 = r10 * e01 + r11 * e11 + r12 * e21
+        n12 = r10 * e02 + r11 * e12 + r12 * e22
+        n20 = r20 * e00 + r21 * e10 + r22 * e20
+        n21 = r20 * e01 + r21 * e11 + r22 * e21
+        n22 = r20 * e02 + r21 * e12 + r22 * e22
+        da = self._decay_a
+        b0, b1, b2 = da * ba0, da * ba1_, da * ba2  # E[b_(k+1)] of the Markov model
         # a_net at both ends (Eq. 8, gravity cancelled between the two accelerometers), Eq. 2-4:
-        fG0 = R0 @ f_prev
-        fG1 = R1 @ f_s
-        a0 = fG0 - fm_prev - self._ba
-        a1 = fG1 - f_m - ba1
-        v1 = v0 + (0.5 * dt) * (a0 + a1)
-        p1 = p0 + (0.5 * dt) * (v0 + v1)
+        g00 = r00 * fp0 + r01 * fp1 + r02 * fp2  # fG0 = R0 f_prev
+        g01 = r10 * fp0 + r11 * fp1 + r12 * fp2
+        g02 = r20 * fp0 + r21 * fp1 + r22 * fp2
+        g10 = n00 * f0 + n01 * f1 + n02 * f2  # fG1 = R1 f_s
+        g11 = n10 * f0 + n11 * f1 + n12 * f2
+        g12 = n20 * f0 + n21 * f1 + n22 * f2
+        u0 = v0 + h * ((g00 - mp0 - ba0) + (g10 - m0 - b0))
+        u1 = v1 + h * ((g01 - mp1 - ba1_) + (g11 - m1 - b1))
+        u2 = v2 + h * ((g02 - mp2 - ba2) + (g12 - m2 - b2))
+        q0 = p0 + h * (v0 + u0)
+        q1 = p1 + h * (v1 + u1)
+        q2 = p2 + h * (v2 + u2)
 
-        # Error state: A evaluated at the interval's mean specific force and orientation.
+        # Error state: A evaluated at the interval's mean specific force and orientation; its two
+        # varying blocks in one indexed store: A[V, TH] = -dt [f_G x], A[TH, BW] = -dt R.
+        s0, s1, s2 = -h * (g00 + g10), -h * (g01 + g11), -h * (g02 + g12)
+        self._A_flat[_A_VARYING] = (
+            0.0, -s2, s1, s2, 0.0, -s0, -s1, s0, 0.0,
+            -h * (r00 + n00), -h * (r01 + n01), -h * (r02 + n02),
+            -h * (r10 + n10), -h * (r11 + n11), -h * (r12 + n12),
+            -h * (r20 + n20), -h * (r21 + n21), -h * (r22 + n22),
+        )  # fmt: skip
         A = self._A_core
-        A[V_IDX, TH_IDX] = (-0.5 * dt) * skew(fG0 + fG1)  # -dt [f_G x]
-        A[TH_IDX, BW_IDX] = (-0.5 * dt) * (R0 + R1)  # -dt R
         core = A @ self._P[:N_CORE, :N_CORE] @ A.T + self._Q_core
         # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far (the
         # template holds their default block and zero cross terms).
@@ -300,9 +353,12 @@ class FusionFilter:
         P_new[:N_CORE, :N_CORE] = 0.5 * (core + core.T)  # exactly symmetric despite rounding
         self._P = P_new
 
-        self._R, self._p, self._v = R1, p1, v1
-        self._ba = ba1
-        self._bw = self._decay_w * self._bw
+        self._R = np.array(((n00, n01, n02), (n10, n11, n12), (n20, n21, n22)))
+        self._p = np.array((q0, q1, q2))
+        self._v = np.array((u0, u1, u2))
+        self._ba = np.array((b0, b1, b2))
+        dw = self._decay_w
+        self._bw = np.array((dw * bw0, dw * bw1, dw * bw2))
         self._prev_inputs = (f_s, w_s, f_m)
         self._step += 1
         if self._steps_since_update is not None:
@@ -314,6 +370,14 @@ class FusionFilter:
             A_full[:N_CORE, :N_CORE] = A
             nominal = self.nominal
             self._history.append([self._step, A_full, nominal, P_new, nominal, P_new, None])
+
+    def __copy__(self) -> FusionFilter:
+        """A shallow copy (what copy.copy made, at a tenth of its cost: the pipeline snapshots every
+        filter at every sample). Safe because the state arrays are replaced, never written in place;
+        the scratch A is shared and fully rewritten by each predict before use."""
+        new = object.__new__(FusionFilter)
+        new.__dict__.update(self.__dict__)
+        return new
 
     def damp_velocity(self, factor: float) -> None:
         """Scale the nominal velocity by ``factor`` (0..1), P unchanged: the fallback of a filter that
