@@ -54,6 +54,12 @@ from tracker.so3 import cross3, matrix_from_quat
 # 15 simulated runs; /tmp-free reproduction: tracker eval, source_orientation_rms_deg).
 TRACKER_ORIENTATION = OrientationOptions()
 
+# PoseFlags as plain ints for the per-sample path (see _Segment.flags)
+_GAP = PoseFlags.GAP.value
+_SENSOR_LOST = PoseFlags.SENSOR_LOST.value
+_SOURCE_LOST = PoseFlags.SOURCE_LOST.value
+_PREDICTION_ONLY = PoseFlags.PREDICTION_ONLY.value
+
 FixTime = Literal["end", "middle"]
 Coupling = Literal["loose", "tight"]
 FixCovariance = Literal["constant", "solver"]
@@ -200,7 +206,9 @@ class _Segment:
         self.last_index: int | None = None
         self.last_update_index: int | None = None
         self.last_nis = float("nan")
-        self.flags = PoseFlags.NONE  # sticky quality flags until the next cycle
+        # sticky quality flags until the next cycle: PoseFlags as a plain int (IntFlag arithmetic
+        # costs ~1 us per operation, several per segment and sample)
+        self.flags = 0
         self.monitor = DisturbanceMonitor()
         self.rejected_in_a_row = 0
         self.stats = SegmentStats()
@@ -226,6 +234,7 @@ class Pipeline:
         self._source_orientation = OrientationEstimator(o.rate_hz, o.orientation)
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
+        self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
         self._silent_runs: dict[int, int] = {}  # coil -> pulses in a row heard far below prediction
@@ -354,7 +363,7 @@ class Pipeline:
             return s
         acc = s.acc_mps2 + (o.acc_lag_s * o.rate_hz) * (s.acc_mps2 - prev[0])
         gyr = s.gyr_radps + (o.gyr_lag_s * o.rate_hz) * (s.gyr_radps - prev[1])
-        if not math.isfinite(float(acc.sum() + gyr.sum())):
+        if not math.isfinite(sum(acc.ravel().tolist()) + sum(gyr.ravel().tolist())):
             # a row that was NaN before (a device back after a drop-out) is taken as it is
             acc = np.where(np.isfinite(acc), acc, s.acc_mps2)
             gyr = np.where(np.isfinite(gyr), gyr, s.gyr_radps)
@@ -365,21 +374,19 @@ class Pipeline:
         o = self.options
         f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
         sensor_ok = math.isfinite(sum(f_s.tolist()) + sum(w_s.tolist()))
-        flags = PoseFlags.NONE
-        if s.gap or steps > 1:
-            flags |= PoseFlags.GAP
+        flags = _GAP if s.gap or steps > 1 else 0
         if not sensor_ok:
-            seg.flags |= PoseFlags.SENSOR_LOST
+            seg.flags |= _SENSOR_LOST
             return None
-        seg.flags &= ~PoseFlags.SENSOR_LOST
+        seg.flags &= ~_SENSOR_LOST
         seg_steps = steps if seg.last_index is None else s.index - seg.last_index
         seg.last_index = s.index
         for _ in range(min(seg_steps, o.max_gap_samples)):
             q_xi = seg.orientation.update(w_s, f_s, mag_s, mag_valid)
         if not source_ok:
-            seg.flags |= PoseFlags.SOURCE_LOST
+            seg.flags |= _SOURCE_LOST
             return None
-        seg.flags &= ~PoseFlags.SOURCE_LOST
+        seg.flags &= ~_SOURCE_LOST
         f_mG = self._f_mG
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
@@ -491,10 +498,10 @@ class Pipeline:
         seg.stats.last_fix = fix
         if not fix.ok:
             seg.stats.fixes_failed += 1
-            seg.flags |= PoseFlags.MAGNETIC_MISSING
+            seg.flags |= PoseFlags.MAGNETIC_MISSING.value
         else:
             seg.stats.fixes += 1
-            seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+            seg.flags &= ~PoseFlags.MAGNETIC_MISSING.value
         return fix
 
     def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False,
@@ -553,9 +560,9 @@ class Pipeline:
         usable = sorted((f for f in fields if f.ok), key=lambda f: f.index)
         if not usable:
             seg.stats.fixes_failed += 1
-            seg.flags |= PoseFlags.MAGNETIC_MISSING
+            seg.flags |= PoseFlags.MAGNETIC_MISSING.value
             return
-        seg.flags &= ~PoseFlags.MAGNETIC_MISSING
+        seg.flags &= ~PoseFlags.MAGNETIC_MISSING.value
         i0 = self._position(seg, usable[0].index)
         if i0 is None or seg.log[i0].snapshot is None:
             seg.stats.late_fixes += 1
@@ -644,14 +651,14 @@ class Pipeline:
         seg.rejected_in_a_row = 0 if accepted else seg.rejected_in_a_row + 1
         if accepted:
             seg.stats.updates_accepted += 1
-            seg.flags &= ~PoseFlags.UPDATE_REJECTED
+            seg.flags &= ~PoseFlags.UPDATE_REJECTED.value
         else:
             seg.stats.updates_rejected += 1
-            seg.flags |= PoseFlags.UPDATE_REJECTED
+            seg.flags |= PoseFlags.UPDATE_REJECTED.value
         if seg.monitor.record(accepted):
-            seg.flags |= PoseFlags.MAGNETIC_DISTURBANCE
+            seg.flags |= PoseFlags.MAGNETIC_DISTURBANCE.value
         else:
-            seg.flags &= ~PoseFlags.MAGNETIC_DISTURBANCE
+            seg.flags &= ~PoseFlags.MAGNETIC_DISTURBANCE.value
 
     def _advance(self, seg: _Segment, filt: FusionFilter, i: int, j: int, snapshots: dict) -> int:
         """Predict ``filt`` from log position i to j with the logged inputs (snapshots kept aside)."""
@@ -691,7 +698,7 @@ class Pipeline:
         seg.filter = filt
 
     # ---- output ----------------------------------------------------------------------------------------
-    def _pose(self, seg: _Segment, s: BusSample, flags: PoseFlags) -> Pose:
+    def _pose(self, seg: _Segment, s: BusSample, flags: int) -> Pose:
         o = self.options
         filt = seg.filter
         R_gm = self._R_gm
@@ -700,7 +707,7 @@ class Pipeline:
         since = (s.index - seg.last_update_index) / o.rate_hz if seg.last_update_index is not None else np.inf
         flags |= seg.flags
         if since > o.stale_after_s:
-            flags |= PoseFlags.PREDICTION_ONLY
+            flags |= _PREDICTION_ONLY
         return Pose(
             segment=seg.name,
             index=s.index,
@@ -713,7 +720,7 @@ class Pipeline:
             covariance=filt.pose_covariance,
             since_magnetic_s=float(since),
             innovation_nis=seg.last_nis,
-            flags=flags,
+            flags=PoseFlags(flags),
             host_time_ns=s.host_time_ns,
         )
 
@@ -739,19 +746,27 @@ class Pipeline:
     def _coil_on(self, index: int) -> bool:
         """Whether a coil is on at sample ``index``: from the armed schedule, or the pulses seen."""
         if self._armed is not None:
-            sch = self._armed.schedule
             rel = index - self._armed.start_index
-            if rel >= 0:
-                in_cycle = rel % sch.period_samples
-                for slot in range(len(sch.order)):
-                    start = slot * sch.slot_samples
-                    if start <= in_cycle < start + sch.pulse_samples + 1:
-                        return True
-            return False
+            if rel < 0:
+                return False
+            table = self._coil_on_table
+            if table is None or table[0] is not self._armed:
+                table = self._coil_on_table = (self._armed, coil_on_in_cycle(self._armed.schedule))
+            return table[1][rel % len(table[1])]
         return any(a <= index < b + 1 for a, b in self._coil_windows)
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}
+
+
+def coil_on_in_cycle(schedule) -> tuple[bool, ...]:
+    """Per sample of one cycle of an armed schedule, whether a coil is on (a pulse and the sample
+    after it, which the magnetometer's low-pass still carries): looked up per sample, not computed."""
+    return tuple(
+        any(slot * schedule.slot_samples <= k < slot * schedule.slot_samples + schedule.pulse_samples + 1
+            for slot in range(len(schedule.order)))
+        for k in range(schedule.period_samples)
+    )
 
 
 def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_radps, r_lever_m):

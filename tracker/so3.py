@@ -83,7 +83,7 @@ def matrix_from_quat(q_wxyz: np.ndarray) -> np.ndarray:
     .as_matrix() gives the same matrix to rounding (tested) at a twentieth of its cost, which the
     daemon pays once per sample for the source's orientation.
     """
-    w, x, y, z = (float(c) for c in q_wxyz)
+    w, x, y, z = q_wxyz.tolist() if isinstance(q_wxyz, np.ndarray) else (float(c) for c in q_wxyz)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
@@ -98,6 +98,6 @@ def matrix_from_quat(q_wxyz: np.ndarray) -> np.ndarray:
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b of two 3-vectors on Python floats: numpy's cross costs ~25 us for one pair (it handles
     broadcasting and axes), this a microsecond; the same products and differences as numpy's."""
-    a0, a1, a2 = (float(v) for v in a)
-    b0, b1, b2 = (float(v) for v in b)
+    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else (float(v) for v in a)
+    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else (float(v) for v in b)
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])

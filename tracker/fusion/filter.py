@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from tracker.fusion.options import FilterOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import exp_so3_rows, quat_from_matrix, skew
+from tracker.so3 import exp_so3, exp_so3_rows, quat_from_matrix, skew
 
 # Error-state indices.
 P_IDX = slice(0, 3)
@@ -536,13 +536,14 @@ class FusionFilter:
         self._p = self._p + dx[P_IDX]
         self._v = self._v + dx[V_IDX]
         dth = dx[TH_IDX]
-        self._R = Rotation.from_rotvec(dth).as_matrix() @ self._R
+        self._R = exp_so3(dth) @ self._R
         self._ba = self._ba + dx[BA_IDX]
         self._bw = self._bw + dx[BW_IDX]
-        # Reset: the other states reset with identity, the orientation with reset_jacobian. P <- G P G^T.
-        G = np.eye(self.n)
-        G[TH_IDX, TH_IDX] = reset_jacobian(dth)
-        P_post = G @ P_post @ G.T
+        # Reset: the other states reset with identity, the orientation with reset_jacobian J, so
+        # P <- G P G^T with G = I but for its orientation block: J applied to those rows and columns.
+        J = reset_jacobian(dth)
+        P_post[TH_IDX, :] = J @ P_post[TH_IDX, :]
+        P_post[:, TH_IDX] = P_post[:, TH_IDX] @ J.T
         self._P = 0.5 * (P_post + P_post.T)
         # The magnetic states' posterior is discarded at the next predict (white, Eq. 15-16).
 
