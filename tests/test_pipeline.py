@@ -187,3 +187,22 @@ def test_gating_contains_metal_near_the_sensor():
     poses = list(run_records(records_of(res), pl))
     assert pl.segment_stats()["upper_arm"].updates_rejected >= 3
     assert any(p.flags & PoseFlags.MAGNETIC_DISTURBANCE for p in poses)
+
+
+def test_coil_on_table_marks_each_pulse_and_the_sample_after_it():
+    """The per-sample gate of the orientation estimators comes from a table built once per schedule:
+    for the paper's and an odd schedule it marks exactly the pulses' samples plus one (the
+    magnetometer's low-pass still carries the coil field), nothing else."""
+    from drivers.samples import PulseSchedule
+    from tracker.pipeline import coil_on_in_cycle
+
+    for sched in (PulseSchedule(), PulseSchedule(pulse_s=0.05, gap_s=0.05, period_s=0.5, order=(2, 0, 1))):
+        table = coil_on_in_cycle(sched)
+        assert len(table) == sched.period_samples
+        expected = [False] * sched.period_samples
+        for slot in range(len(sched.order)):
+            start = slot * sched.slot_samples
+            for k in range(start, start + sched.pulse_samples + 1):
+                expected[k] = True
+        assert list(table) == expected
+        assert sum(table) == len(sched.order) * (sched.pulse_samples + 1)
