@@ -9,7 +9,7 @@ frame), seen in the sensor frame (R = R_source_sensor maps sensor-frame vectors 
    c^2 (3 u u^T + I) does not depend on R: trace = 6 c^2 gives r, the eigenvector of the largest
    eigenvalue (4 c^2) gives +-u, and R^T = M' D^-1 with D^-1 = ((3/2) u u^T - I) / c, projected onto
    SO(3) by SVD with det forced to +1.
-2. Weighted least squares (scipy.optimize.least_squares, Levenberg-Marquardt) on all measured values
+2. Weighted least squares (scipy.optimize.leastsq, MINPACK's Levenberg-Marquardt) on all measured values
    with the chosen coil model (exact loops by default) and the calibrated gains and axes, started from
    the closed form. Parameters: q and a rotation vector delta with R = Exp(delta) R0 (a source-frame,
    "left" perturbation). Residuals are whitened by each pulse's covariance.
@@ -25,16 +25,19 @@ candidates, resolved the same way, flagged ambiguous when no confident predictio
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntFlag
+from typing import NamedTuple
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 from scipy.spatial.transform import Rotation
 
 from tracker.coil_model import MU0_T_M_PER_A, CoilSet
 from tracker.magnetic.options import MagneticOptions
+from tracker.so3 import exp_so3, quat_from_matrix
 
 
 class MagneticFlags(IntFlag):
@@ -80,25 +83,49 @@ class MagneticFix:
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
-    """[v]x with [v]x w = v x w, vectorised over leading dimensions."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
+    """[v]x with [v]x w = v x w, vectorised over leading dimensions (filled in place: np.stack of
+    single components cost ~30 us per call in the solver's Jacobian)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
 
 
 def _left_jacobian(delta: np.ndarray) -> np.ndarray:
-    """SO(3) left Jacobian: Exp(delta + e) = Exp(J_l e) Exp(delta) to first order in e."""
-    th = float(np.linalg.norm(delta))
-    k = _skew(delta)
-    if th < 1e-8:
-        return np.eye(3) + 0.5 * k
-    return np.eye(3) + (1 - np.cos(th)) / th**2 * k + (th - np.sin(th)) / th**3 * (k @ k)
+    """SO(3) left Jacobian: Exp(delta + e) = Exp(J_l e) Exp(delta) to first order in e.
+
+    J_l = I + a [d]x + b [d]x^2, a = (1 - cos t) / t^2, b = (t - sin t) / t^3, t = |d|, on Python
+    floats (called once per Jacobian of the refinement); Taylor series below t = 1e-4, where the
+    closed forms lose digits to cancellation (a = 1/2 - t^2/24, b = 1/6 - t^2/120, error < 1e-17).
+    """
+    x, y, z = float(delta[0]), float(delta[1]), float(delta[2])
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        a = 0.5 - t2 / 24.0
+        b = 1.0 / 6.0 - t2 / 120.0
+    else:
+        t = math.sqrt(t2)
+        a = (1.0 - math.cos(t)) / t2
+        b = (t - math.sin(t)) / (t2 * t)
+    # [d]x^2 = d d^T - t^2 I
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
+def _rotation_angle_rad(r: np.ndarray) -> float:
+    """The angle of the rotation matrix r, from its quaternion (2 atan2(|v|, |w|): accurate near 0,
+    where arccos of the trace is not); what |Rotation.from_matrix(r).as_rotvec()| gives."""
+    w, x, y, z = quat_from_matrix(r).tolist()
+    return 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w))
 
 
 def _kabsch(measured: np.ndarray, model: np.ndarray) -> np.ndarray:
@@ -117,6 +144,15 @@ def closed_form_candidates(
     of the two coils' axes. Returns the candidates and the line-of-sight unit vector u (the sign
     ambiguity's axis). Raises ValueError when the columns do not give a positive field strength.
     """
+    candidates, u = _closed_form_matrices(m_sensor_T, coils, currents_a, available)
+    return [(q, Rotation.from_matrix(r)) for q, r in candidates], u
+
+
+def _closed_form_matrices(
+    m_sensor_T: np.ndarray, coils: CoilSet, currents_a: np.ndarray, available: Sequence[int]
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """closed_form_candidates with R_source_sensor as a 3x3 matrix: the solver refines from the
+    matrix, and a scipy Rotation per candidate cost more than the rest of the closed form."""
     k_av = list(available)
     c_mat = coils.axes * (coils.gain * np.asarray(currents_a, dtype=float))  # column k = coil k's moment/m0
     m0 = coils.turns * np.pi * coils.radius_m**2
@@ -149,37 +185,124 @@ def closed_form_candidates(
         u = u / np.linalg.norm(u)
         d_unit = 3.0 * np.outer(u, u) - np.eye(3)  # D / c
         model = d_unit @ q_mat  # columns: D Q / c
-        rt = _kabsch(mp / c, model)  # R^T
-        rot = Rotation.from_matrix(rt.T)
-        out.append((r_m * u, rot))
-        out.append((-r_m * u, rot))
+        r_mat = _kabsch(mp / c, model).T  # R (Kabsch gives R^T)
+        out.append((r_m * u, r_mat))
+        out.append((-r_m * u, r_mat))
     return out, u_list[0] / np.linalg.norm(u_list[0])
 
 
-def _model(coils: CoilSet, q: np.ndarray, rot_t: np.ndarray, currents: np.ndarray, k_av):
-    s = coils.field_matrix_T(q, currents)[:, k_av]  # (3, K)
-    return rot_t @ s, s
+# MINPACK tolerances of the refinement (see _Refinement.solve for what they mean physically)
+XTOL = 1e-9
+FTOL = 1e-10
+GTOL = 1e-10
 
 
-def _whitened_jacobian(coils, q, rot_t, currents, k_av, whiten, jl=None):
-    """Jacobian of the whitened residual -(W (m - h)) w.r.t. (q, delta): W dh/dx, rows coil by coil.
+class _Run(NamedTuple):
+    """One refinement's result: x = (q, delta), cost = chi^2 / 2, converged, function evaluations."""
 
-    ``whiten`` (K, 3, 3): one whitening matrix per used coil. For coil k, h_k = R^T S_k(q), so
-    dh_k/dq = R^T dS_k/dq and dh_k/ddelta = R^T [S_k x] (J_l when the rotation is Exp(delta) R0)."""
-    s = coils.field_matrix_T(q, currents)[:, k_av].T  # (K, 3): the used columns
-    ds = np.moveaxis(coils.field_matrix_jacobian_T_per_m(q, currents)[:, k_av, :], 1, 0)  # (K, i, j)
-    dd = rot_t @ _skew(s)
-    if jl is not None:
-        dd = dd @ jl
-    return (whiten @ np.concatenate([rot_t @ ds, dd], axis=-1)).reshape(-1, 6)
+    x: np.ndarray
+    cost: float
+    converged: bool
+    nfev: int
 
 
-def _score(cand_q, cand_r, pred: Prediction, options: MagneticOptions) -> float:
+class _Refinement:
+    """The weighted least-squares problem of one fix: residual and Jacobian over x = (q, delta),
+    R = Exp(delta) R0, with everything that does not change between iterations computed once.
+
+    Whitening: one block-diagonal matrix for the used coils, so a residual or Jacobian is a single
+    product. The field at q is kept from the last residual: MINPACK asks for the Jacobian at the point
+    it just evaluated, and the loop model is most of the cost (the result is the same numbers).
+    """
+
+    def __init__(self, coils: CoilSet, currents: np.ndarray, k_av: list[int], whiten: np.ndarray,
+                 meas: np.ndarray, r0: np.ndarray) -> None:
+        n = len(k_av)
+        self.coils, self.currents, self.k_av, self.r0 = coils, currents, k_av, r0
+        self.w_block = np.zeros((3 * n, 3 * n))
+        for j in range(n):
+            self.w_block[3 * j:3 * j + 3, 3 * j:3 * j + 3] = whiten[j]
+        self.meas_rows = meas.T.copy()  # (K, 3): measured column k as row k
+        self._key: bytes | None = None
+        self._s_rows = self._rot_t = self._h_rows = self._jac = np.empty(0)
+        self._jac_key: tuple[bytes, bool] | None = None
+
+    def _at(self, x: np.ndarray) -> None:
+        """Field columns S_k(q) (rows), R^T and h_k = R^T S_k at x, unless x is the last point."""
+        key = x.tobytes()
+        if key == self._key:
+            return
+        self._s_rows = self.coils.field_matrix_T(x[:3], self.currents)[:, self.k_av].T  # (K, 3)
+        self._rot_t = (exp_so3(x[3:]) @ self.r0).T
+        self._h_rows = self._s_rows @ self._rot_t.T  # row k = R^T S_k
+        self._key = key
+
+    def solve(self, x0: np.ndarray, max_nfev: int | None) -> _Run:
+        """Levenberg-Marquardt from x0 (MINPACK lmder, through scipy's leastsq).
+
+        leastsq rather than least_squares(method="lm"): the same MINPACK routine and the same iterates
+        (bit for bit with x_scale=1), without least_squares' wrappers and its extra Jacobian at the
+        end, which cost 0.65 of 3.2 ms per fix.
+
+        Tolerances, in what they mean here: XTOL, the step relative to |x| (x_scale 1: metres and
+        radians), so at the ranges used (|q| < 1 m) a step below 1e-9 m; FTOL and GTOL, the relative
+        change of chi^2 and the cosine between residual and Jacobian columns: at 1e-10 the position is
+        within ~1e-4 sigma of the minimum (sub-micrometre: 0.3 um at most on the arm walking fixes,
+        whose sigma is 2-30 mm), in ~8 function evaluations instead of ~11 at 1e-12.
+        """
+        f0 = self.residual(x0)
+        if not np.all(np.isfinite(f0)):
+            raise ValueError("Residuals are not finite in the initial point.")
+        x, _, info, _, ier = leastsq(self.residual, x0, Dfun=self.jacobian, full_output=True,
+                                     xtol=XTOL, ftol=FTOL, gtol=GTOL, maxfev=max_nfev or 0,
+                                     diag=np.ones(6))
+        f = info["fvec"]
+        # ier 1-4: a tolerance met; 6-8: no further improvement possible at machine precision (the
+        # iterate is as good as rounding allows); 5: max_nfev reached; 0: bad input
+        return _Run(x, 0.5 * float(f @ f), ier in (1, 2, 3, 4, 6, 7, 8), int(info["nfev"]))
+
+    def rotation(self, x: np.ndarray) -> np.ndarray:
+        """R_source_sensor at x."""
+        return exp_so3(x[3:]) @ self.r0
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        """W (h - m), coil by coil (3K,)."""
+        self._at(x)
+        return self.w_block @ (self._h_rows - self.meas_rows).reshape(-1)
+
+    def jacobian(self, x: np.ndarray, left: bool = True) -> np.ndarray:
+        """W dh/dx (3K, 6), rows coil by coil.
+
+        h_k = R^T S_k(q): dh_k/dq = R^T dS_k/dq; with R = Exp(delta) R0, dh_k/ddelta = R^T [S_k x] J_l
+        = [h_k x] R^T J_l (R^T [s x] = [(R^T s) x] R^T). ``left=False``: the derivative w.r.t. a
+        source-frame error e at x itself (R_true = Exp(e) R), i.e. without J_l (the covariance's).
+        """
+        key = (x.tobytes(), left)
+        if key == self._jac_key:  # leastsq checks the Jacobian's shape at x0, then MINPACK asks again
+            return self._jac.copy()
+        self._at(x)
+        rot_t = self._rot_t
+        ds = self.coils.field_matrix_jacobian_T_per_m(x[:3], self.currents)[:, self.k_av, :]  # [i, k, j]
+        j0 = np.empty((len(self.k_av), 3, 6))
+        j0[:, :, :3] = rot_t @ np.swapaxes(ds, 0, 1)
+        rot_part = rot_t @ _left_jacobian(x[3:]) if left else rot_t
+        j0[:, :, 3:] = _skew(self._h_rows) @ rot_part
+        self._jac = self.w_block @ j0.reshape(-1, 6)
+        self._jac_key = key
+        return self._jac.copy()
+
+
+def _score(cand_q, cand_r: np.ndarray, pred: Prediction, options: MagneticOptions,
+           pred_r: np.ndarray | None = None) -> float:
+    """Squared Mahalanobis distance of a candidate (q, R matrix) from the prediction. ``pred_r``:
+    the prediction's rotation as a matrix (converted once per solve by the caller)."""
     cov = pred.cov_m2 if pred.cov_m2 is not None else np.eye(3) * options.prediction_sigma_m**2
     d = cand_q - np.asarray(pred.q_source_m, dtype=float)
     s = float(d @ np.linalg.solve(cov, d))
     if pred.R_source_sensor is not None:
-        ang = np.linalg.norm((cand_r * pred.R_source_sensor.inv()).as_rotvec())
+        if pred_r is None:
+            pred_r = pred.R_source_sensor.as_matrix()
+        ang = _rotation_angle_rad(cand_r @ pred_r.T)
         s += (ang / pred.rot_sigma_rad) ** 2
     return s
 
@@ -192,7 +315,8 @@ def _choose(candidates, prediction: Prediction | None, options: MagneticOptions,
     along_h = np.array([q @ h for q, _ in candidates])
     best_pred = None
     if prediction is not None and np.all(np.isfinite(prediction.q_source_m)):
-        scores = np.array([_score(q, r, prediction, options) for q, r in candidates])
+        pred_r = None if prediction.R_source_sensor is None else prediction.R_source_sensor.as_matrix()
+        scores = np.array([_score(q, r, prediction, options, pred_r) for q, r in candidates])
         order = np.argsort(scores, kind="stable")
         best_pred = int(order[0])
         margin = np.sqrt(scores[order[1]]) - np.sqrt(scores[order[0]])
@@ -261,7 +385,7 @@ def solve_matrix(
     if len(k_av) < 2:
         return failed(MagneticFlags.NO_SOLUTION, f"only coils {k_av} usable")
     try:
-        candidates, _ = closed_form_candidates(m, coils, currents, k_av)
+        candidates, _ = _closed_form_matrices(m, coils, currents, k_av)
     except (ValueError, np.linalg.LinAlgError) as exc:
         return failed(MagneticFlags.NO_SOLUTION, str(exc))
     choice, hemi_flags = _choose(candidates, prediction, options, len(k_av))
@@ -269,19 +393,7 @@ def solve_matrix(
     q0, r0 = candidates[choice]
     model_coils = coils if coils.model == options.coil_model else coils.with_model(options.coil_model)
     whiten = np.linalg.inv(np.linalg.cholesky(cov_cols[k_av]))  # (K, 3, 3)
-    meas = m[:, k_av]
-
-    def rot_t_of(delta):
-        return (Rotation.from_rotvec(delta) * r0).as_matrix().T
-
-    def residual(x):
-        h, _ = _model(model_coils, x[:3], rot_t_of(x[3:]), currents, k_av)
-        return (whiten @ (h - meas).T[..., None]).reshape(-1)
-
-    def jac(x):
-        return _whitened_jacobian(
-            model_coils, x[:3], rot_t_of(x[3:]), currents, k_av, whiten, _left_jacobian(x[3:])
-        )
+    problem = _Refinement(model_coils, currents, k_av, whiten, m[:, k_av], r0)
 
     starts = [q0]
     if len(k_av) == 2 and prediction is not None and np.all(np.isfinite(prediction.q_source_m)):
@@ -294,23 +406,18 @@ def solve_matrix(
         starts.append(q0 + a * float((np.asarray(prediction.q_source_m, dtype=float) - q0) @ a))
     try:
         with np.errstate(all="ignore"):
-            runs = [
-                least_squares(
-                    residual, np.concatenate([q_start, np.zeros(3)]), jac=jac, method="lm",
-                    xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=options.max_nfev,
-                )
-                for q_start in starts
-            ]
+            runs = [problem.solve(np.concatenate([q_start, np.zeros(3)]), options.max_nfev)
+                    for q_start in starts]
         res = runs[0] if len(runs) == 1 else min(runs, key=lambda r: 2.0 * r.cost + _score(
-            r.x[:3], Rotation.from_rotvec(r.x[3:]) * r0, prediction, options))
+            r.x[:3], problem.rotation(r.x), prediction, options))
         x = res.x
         q = x[:3].copy()
-        rot = Rotation.from_rotvec(x[3:]) * r0
-        j_final = _whitened_jacobian(model_coils, q, rot.as_matrix().T, currents, k_av, whiten)
+        rot = Rotation.from_matrix(problem.rotation(x))
+        j_final = problem.jacobian(x, left=False)
         cov6 = np.linalg.inv(j_final.T @ j_final)
         cov6 = 0.5 * (cov6 + cov6.T)
-        nis = float(np.sum(residual(x) ** 2))
-        converged = bool(res.status > 0) and np.all(np.isfinite(x)) and np.isfinite(nis)
+        nis = float(np.sum(problem.residual(x) ** 2))
+        converged = res.converged and np.all(np.isfinite(x)) and np.isfinite(nis)
         nfev = int(res.nfev)
     except (ValueError, np.linalg.LinAlgError) as exc:
         fix = failed(MagneticFlags.NOT_CONVERGED, f"refinement failed: {exc}")
