@@ -350,3 +350,35 @@ def test_gap_samples_and_walk_weighting_keep_noiseless_fields_exact():
     turning = demodulate_cycle(rec.index, rec.gyr_radps, rec.mag_norm, rec.events, opts)
     assert all(f.ok for f in turning)
     assert max(_rel_err(f, rec) for f in turning) < 1e-3
+
+
+def test_lag_term_and_rotation_products_match_their_step_by_step_definitions():
+    """The matrix forms of _rotation_lag_term and _rotations_to_ref against the per-sample recurrences
+    they replace, on uneven sample spacing."""
+    from scipy.spatial.transform import Rotation
+
+    from tracker.magnetic.demodulation import _rotation_lag_term, _rotations_to_ref
+
+    rng = np.random.default_rng(5)
+    idx = np.cumsum(rng.integers(1, 3, size=90))
+    t = idx / 120.0
+    gyr = rng.normal(scale=0.5, size=(90, 3))
+    mag = rng.normal(scale=5e-5, size=(90, 3))
+    ref = 40
+    q_rot = _rotations_to_ref(idx, gyr, ref, 120.0)
+    steps = Rotation.from_rotvec(0.5 * (gyr[1:] + gyr[:-1]) * (np.diff(idx) / 120.0)[:, None]).as_matrix()
+    r_abs = [np.eye(3)]
+    for s in steps:
+        r_abs.append(r_abs[-1] @ s)
+    expect_q = np.array([r_abs[ref].T @ r for r in r_abs])
+    np.testing.assert_allclose(q_rot, expect_q, atol=1e-13)
+    tau = 0.0159
+    c = _rotation_lag_term(t, gyr, mag, q_rot, tau)
+    u = np.einsum("nij,nj->ni", q_rot, np.cross(gyr, mag)) * tau
+    expect = np.empty_like(u)
+    expect[0] = u[0]
+    for i in range(1, len(t)):
+        h = t[i] - t[i - 1]
+        e = np.exp(-h / tau)
+        expect[i] = e * expect[i - 1] + (1.0 - e) * u[i - 1] + (u[i] - u[i - 1]) * (1.0 - tau / h * (1.0 - e))
+    np.testing.assert_allclose(c, expect, rtol=1e-12, atol=1e-15 * np.abs(expect).max())

@@ -195,3 +195,40 @@ def test_fix_to_global_is_paper_eq_7():
     np.testing.assert_allclose(cov_g, b @ fix.cov6 @ b.T, rtol=1e-12, atol=1e-20)
     assert np.trace(cov_g) == pytest.approx(np.trace(fix.cov6), rel=1e-12)
     np.testing.assert_allclose(np.linalg.eigvalsh(cov_g), np.linalg.eigvalsh(fix.cov6), rtol=1e-9)
+
+
+def test_left_jacobian_is_the_first_order_map_on_both_branches():
+    """Exp(delta + e) = Exp(J_l e) Exp(delta) to first order, for the closed form and the series."""
+    from tracker.magnetic.solver import _left_jacobian
+
+    rng = np.random.default_rng(7)
+    for scale in (1e-6, 1e-3, 0.3, 2.0):
+        delta = rng.normal(size=3) * scale
+        e = rng.normal(size=3) * 1e-7
+        lhs = Rotation.from_rotvec(delta + e) * Rotation.from_rotvec(delta).inv()
+        np.testing.assert_allclose(lhs.as_rotvec(), _left_jacobian(delta) @ e, rtol=1e-5, atol=1e-13)
+
+
+def test_refinement_jacobian_matches_differences_and_angle_matches_scipy():
+    from tracker.magnetic.solver import _Refinement, _rotation_angle_rad
+
+    coils = CoilSet()
+    rng = np.random.default_rng(8)
+    r0 = Rotation.random(random_state=rng).as_matrix()
+    q = np.array([0.12, -0.2, 0.25])
+    meas = r0.T @ coils.field_matrix_T(q, (1.5, 1.5, 1.5)) + rng.normal(scale=1e-8, size=(3, 3))
+    whiten = np.broadcast_to(np.eye(3) / 3e-9, (3, 3, 3))
+    prob = _Refinement(coils, np.array([1.5, 1.5, 1.5]), [0, 1, 2], whiten, meas, r0)
+    x = np.concatenate([q + 1e-3, [0.01, -0.02, 0.005]])
+    jac = prob.jacobian(x)
+    fd = np.empty_like(jac)
+    for j in range(6):
+        h = np.zeros(6)
+        h[j] = 1e-7
+        fd[:, j] = (prob.residual(x + h) - prob.residual(x - h)) / 2e-7
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+    np.testing.assert_array_equal(prob.jacobian(x), jac)  # the cached one is the same
+    for r in Rotation.random(20, random_state=rng):
+        r_small = Rotation.from_rotvec(r.as_rotvec() * 1e-9)
+        for rot in (r, r_small):
+            assert _rotation_angle_rad(rot.as_matrix()) == pytest.approx(rot.magnitude(), rel=1e-9, abs=1e-15)

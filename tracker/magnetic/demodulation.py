@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, PulseEvent, PulseSchedule, ScheduleArmed, rise_mean_factor
 from tracker.magnetic.options import MagneticOptions
+from tracker.so3 import cross3
 
 
 class PulseFlags(IntFlag):
@@ -149,10 +150,15 @@ def _rotations_to_ref(idx: np.ndarray, gyr: np.ndarray, ref_pos: int, rate_hz: f
     dt = np.diff(idx) / rate_hz
     w = 0.5 * (gyr[1:] + gyr[:-1])
     steps = Rotation.from_rotvec(w * dt[:, None]).as_matrix() if n > 1 else np.zeros((0, 3, 3))
+    # prefix products R_i = steps_0 ... steps_(i-1) by doubling (Hillis-Steele): log2(n) batched
+    # products instead of n single ones; the same products in another association (rounding only)
     r_abs = np.empty((n, 3, 3))
     r_abs[0] = np.eye(3)
-    for i in range(1, n):
-        r_abs[i] = r_abs[i - 1] @ steps[i - 1]
+    r_abs[1:] = steps
+    shift = 1
+    while shift < n:
+        r_abs[shift:] = r_abs[:-shift] @ r_abs[shift:]
+        shift *= 2
     return np.einsum("ji,njk->nik", r_abs[ref_pos], r_abs)
 
 
@@ -165,15 +171,27 @@ def _rotation_lag_term(t, gyr, mag_T, q_rot, tau):
     (constant earth field plus lagged pulses). lag(tau u) is integrated over the samples with the
     exact first-order update for an input linear between samples, started in steady state.
     """
-    u = np.einsum("nij,nj->ni", q_rot, np.cross(gyr, mag_T)) * tau
-    c = np.empty_like(u)
-    c[0] = u[0]
-    for i in range(1, len(t)):
-        h = t[i] - t[i - 1]
-        e = np.exp(-h / tau)
-        c2 = 1.0 - tau / h * (1.0 - e)
-        c[i] = e * c[i - 1] + (1.0 - e) * u[i - 1] + (u[i] - u[i - 1]) * c2
-    return c
+    # w x m per sample, written out (numpy's cross costs more than the rest of this function)
+    wxm = np.empty_like(mag_T)
+    wxm[:, 0] = gyr[:, 1] * mag_T[:, 2] - gyr[:, 2] * mag_T[:, 1]
+    wxm[:, 1] = gyr[:, 2] * mag_T[:, 0] - gyr[:, 0] * mag_T[:, 2]
+    wxm[:, 2] = gyr[:, 0] * mag_T[:, 1] - gyr[:, 1] * mag_T[:, 0]
+    u = np.einsum("nij,nj->ni", q_rot, wxm) * tau
+    if len(t) < 2:
+        return u.copy()
+    # The per-step update c_i = e_i c_(i-1) + v_i, e_i = exp(-h_i / tau), v_i = (1 - e_i) u_(i-1) +
+    # c2_i (u_i - u_(i-1)), c2_i = 1 - tau / h_i (1 - e_i), c_0 = u_0, unrolled: c_i = sum_(j <= i)
+    # exp(-(t_i - t_j) / tau) v_j (v_0 = u_0, the products of e telescope). One small matrix
+    # product instead of a Python loop over the samples (~0.4 ms per cycle); equal to rounding.
+    h = np.diff(t)
+    e = np.exp(-h / tau)
+    c2 = 1.0 - tau / h * (1.0 - e)
+    v = np.empty_like(u)
+    v[0] = u[0]
+    v[1:] = (1.0 - e)[:, None] * u[:-1] + (u[1:] - u[:-1]) * c2[:, None]
+    lag = t[:, None] - t[None, :]
+    decay = np.tril(np.exp(-np.maximum(lag, 0.0) / tau))
+    return decay @ v
 
 
 def walk_weights(idx: np.ndarray, ref_pos: int, rate_hz: float) -> np.ndarray:
@@ -182,16 +200,20 @@ def walk_weights(idx: np.ndarray, ref_pos: int, rate_hz: float) -> np.ndarray:
     steps h (w_s + w_(s+1)) / 2, with the sign of the direction from the reference (W_ref = 0)."""
     n = len(idx)
     h = np.diff(np.asarray(idx, dtype=float)) / rate_hz
-    weights = np.zeros((n, n))
-    for i in range(ref_pos + 1, n):
-        weights[i] = weights[i - 1]
-        weights[i, i - 1] += 0.5 * h[i - 1]
-        weights[i, i] += 0.5 * h[i - 1]
-    for i in range(ref_pos - 1, -1, -1):
-        weights[i] = weights[i + 1]
-        weights[i, i + 1] -= 0.5 * h[i]
-        weights[i, i] -= 0.5 * h[i]
-    return weights
+    # step s (samples s, s + 1) adds h_s / 2 to columns s and s + 1 of every row it lies between the
+    # reference and: column j gets a_j = h_j / 2 (step j) and b_j = h_(j-1) / 2 (step j - 1). Built
+    # with masks (no loop over rows); the same sums, bit for bit (halving is exact).
+    a = np.zeros(n)
+    a[:-1] = 0.5 * h
+    b = np.zeros(n)
+    b[1:] = 0.5 * h
+    i = np.arange(n)[:, None]
+    j = np.arange(n)[None, :]
+    fwd = (i > ref_pos) & (j >= ref_pos)
+    bwd = (i < ref_pos) & (j <= ref_pos)
+    forward = a * (fwd & (j < i)) + b * (fwd & (j > ref_pos) & (j <= i))
+    backward = a * (bwd & (j >= i) & (j < ref_pos)) + b * (bwd & (j > i))
+    return forward - backward
 
 
 def _walk_weighted_fit(idx, ref_pos, use, x, y, b_vec, options):
@@ -217,9 +239,9 @@ def _walk_weighted_fit(idx, ref_pos, use, x, y, b_vec, options):
     cov_across = sigma2 * np.eye(m) + (b_norm * options.gyr_noise_radps) ** 2 * (w_used @ w_used.T)
     u3 = np.asarray(b_vec, dtype=float) / b_norm
     helper = np.eye(3)[int(np.argmin(np.abs(u3)))]
-    u1 = np.cross(u3, helper)
+    u1 = cross3(u3, helper)  # np.cross costs ~60 us for one pair
     u1 /= np.linalg.norm(u1)
-    u2 = np.cross(u3, u1)
+    u2 = cross3(u3, u1)
     basis = np.stack([u1, u2, u3], axis=1)  # columns: across, across, along b
     yu = y @ basis
     try:
@@ -400,7 +422,11 @@ def demodulate_cycle(
             xtx_k = xtx[np.ix_(keep_cols, keep_cols)]
             cov_k = np.linalg.inv(xtx_k)
             beta_k = cov_k @ (x[:, keep_cols].T @ yy)
-            if not np.all(np.isfinite(beta_k)) or np.linalg.cond(xtx_k) > 1e12:
+            # condition number of the symmetric X^T X from its eigenvalues (np.linalg.cond's SVD
+            # costs four times as much; the same ratio to rounding)
+            eig = np.abs(np.linalg.eigvalsh(xtx_k)) if np.all(np.isfinite(xtx_k)) else np.array([np.nan])
+            cond = eig.max() / eig.min() if eig.min() > 0 else np.inf
+            if not np.all(np.isfinite(beta_k)) or not cond <= 1e12:
                 raise np.linalg.LinAlgError("ill-conditioned")
         except np.linalg.LinAlgError:
             return [
