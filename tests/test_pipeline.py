@@ -206,3 +206,106 @@ def test_coil_on_table_marks_each_pulse_and_the_sample_after_it():
                 expected[k] = True
         assert list(table) == expected
         assert sum(table) == len(sched.order) * (sched.pulse_samples + 1)
+
+
+def _three_segment_items(res):
+    """The run's inputs with its remote MTx seen three times on the bus (three segments whose cycles
+    all end on the same sample, as on a body)."""
+    from drivers.samples import BusSample
+
+    decoder = InputDecoder()
+    src, rem = res.dids[0], res.dids[1]
+    dids = (src, rem, rem + 1, rem + 2)
+    out = []
+    for ch, t, data in records_of(res):
+        for item in decoder.feed(ch, data, t):
+            if isinstance(item, BusSample):
+                rows = [0, 1, 1, 1]
+                item = BusSample(item.index, item.counter, dids, item.acc_mps2[rows], item.gyr_radps[rows],
+                                 item.mag_norm[rows], item.host_time_ns, item.gap)
+            out.append(item)
+    return dids, out
+
+
+def test_deferred_work_is_sliced_by_count_and_every_cycle_still_applied(sim, monkeypatch):
+    """With several segments every cycle ends on the same sample: the pipeline demodulates at most
+    demods_per_sample cycles per sample and spends at most deferred_units_per_sample units of fix
+    work per sample (plus the one unit that crosses the budget), and yet applies every cycle of every
+    segment, as the unsliced pipeline does; the same inputs give the same poses twice."""
+    import tracker.pipeline as pl
+    from tracker.magnetic.demodulation import PulseDemodulator
+
+    dids, items = _three_segment_items(sim)
+    base = _pipeline(sim, "tight-walk").options
+    segments = {d: f"seg{i}" for i, d in enumerate(dids[1:])}
+
+    def run(options, count=None):
+        p = Pipeline(dids[0], segments, options)
+        poses = []
+        for item in items:
+            poses += p.feed_iter(item)
+            if count is not None:
+                count.clear()
+            p.run_deferred()
+            if count is not None:
+                assert count.get("demod", 0) <= 1
+                assert count.get("units", 0) <= options.deferred_units_per_sample + pl.SOLVE_UNITS
+        return p, poses
+
+    unsliced, _ = run(replace(base, deferred_units_per_sample=None, demods_per_sample=None))
+    count: dict[str, int] = {}
+    demodulate, apply_fix = PulseDemodulator._demodulate, pl.Pipeline._apply_fix
+
+    def counted_demodulate(self, cycle):
+        count["demod"] = count.get("demod", 0) + 1
+        return demodulate(self, cycle)
+
+    def counted_fix(self, seg, fields):
+        for cost in apply_fix(self, seg, fields):
+            count["units"] = count.get("units", 0) + cost
+            yield cost
+
+    monkeypatch.setattr(PulseDemodulator, "_demodulate", counted_demodulate)
+    monkeypatch.setattr(pl.Pipeline, "_apply_fix", counted_fix)
+    sliced, poses = run(replace(base, deferred_units_per_sample=64, demods_per_sample=1), count)
+    monkeypatch.undo()
+    _, again = run(replace(base, deferred_units_per_sample=64, demods_per_sample=1))
+    assert _payloads(again) == _payloads(poses)
+    ref = unsliced.segment_stats()["seg0"]
+    for name, stats in sliced.segment_stats().items():
+        assert stats.updates_accepted >= ref.updates_accepted - 1 > 20, name
+        assert stats.late_fixes == 0, name
+    truth = sim.relative_position_m(sim.imu_names[1])
+    k0 = int(sim.index[0])
+    err = [np.linalg.norm(p.position_m - truth[p.index - k0]) for p in poses if p.index - k0 > 600]
+    assert np.sqrt(np.mean(np.square(err))) < 0.05
+
+
+def test_a_fix_in_progress_is_dropped_when_its_segment_restarts(sim):
+    """A gap longer than max_gap_samples restarts the segments while a cycle is half applied: that
+    work is abandoned (its log is gone; finishing it would bring back a filter from before the gap),
+    nothing raises, and the segments start again from later fixes."""
+    from drivers.samples import BusSample
+
+    dids, items = _three_segment_items(sim)
+    base = _pipeline(sim, "tight-walk").options
+    o = replace(base, deferred_units_per_sample=8, max_gap_samples=30)
+    p = Pipeline(dids[0], {d: f"seg{i}" for i, d in enumerate(dids[1:])}, o)
+    cut, checked = None, False
+    poses = []
+    for item in items:
+        sample = isinstance(item, BusSample)
+        if sample and cut is None and p._job is not None and item.index > 1500:
+            cut = item.index  # a fix is in progress: the next 40 samples never arrive
+        if sample and cut is not None and cut <= item.index < cut + 40:
+            continue
+        poses += p.feed(item)
+        if sample and cut is not None and not checked:
+            p.run_deferred()
+            assert p._job is None
+            assert all(seg.filter is None for seg in p._segments)
+            checked = True
+    assert checked
+    late = [q for q in poses if q.index > cut + 400]
+    assert {q.segment for q in late} == {"seg0", "seg1", "seg2"}
+    assert sum(s.updates_accepted for s in p.segment_stats().values()) > 30

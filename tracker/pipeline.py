@@ -54,6 +54,12 @@ from tracker.so3 import cross3, matrix_from_quat
 # 15 simulated runs; /tmp-free reproduction: tracker eval, source_orientation_rms_deg).
 TRACKER_ORIENTATION = OrientationOptions()
 
+# The cost of deferred work in units of about one predict with its snapshot (~25 us; run_deferred
+# spends PipelineOptions.deferred_units_per_sample of them per sample): one pulse's measurement update
+# (~0.45 ms with its model and Jacobian), one 6-DOF solve (~2.6 ms).
+PULSE_UPDATE_UNITS = 16
+SOLVE_UNITS = 100
+
 # PoseFlags as plain ints for the per-sample path (see _Segment.flags)
 _GAP = PoseFlags.GAP.value
 _SENSOR_LOST = PoseFlags.SENSOR_LOST.value
@@ -101,7 +107,15 @@ class PipelineOptions:
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
-    fixes_per_sample: int = 1  # finished pulse cycles applied per sample, at most (spreads the work)
+    fixes_per_sample: int = 1  # finished pulse cycles whose application starts per sample, at most
+    # The work a finished cycle costs (its fix, the updates, the re-propagation to now) is spread over
+    # samples in units of about one predict (~25 us; a pulse update counts PULSE_UPDATE_UNITS, a 6-DOF
+    # solve SOLVE_UNITS): at most this many per sample, so that no sample's deferred work outlasts the
+    # idle time before the next one (with six segments a whole cycle's fixes took ~40 ms at once and
+    # delayed the poses behind them). None: each started cycle is applied whole (the poses then see
+    # every correction a few samples sooner).
+    deferred_units_per_sample: int | None = 64
+    demods_per_sample: int | None = 1  # pulse cycles demodulated per sample, at most (None: no limit)
     gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
     # Without an accepted correction for hold_after_s (rejected cycles near metal, a silent source),
     # the relative velocity decays to zero with hold_tau_s: a wrong velocity held for seconds drifts
@@ -202,7 +216,13 @@ class _Segment:
         self.orientation = OrientationEstimator(opts.rate_hz, opts.orientation)
         self.demod = PulseDemodulator(opts.magnetic)
         self.filter: FusionFilter | None = None
-        self.log: deque[_Logged] = deque(maxlen=max(2, int(opts.history_s * opts.rate_hz)))
+        # Trimmed by hand to log_max, and not while a fix of this segment is in progress: the fix
+        # holds positions in it (a deque with maxlen would shift them under it).
+        self.log: deque[_Logged] = deque()
+        self.log_max = max(2, int(opts.history_s * opts.rate_hz))
+        self.fix_in_progress = False
+        self.epoch = 0  # counts restarts (log cleared): a fix begun before one is abandoned
+        self.owed_demod: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (index, w_corr, mag)
         self.last_index: int | None = None
         self.last_update_index: int | None = None
         self.last_nis = float("nan")
@@ -241,8 +261,11 @@ class Pipeline:
         self.silent_coils: set[int] = set()
         self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_fixes: deque[tuple[_Segment, list[PulseField]]] = deque()
-        # what the last sample still owes once its poses are out (run_deferred): its demodulator inputs
-        self._owed_demod: list[tuple[_Segment, int, np.ndarray, np.ndarray]] = []
+        self._job: Iterator[int] | None = None  # the finished cycle being applied, a slice per sample
+        self._job_seg: _Segment | None = None
+        self._job_epoch = 0
+        # whether the last sample still owes work once its poses are out (run_deferred): its
+        # demodulator inputs (each segment's owed_demod) and its share of the cycles to apply
         self._owes_work = False
         self.last_index: int | None = None
         self.samples = 0
@@ -280,27 +303,66 @@ class Pipeline:
 
     def run_deferred(self) -> None:
         """Finish the last sample: the work its poses do not depend on (the demodulators' share of it,
-        and at most ``fixes_per_sample`` finished pulse cycles applied, ~1-5 ms each).
+        and a slice of the finished pulse cycles' application).
 
         Logically this is the end of that sample, before any later input: :meth:`feed` runs it first
         if nobody did, so the poses are the same whenever it runs. The daemon calls it once a chunk's
         poses are published, so the costly part waits in the idle time between samples instead of in
         front of the next sample's poses (PX4's estimator likewise keeps its updates off the output
-        path)."""
+        path). How much runs per sample is counted, not timed (demods_per_sample,
+        deferred_units_per_sample), so live, replay and simulation slice it alike."""
         if not self._owes_work:
             return
         self._owes_work = False
-        for seg, index, w_corr, mag in self._owed_demod:
-            for f in self._fields_ready(seg, seg.demod.add_sample(index, w_corr, mag)):
-                self._pending_fixes.append((seg, f))
-        self._owed_demod.clear()
-        # Finished cycles wait in a queue and at most fixes_per_sample are applied per sample (each is
-        # applied at its own sample anyway): with six segments the cycles finish on the same sample,
-        # and six at once (~5 ms each) would hold the next sample's poses back by 30 ms.
-        for _ in range(min(self.options.fixes_per_sample, len(self._pending_fixes))):
-            seg, fields = self._pending_fixes.popleft()
-            if seg in self._segments:
-                self._apply_fix(seg, fields)
+        o = self.options
+        # With several segments every cycle ends on the same sample: one demodulation per sample (a
+        # segment whose turn it is not keeps its samples owed, in order, to the next sample's run:
+        # no pose depends on them, only later fixes).
+        demods_left = o.demods_per_sample
+        for seg in self._segments:
+            owed = seg.owed_demod
+            while owed:
+                index, w_corr, mag = owed[0]
+                if demods_left is not None and seg.demod.would_demodulate(index):
+                    if demods_left == 0:
+                        break
+                    demods_left -= 1
+                owed.popleft()
+                for f in self._fields_ready(seg, seg.demod.add_sample(index, w_corr, mag)):
+                    self._pending_fixes.append((seg, f))
+        # Finished cycles wait in a queue and are applied one after the other (each at its own
+        # sample anyway), in slices of at most deferred_units_per_sample.
+        budget = o.deferred_units_per_sample
+        started = 0
+        while budget is None or budget > 0:
+            if self._job is None:
+                if started >= o.fixes_per_sample or not self._pending_fixes:
+                    break
+                seg, fields = self._pending_fixes.popleft()
+                if seg not in self._segments:
+                    continue
+                started += 1
+                self._job, self._job_seg, self._job_epoch = self._apply_fix(seg, fields), seg, seg.epoch
+                seg.fix_in_progress = True
+            elif self._job_seg.epoch != self._job_epoch or self._job_seg not in self._segments:
+                self._job.close()  # the segment restarted (or left the bus) since: the cycle is moot
+                self._end_job()
+                continue
+            try:
+                cost = next(self._job)
+            except StopIteration:
+                self._end_job()
+                continue
+            if budget is not None:
+                budget -= cost
+
+    def _end_job(self) -> None:
+        seg = self._job_seg
+        self._job = self._job_seg = None
+        if seg is not None:
+            seg.fix_in_progress = False
+            while len(seg.log) > seg.log_max:
+                seg.log.popleft()
 
     def on_armed(self, armed: ScheduleArmed) -> None:
         self._armed = armed
@@ -392,6 +454,7 @@ class Pipeline:
             if seg_steps > o.max_gap_samples:
                 seg.filter = None  # too long in the dark: start again from the next fix
                 seg.log.clear()
+                seg.epoch += 1
             else:
                 try:
                     self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
@@ -399,12 +462,15 @@ class Pipeline:
                     seg.stats.filter_errors += 1
         entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
                         copy.copy(seg.filter) if seg.filter is not None else None)
-        seg.log.append(entry)
+        log = seg.log
+        log.append(entry)
+        if len(log) > seg.log_max and not seg.fix_in_progress:
+            log.popleft()
         if self.capture is not None:
             self.capture("sample", seg.name, entry, (self._q_gm, self._w_m))
         # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
-        self._owed_demod.append((seg, s.index, w_s - seg.orientation.gyr_bias_radps, mag_s))
+        seg.owed_demod.append((s.index, w_s - seg.orientation.gyr_bias_radps, mag_s))
         if seg.filter is None:
             return None
         return self._pose(seg, s, flags)
@@ -434,16 +500,21 @@ class Pipeline:
             return None
         return i
 
-    def _apply_fix(self, seg: _Segment, fields: list[PulseField]) -> None:
-        """One finished pulse cycle of one segment: initialise, or correct loosely or tightly."""
+    def _apply_fix(self, seg: _Segment, fields: list[PulseField]) -> Iterator[int]:
+        """One finished pulse cycle of one segment: initialise, or correct loosely or tightly.
+
+        A generator (as are the steps below it): it yields the cost, in units of about one predict,
+        of each piece of work done, and run_deferred resumes it at the next sample when its budget is
+        spent. While it waits, the segment's live filter goes on predicting; the correction reaches
+        the poses when the re-propagated filter replaces it (_commit)."""
         if seg.filter is None:
-            self._apply_loose(seg, fields, initialise=True)
+            yield from self._apply_loose(seg, fields, initialise=True)
             return
         fields = self._screen_silent(seg, fields)
         if self.options.coupling == "tight":
-            self._apply_tight(seg, fields)
+            yield from self._apply_tight(seg, fields)
         else:
-            self._apply_loose(seg, fields)
+            yield from self._apply_loose(seg, fields)
 
     def _screen_silent(self, seg: _Segment, fields: list[PulseField]) -> list[PulseField]:
         """Flag pulses the board reported but whose field is missing (a shorted coil, a broken lead
@@ -505,7 +576,7 @@ class Pipeline:
         return fix
 
     def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False,
-                     restart: bool = False) -> None:
+                     restart: bool = False) -> Iterator[int]:
         """The paper's way: a 6-DOF fix of the cycle compared with the inertial state at its instant."""
         o = self.options
         ref = self._ref_index(fields)
@@ -515,6 +586,7 @@ class Pipeline:
             return
         entry = seg.log[i]
         fix = self._solve(seg, fields, entry, use_prediction=not initialise)
+        yield SOLVE_UNITS
         if not fix.ok:
             return
         if restart and fix.residual_nis > o.gate_nis_scale * chi2_gate(max(3 * len(fix.coils_used) - 6, 1)):
@@ -533,8 +605,7 @@ class Pipeline:
                 seg.stats.reinitialisations += int(restart)
                 if self.capture is not None:
                     self.capture("init", seg.name, entry.index, (position_meas, entry.quat_xi))
-                seg.last_update_index = entry.index
-                self._commit(seg, i, filt, {})
+                yield from self._commit(seg, i, filt, {}, update_index=entry.index)
             return
         filt = copy.copy(entry.snapshot)
         cov_mag = cov_G if o.fix_covariance == "solver" else None
@@ -544,16 +615,16 @@ class Pipeline:
         except FilterInputError:
             seg.stats.filter_errors += 1
             return
+        yield PULSE_UPDATE_UNITS
         accepted = result.accepted and (not o.gate or result.nis / o.gate_nis_scale <= chi2_gate(result.dof))
         self._judged(seg, accepted, result.nis)
         if accepted:
-            seg.last_update_index = entry.index
             if self.capture is not None:
                 q_mag = R_gs_mag.as_quat(scalar_first=True)
                 self.capture("fix", seg.name, entry.index, (position_meas, q_mag, entry.quat_xi, cov_mag))
-            self._commit(seg, i, filt, {})
+            yield from self._commit(seg, i, filt, {}, update_index=entry.index)
 
-    def _apply_tight(self, seg: _Segment, fields: list[PulseField]) -> None:
+    def _apply_tight(self, seg: _Segment, fields: list[PulseField]) -> Iterator[int]:
         """Beyond the paper: every pulse is its own measurement at its own sample (magnetic.md sec. 3),
         the cycle's pulses gated jointly, then the segment's own fused orientation Xi."""
         o = self.options
@@ -578,18 +649,19 @@ class Pipeline:
                 j = self._position(seg, f.index)
                 if j is None:
                     continue
-                i = self._advance(seg, filt, i, j, snapshots)
+                i = yield from self._advance(seg, filt, i, j, snapshots)
                 result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
                                      pulse_current_a(f, o.magnetic), self.tight_options(filt),
                                      noise_scale=noise_scale)
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
+                yield PULSE_UPDATE_UNITS
             return filt, snapshots, i, nis_values, dofs
 
         try:
             noise_scale = 1.0
-            filt, snapshots, i, nis_values, dofs = run_cycle(noise_scale)
+            filt, snapshots, i, nis_values, dofs = yield from run_cycle(noise_scale)
             scaled = [v / o.gate_nis_scale for v in nis_values]
             accepted = bool(nis_values) and (not o.gate or joint_gate(scaled, dofs))
             applied = accepted
@@ -599,7 +671,7 @@ class Pipeline:
                 # of prediction, whose velocity the previous cycles may have bent (the gated filter of
                 # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
                 noise_scale = sum(scaled) / chi2_gate(sum(dofs))
-                filt, snapshots, i, _, _ = run_cycle(noise_scale)
+                filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
                 applied = True
             if applied and o.xi_update:
                 apply_xi(filt, log[i].quat_xi, self.xi_covariance())
@@ -611,17 +683,16 @@ class Pipeline:
         if not accepted and seg.rejected_in_a_row >= o.reinit_after_rejections:
             # The state no longer explains the fields (a bad state gates out good data for ever):
             # start again from this cycle's own 6-DOF fix, on the configured hemisphere.
-            self._apply_loose(seg, fields, initialise=True, restart=True)
+            yield from self._apply_loose(seg, fields, initialise=True, restart=True)
             return
         if applied:
             seg.stats.fixes += 1
-            seg.last_update_index = log[i].index
             if self.capture is not None:
                 for f in usable:
                     self.capture("pulse", seg.name, f.index, (f, noise_scale))
                 if o.xi_update:
                     self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
-            self._commit(seg, i, filt, snapshots)
+            yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
 
     def tight_options(self, filt: FusionFilter) -> TightOptions:
         """A pulse's field changes while the sensor moves during it, and the demodulator fits one value
@@ -660,14 +731,16 @@ class Pipeline:
         else:
             seg.flags &= ~PoseFlags.MAGNETIC_DISTURBANCE.value
 
-    def _advance(self, seg: _Segment, filt: FusionFilter, i: int, j: int, snapshots: dict) -> int:
-        """Predict ``filt`` from log position i to j with the logged inputs (snapshots kept aside)."""
+    def _advance(self, seg: _Segment, filt: FusionFilter, i: int, j: int, snapshots: dict) -> Iterator[int]:
+        """Predict ``filt`` from log position i to j with the logged inputs (snapshots kept aside),
+        one unit of work per sample; returns j."""
         log = seg.log
         while i < j:
             i += 1
             e = log[i]
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
             snapshots[i] = copy.copy(filt)
+            yield 1
         return i
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
@@ -683,19 +756,27 @@ class Pipeline:
             sigma_a = self.options.gap_accel_std_mps2
             filt.add_uncertainty((0.5 * sigma_a * gap_s**2) ** 2, (sigma_a * gap_s) ** 2)
 
-    def _commit(self, seg: _Segment, i: int, filt: FusionFilter, snapshots: dict) -> None:
-        """Make the corrected filter at log position i the truth: store its snapshots, carry it to now."""
+    def _commit(self, seg: _Segment, i: int, filt: FusionFilter, snapshots: dict,
+                update_index: int | None = None) -> Iterator[int]:
+        """Make the corrected filter at log position i the truth: carry it to now (the samples that
+        arrive meanwhile included), then store its snapshots and let it replace the live filter, in
+        one step with no sample between."""
         log = seg.log
         for k, snap in snapshots.items():
             log[k].snapshot = snap
         log[i].snapshot = copy.copy(filt)
+        later: dict[int, FusionFilter] = {}
         try:
-            self._advance(seg, filt, i, len(log) - 1, snapshots)
+            while i < len(log) - 1:
+                i = yield from self._advance(seg, filt, i, len(log) - 1, later)
         except FilterInputError:
             seg.stats.filter_errors += 1
-        for k in range(i + 1, len(log)):
-            log[k].snapshot = snapshots[k]
+            return  # the live filter stays
+        for k, snap in later.items():
+            log[k].snapshot = snap
         seg.filter = filt
+        if update_index is not None:
+            seg.last_update_index = update_index
 
     # ---- output ----------------------------------------------------------------------------------------
     def _pose(self, seg: _Segment, s: BusSample, flags: int) -> Pose:

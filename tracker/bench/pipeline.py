@@ -22,6 +22,7 @@ Only the outermost timed call counts: a predict inside a fix's re-propagation is
 from __future__ import annotations
 
 import functools
+import inspect
 import platform
 import statistics
 import time
@@ -98,6 +99,27 @@ class _StageTimer:
     def _wrap(self, stage: str, fn: Callable) -> Callable:
         totals, clock = self.totals, time.perf_counter
         timer = self
+
+        if inspect.isgeneratorfunction(fn):  # work done in slices (Pipeline._apply_fix): time each
+
+            @functools.wraps(fn)
+            def timed_slices(*a, **kw):
+                gen = fn(*a, **kw)
+                while True:
+                    outer = not timer._depth
+                    timer._depth += outer
+                    t0 = clock()
+                    try:
+                        cost = next(gen)
+                    except StopIteration as stop:
+                        return stop.value
+                    finally:
+                        if outer:
+                            totals[stage] += clock() - t0
+                            timer._depth = 0
+                    yield cost
+
+            return timed_slices
 
         @functools.wraps(fn)
         def timed(*a, **kw):

@@ -568,6 +568,18 @@ class PulseDemodulator:
         self._mag.append(np.asarray(mag_norm, dtype=float).reshape(3))
         return self._emit_ready()
 
+    def would_demodulate(self, index: int) -> bool:
+        """Whether add_sample(index, ...) would finish a cycle (and cost its demodulation, ~1 ms):
+        the pipeline spreads that work over samples when several demodulators finish together."""
+        if not self._pending or (self.last_index is not None and int(index) <= self.last_index):
+            return False
+        last = self.last_index
+        self.last_index = int(index)
+        try:
+            return any(self._ready(cycle) for cycle in self._pending)
+        finally:
+            self.last_index = last
+
     def add_pulse(self, event: PulseEvent) -> list[PulseField]:
         if event.cycle in self._done_cycles:
             return []
