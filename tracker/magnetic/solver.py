@@ -211,8 +211,8 @@ class _Refinement:
     R = Exp(delta) R0, with everything that does not change between iterations computed once.
 
     Whitening: one block-diagonal matrix for the used coils, so a residual or Jacobian is a single
-    product. The field at q is kept from the last residual: MINPACK asks for the Jacobian at the point
-    it just evaluated, and the loop model is most of the cost (the result is the same numbers).
+    product. The field at q and its gradient are kept from the last residual: MINPACK asks for the
+    Jacobian at the point it just evaluated, and the loop model is most of the cost.
     """
 
     def __init__(self, coils: CoilSet, currents: np.ndarray, k_av: list[int], whiten: np.ndarray,
@@ -224,15 +224,19 @@ class _Refinement:
             self.w_block[3 * j:3 * j + 3, 3 * j:3 * j + 3] = whiten[j]
         self.meas_rows = meas.T.copy()  # (K, 3): measured column k as row k
         self._key: bytes | None = None
-        self._s_rows = self._rot_t = self._h_rows = self._jac = np.empty(0)
+        self._s_rows = self._ds = self._rot_t = self._h_rows = self._jac = np.empty(0)
         self._jac_key: tuple[bytes, bool] | None = None
 
     def _at(self, x: np.ndarray) -> None:
-        """Field columns S_k(q) (rows), R^T and h_k = R^T S_k at x, unless x is the last point."""
+        """Field columns S_k(q) (rows), their gradients dS_k/dq, R^T and h_k = R^T S_k at x, unless x
+        is the last point. The gradient comes with the field (one loop evaluation, about the cost of
+        the field alone): MINPACK asks for the Jacobian at nearly every point it evaluates."""
         key = x.tobytes()
         if key == self._key:
             return
-        self._s_rows = self.coils.field_matrix_T(x[:3], self.currents)[:, self.k_av].T  # (K, 3)
+        s, ds = self.coils.field_matrix_and_jacobian_T(x[:3], self.currents)  # [i, k], [i, k, j]
+        self._s_rows = s[:, self.k_av].T  # (K, 3)
+        self._ds = np.swapaxes(ds[:, self.k_av, :], 0, 1)  # (K, i, j)
         self._rot_t = (exp_so3(x[3:]) @ self.r0).T
         self._h_rows = self._s_rows @ self._rot_t.T  # row k = R^T S_k
         self._key = key
@@ -282,9 +286,8 @@ class _Refinement:
             return self._jac.copy()
         self._at(x)
         rot_t = self._rot_t
-        ds = self.coils.field_matrix_jacobian_T_per_m(x[:3], self.currents)[:, self.k_av, :]  # [i, k, j]
         j0 = np.empty((len(self.k_av), 3, 6))
-        j0[:, :, :3] = rot_t @ np.swapaxes(ds, 0, 1)
+        j0[:, :, :3] = rot_t @ self._ds
         rot_part = rot_t @ _left_jacobian(x[3:]) if left else rot_t
         j0[:, :, 3:] = _skew(self._h_rows) @ rot_part
         self._jac = self.w_block @ j0.reshape(-1, 6)
