@@ -219,3 +219,28 @@ def test_pulse_current_rule():
     assert pulse_current_a(pulse(1, 0, np.zeros(3), current=0.0), mo) == mo.nominal_current_a[1]
     off = dataclasses.replace(mo, use_measured_current=False)
     assert pulse_current_a(pulse(1, 0, np.zeros(3), current=1.42), off) == off.nominal_current_a[1]
+
+
+@pytest.mark.parametrize("model", ["loop", "dipole"])
+def test_field_model_is_the_module_notes_formula(model):
+    """field_model (one loop evaluation for field and gradient, H_phi from H_p) against the notes'
+    formulas written out from field_T and jacobian_T_per_m, to rounding."""
+    coils = COILS.with_model(model)
+    rng = np.random.default_rng(8)
+    for trial in range(8):
+        p = rng.normal(size=3) * 0.2
+        R_gs = Rotation.random(random_state=30 + trial).as_matrix()
+        R_gm = Rotation.random(random_state=40 + trial).as_matrix()
+        coil = trial % 3
+        s = R_gm.T @ p + R_LEVER
+        b, J = coils.field_T(s, coil, 1.3), coils.jacobian_T_per_m(s, coil, 1.3)
+        w, J_G = R_gm @ b, R_gm @ J @ R_gm.T
+        wx = np.cross(w, np.eye(3)).T  # [w x]: wx @ u == w x u
+        px = np.cross(p, np.eye(3)).T
+        fm = field_model(p, R_gs, R_gm, R_LEVER, coils, coil, 1.3)
+        scale = np.abs(J_G).max()
+        np.testing.assert_allclose(fm.z_T, R_gs.T @ w, rtol=1e-13, atol=1e-13 * np.abs(w).max())
+        np.testing.assert_allclose(fm.H_position, R_gs.T @ J_G, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(fm.H_orientation, R_gs.T @ wx, rtol=0, atol=1e-13 * np.abs(w).max())
+        np.testing.assert_allclose(fm.H_source, R_gs.T @ (J_G @ px - wx), rtol=0,
+                                   atol=1e-13 * (scale * np.abs(p).max() + np.abs(w).max()))

@@ -17,7 +17,7 @@ on the CoilSet's model (finite loops by default, per-coil gain and axis). R_GS i
 orientation, with error dtheta in G: R_true = Exp(dtheta) R_GS.
 
 Jacobian w.r.t. the core error state (dp, dv, dtheta, db_a, db_w), with w = R_GM B_k(s) (the field in
-G) and J = dB_k/ds (CoilSet.jacobian_T_per_m):
+G) and J = dB_k/ds (CoilSet.field_and_jacobian_T):
     position:     s_true = s + R_GM^T dp                ->  dz/dp     = R_GS^T R_GM J R_GM^T
     orientation:  R_true^T = R_GS^T Exp(-dtheta) ~ R_GS^T (I - [dtheta x]),
                   -[dtheta x] w = [w x] dtheta           ->  dz/dtheta = R_GS^T [w x]
@@ -109,18 +109,19 @@ def field_model(
     R_gm = np.asarray(R_global_source, dtype=float)
     r = np.asarray(r_lever_source_m, dtype=float)
     s = R_gm.T @ p + r
-    b = coils.field_T(s, coil, current_a)
-    J = coils.jacobian_T_per_m(s, coil, current_a)
-    if not (np.isfinite(b).all() and np.isfinite(J).all()):
+    b, J = coils.field_and_jacobian_T(s, coil, current_a)  # one loop evaluation for both
+    # one sum instead of two isfinite scans: any inf or nan makes it non-finite (a finite field and
+    # gradient are far below the float range, so the sum cannot overflow)
+    if not math.isfinite(float(b.sum()) + float(J.sum())):
         raise FilterInputError(
             f"tight model: coil {coil} field not finite at s = {s.tolist()} m (source frame)"
         )
+    R_sg = R_gs.T
     w = R_gm @ b
-    J_G = R_gm @ J @ R_gm.T  # dB/dp in G
-    H_p = R_gs.T @ J_G
-    H_th = R_gs.T @ skew(w)
-    H_phi = R_gs.T @ (J_G @ skew(p) - skew(w))
-    return FieldModel(R_gs.T @ w, H_p, H_th, H_phi)
+    H_p = R_sg @ (R_gm @ J @ R_gm.T)  # R_GS^T J_G, J_G = dB/dp in G
+    H_th = R_sg @ skew(w)
+    H_phi = H_p @ skew(p) - H_th  # R_GS^T (J_G [p' x] - [w x]), without forming J_G [p' x]
+    return FieldModel(R_sg @ w, H_p, H_th, H_phi)
 
 
 def pulse_current_a(field: PulseField, magnetic: MagneticOptions) -> float:
@@ -171,12 +172,16 @@ def pulse_measurement(
     H = np.zeros((3, N_CORE))
     H[:, P_IDX] = model.H_position
     H[:, TH_IDX] = model.H_orientation
-    R = 0.5 * (cov + cov.T)
+    R = cov + cov.T
+    R *= 0.5
     if opts.source_orientation_std_rad > 0:
-        R = R + opts.source_orientation_std_rad**2 * (model.H_source @ model.H_source.T)
+        R += opts.source_orientation_std_rad**2 * (model.H_source @ model.H_source.T)
     if opts.relative_field_std > 0:
-        R = R + (opts.relative_field_std * float(np.linalg.norm(model.z_T))) ** 2 * np.eye(3)
-    return PulseMeasurement(model.z_T, H, 0.5 * (R + R.T))
+        z = model.z_T
+        R.flat[::4] += (opts.relative_field_std * math.sqrt(float(z @ z))) ** 2  # the diagonal
+    R_sym = R + R.T
+    R_sym *= 0.5
+    return PulseMeasurement(model.z_T, H, R_sym)
 
 
 def apply_pulse(
