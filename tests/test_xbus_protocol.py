@@ -114,7 +114,8 @@ def test_flush_recovers_a_frame_after_a_truncated_one():
 
 
 def reference_decode(data: bytes, max_len: int = MAX_DATA_LENGTH) -> list[Frame]:
-    """The resync rule of reference/xbus.md, written as plainly as possible, one position at a time."""
+    """The resync rule of reference/xbus.md (plus the decoder's own-header rule), written as plainly
+    as possible, one position at a time."""
     frames, i, n = [], 0, len(data)
     while i < n:
         if data[i] != 0xFA or i + 4 > n:
@@ -131,6 +132,11 @@ def reference_decode(data: bytes, max_len: int = MAX_DATA_LENGTH) -> list[Frame]
                 continue
         end = i + header + length + 1
         if end > n or sum(data[i + 1:end]) % 256:
+            i += 1
+            continue
+        if data[i:i + header] in data[i + 1:end]:
+            # the decoder's rule beyond xbus.md: a frame that holds its own header again is a cut frame
+            # that took the next one's start and passed the 8-bit checksum by chance; searched again
             i += 1
             continue
         frames.append(Frame(data[i + 1], data[i + 2], data[i + header:end - 1]))
@@ -198,3 +204,18 @@ def test_one_byte_at_a_time():
     d = FrameDecoder()
     out = [f for b in stream for f in d.feed(bytes((b,)))]
     assert out == frames
+
+
+def test_a_run_of_preambles_passing_the_checksum_by_chance_hides_no_frame():
+    """Found by hypothesis: FA FA FA FA claims 250 bytes (LEN = 0xFA) that pass the 8-bit checksum by
+    chance and swallow the real frame right behind it. Its header repeats inside it (the run overlaps
+    itself), so the decoder refuses it and searches on, like the reference decoder above."""
+    payload = bytearray(range(250))
+    # make the false frame's checksum pass: its bytes are FA FA FA, the real header, payload[:247]
+    payload[0] = (-(5 * 0xFA + 0x17 + 0xD0 + sum(payload[1:247]))) % 256
+    real = Frame(0x17, 0xD0, bytes(payload))
+    data = b"\xfa" * 4 + real.encode()
+    assert sum(data[1:255]) % 256 == 0  # the false frame at 0 is checksum-valid
+    d = FrameDecoder()
+    assert d.feed(data) + d.flush() == [real] == reference_decode(data)
+    assert d.rejected == 1
