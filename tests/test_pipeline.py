@@ -249,7 +249,8 @@ def test_deferred_work_is_sliced_by_count_and_every_cycle_still_applied(sim, mon
             p.run_deferred()
             if count is not None:
                 assert count.get("demod", 0) <= 1
-                assert count.get("units", 0) <= options.deferred_units_per_sample + pl.SOLVE_UNITS
+                units = count.get("units", 0) + pl.DEMOD_UNITS * count.get("demod", 0)
+                assert units <= options.deferred_units_per_sample + pl.SOLVE_UNITS
         return p, poses
 
     unsliced, _ = run(replace(base, deferred_units_per_sample=None, demods_per_sample=None))

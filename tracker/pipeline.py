@@ -56,9 +56,10 @@ TRACKER_ORIENTATION = OrientationOptions()
 
 # The cost of deferred work in units of about one predict with its snapshot (~25 us; run_deferred
 # spends PipelineOptions.deferred_units_per_sample of them per sample): one pulse's measurement update
-# (~0.45 ms with its model and Jacobian), one 6-DOF solve (~2.6 ms).
+# (~0.45 ms with its model and Jacobian), one 6-DOF solve (~1.3 ms, with its closed form and checks).
 PULSE_UPDATE_UNITS = 16
 SOLVE_UNITS = 100
+DEMOD_UNITS = 40  # one pulse cycle's demodulation (~1 ms), charged to the same budget
 
 # PoseFlags as plain ints for the per-sample path (see _Segment.flags)
 _GAP = PoseFlags.GAP.value
@@ -108,12 +109,14 @@ class PipelineOptions:
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
     fixes_per_sample: int = 1  # finished pulse cycles whose application starts per sample, at most
-    # The work a finished cycle costs (its fix, the updates, the re-propagation to now) is spread over
-    # samples in units of about one predict (~25 us; a pulse update counts PULSE_UPDATE_UNITS, a 6-DOF
-    # solve SOLVE_UNITS): at most this many per sample, so that no sample's deferred work outlasts the
-    # idle time before the next one (with six segments a whole cycle's fixes took ~40 ms at once and
-    # delayed the poses behind them). None: each started cycle is applied whole (the poses then see
-    # every correction a few samples sooner).
+    # The work finished cycles cost (their demodulation, fix, updates, re-propagation to now) is spread
+    # over samples in units of about one predict (~25 us; a pulse update counts PULSE_UPDATE_UNITS, a
+    # 6-DOF solve SOLVE_UNITS, a demodulation DEMOD_UNITS): at most this many per sample, so that no
+    # sample's deferred work outlasts the idle time before the next one (with six segments a cycle's
+    # six demodulations and fixes took ~40 ms at once and held back the poses behind them: daemon
+    # latency p99 26-42 -> 13-17 ms). The corrections reach the poses ~2 samples later: causal
+    # position RMS +0.3 mm (arm abduction/walking, T1 walking, seeds 0-2; 32 units: +1 mm, p99
+    # 11-13 ms). None: each started cycle is applied whole.
     deferred_units_per_sample: int | None = 64
     demods_per_sample: int | None = 1  # pulse cycles demodulated per sample, at most (None: no limit)
     gap_accel_std_mps2: float = 3.0  # relative acceleration unknown across a gap of samples (body motion)
@@ -319,20 +322,23 @@ class Pipeline:
         # segment whose turn it is not keeps its samples owed, in order, to the next sample's run:
         # no pose depends on them, only later fixes).
         demods_left = o.demods_per_sample
+        budget = o.deferred_units_per_sample
         for seg in self._segments:
             owed = seg.owed_demod
             while owed:
                 index, w_corr, mag = owed[0]
-                if demods_left is not None and seg.demod.would_demodulate(index):
-                    if demods_left == 0:
+                if (demods_left is not None or budget is not None) and seg.demod.would_demodulate(index):
+                    if demods_left == 0 or (budget is not None and budget <= 0):
                         break
-                    demods_left -= 1
+                    if demods_left is not None:
+                        demods_left -= 1
+                    if budget is not None:
+                        budget -= DEMOD_UNITS
                 owed.popleft()
                 for f in self._fields_ready(seg, seg.demod.add_sample(index, w_corr, mag)):
                     self._pending_fixes.append((seg, f))
         # Finished cycles wait in a queue and are applied one after the other (each at its own
-        # sample anyway), in slices of at most deferred_units_per_sample.
-        budget = o.deferred_units_per_sample
+        # sample anyway), in slices: what the demodulation left of deferred_units_per_sample.
         started = 0
         while budget is None or budget > 0:
             if self._job is None:
