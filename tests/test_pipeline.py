@@ -1,6 +1,7 @@
 """The pipeline from bytes to poses: deterministic, robust to gaps and bad rows, accurate on the
 simulation's ground truth (tracker.evaluation.table runs the whole byte path)."""
 
+import copy
 import random
 from dataclasses import replace
 
@@ -310,3 +311,42 @@ def test_a_fix_in_progress_is_dropped_when_its_segment_restarts(sim):
     late = [q for q in poses if q.index > cut + 400]
     assert {q.segment for q in late} == {"seg0", "seg1", "seg2"}
     assert sum(s.updates_accepted for s in p.segment_stats().values()) > 30
+
+
+def test_periodic_xi_is_applied_alike_live_and_in_the_re_propagation(sim):
+    """With Xi every 12 samples, a filter re-propagated from a logged snapshot over samples with no
+    correction between reproduces the live filter bit for bit (the same predicts and the same Xi
+    updates at the same samples), and Xi's tilt at 10 Hz lowers the walking arm's causal error."""
+    from drivers.samples import BusSample
+
+    p = _pipeline(sim, "tight-walk-tilt")
+    assert p.options.xi_every_samples == 12
+    decoder = InputDecoder()
+    items = [item for ch, t, data in records_of(sim) for item in decoder.feed(ch, data, t)]
+    live_since, last_live, checked = 0, None, 0
+    for item in items:
+        p.feed(item)
+        if not isinstance(item, BusSample) or not p._segments:
+            continue
+        seg = p._segments[0]
+        if seg.filter is not last_live:  # a correction replaced the live filter
+            last_live, live_since = seg.filter, item.index
+        if seg.filter is None or p._job is not None or item.index - live_since < 40 or item.index % 97:
+            continue
+        i = len(seg.log) - 30
+        filt = copy.copy(seg.log[i].snapshot)
+        for _ in p._advance(seg, filt, i, len(seg.log) - 1, {}):
+            pass
+        assert np.array_equal(filt.position_m, seg.filter.position_m)
+        assert np.array_equal(filt.covariance, seg.filter.covariance)
+        checked += 1
+    assert checked >= 5
+
+
+def test_xi_tilt_at_ten_hertz_cuts_the_causal_error_of_a_walking_arm():
+    o = options_for_profile(method_options("tight-walk"), "paper")
+    o_tilt = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    (walk,) = run_scenario("arm_walking", 0, "paper", o)
+    (tilt,) = run_scenario("arm_walking", 0, "paper", o_tilt)
+    assert tilt.position_rms_mm < 0.9 * walk.position_rms_mm
+    assert tilt.orientation_rms_deg < walk.orientation_rms_deg + 0.05

@@ -105,6 +105,12 @@ class PipelineOptions:
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
+    # Xi also every this many samples, with this heading noise (None: Xi's own), in the live filter,
+    # its re-propagation and the smoother alike; None: only after each cycle (the paper's rate). Why:
+    # between cycles the filter's tilt follows the gyroscope, and 1 deg of relative tilt leaks
+    # 0.17 m/s^2 of gravity into a_net; VQF's tilt (0.3-0.4 deg on the arm and trunk rows) holds it.
+    xi_every_samples: int | None = None
+    xi_every_heading_noise_rad: float | None = None
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
@@ -183,6 +189,22 @@ METHODS: dict[str, dict] = {
     "tight-walk": dict(coupling="tight", gate=True, xi_update=True,
                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
+    # "tight-walk" with Xi's tilt every 12 samples (10 Hz) as well, its heading left to the pulses and
+    # the cycle's Xi: the relative tilt between cycles leaks gravity into a_net. 10 runs per row
+    # against "tight-walk" (both with the sliced deferred work): position RMS lower on eight of the
+    # ten rows (arm walking 18.9 -> 15.0 mm, T1 walking 25.4 -> 21.4, thigh 23.8 -> 20.9, T1 rotation
+    # 16.9 -> 15.8, abduction 17.9 -> 17.0), T1 flexion 20.5 -> 20.8, the bench 89 -> 131 mm (VQF's own
+    # orientation there is ~10 deg off, and trusting its tilt costs; the paper's method: 486 mm);
+    # orientation lower on nine rows, the bench 8.7 -> 10.4 deg. Seeds 0-2: every 6 samples gained up
+    # to 0.5 mm more on the walking rows and lost 10 mm more on the bench; a tilt noise of 1 (2) deg
+    # at 10 Hz kept 60 (25) % of the walking rows' gain and half (a sixth) of the bench's loss; Xi's
+    # heading at 10 Hz as well helped T1 latero-flexion's orientation (1.24 -> 1.00 deg) and cost the
+    # arm rows' (abduction 0.96 -> 1.10). Not the default: on the datasheet profile (3 runs) the bench
+    # diverges, 1382 mm against the paper method's 609 and tight-walk's 291.
+    "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
+                            xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
+                            xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
+                            magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
 DEFAULT_METHOD = "tight-walk"
 
@@ -464,6 +486,7 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
+                    self.periodic_xi(seg.filter, s.index, q_xi)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
@@ -745,9 +768,20 @@ class Pipeline:
             i += 1
             e = log[i]
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
+            self.periodic_xi(filt, e.index, e.quat_xi)
             snapshots[i] = copy.copy(filt)
             yield 1
         return i
+
+    def periodic_xi(self, filt: FusionFilter, index: int, quat_xi) -> None:
+        """Xi at sample ``index`` if it is one of every ``xi_every_samples`` (see PipelineOptions)."""
+        o = self.options
+        k = o.xi_every_samples
+        if k and index % k == 0:
+            cov = self.xi_covariance()
+            if o.xi_every_heading_noise_rad is not None:
+                cov[2, 2] = o.xi_every_heading_noise_rad**2
+            apply_xi(filt, quat_xi, cov)
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
         """One sample's predict; across a gap the held inputs are not the motion, so P widens by an

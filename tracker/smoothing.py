@@ -124,6 +124,7 @@ class SmoothedRun:
         elif seg.filt is not None:
             try:
                 self.pipeline.predict_sample(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
+                self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi)  # as the causal pass does
             except FilterInputError:
                 pass
         if seg.filt is None:
