@@ -190,3 +190,25 @@ def test_paper_schedule_gate_shape():
     on = paper_coil_on(72, RATE_HZ)  # one 600 ms cycle at 120 Hz: 3 pulses of 60 ms = 3 x 8 samples
     assert on.sum() == 24
     assert on[0:8].all() and not on[8:12].any() and on[12:20].all() and on[24:32].all() and not on[32:].any()
+
+
+def test_a_slow_turn_at_the_start_is_not_taken_for_a_gyro_bias():
+    """The static start hands VQF the first second's mean rate as the gyro bias only if the MTx was
+    still: a turn of 1.4 deg/s (the bench's hand) keeps the gyro's spread small, but moves gravity
+    across the accelerometer, and must not become a 'bias' (VQF would then drift by it)."""
+    from tracker.orientation import OrientationOptions, static_bias_radps
+
+    opts = OrientationOptions()
+    rng = np.random.default_rng(1)
+    n = 120
+    t = np.arange(n) / 120.0
+    still_gyr = np.radians([0.8, -0.4, 1.0]) + rng.normal(0, 0.011, (n, 3))
+    still_acc = np.array([0.0, 0.0, 9.81]) + rng.normal(0, 0.011, (n, 3))
+    bias = static_bias_radps(still_gyr, still_acc, opts)
+    assert bias is not None and np.allclose(bias, np.radians([0.8, -0.4, 1.0]), atol=0.005)  # 5 sigma
+    rate = np.radians(1.4)  # about x: gravity turns in the y-z plane
+    turning_acc = np.stack([np.zeros(n), 9.81 * np.sin(rate * t), 9.81 * np.cos(rate * t)], axis=1)
+    turning_acc += rng.normal(0, 0.011, (n, 3))
+    turning_gyr = still_gyr + np.array([rate, 0.0, 0.0])
+    assert (turning_gyr.std(axis=0) < opts.static_max_std_radps).all()  # the gyro alone cannot tell
+    assert static_bias_radps(turning_gyr, turning_acc, opts) is None

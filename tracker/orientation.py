@@ -55,6 +55,12 @@ class OrientationOptions:
     # of about b * tau_acc (2 deg/s * 3 s = 6 deg) and a heading drift. 0 disables it.
     static_init_s: float = 1.0
     static_max_std_radps: float = 0.03
+    # ... and the accelerometer's per-axis std below static_max_acc_std_mps2: the gyro alone cannot
+    # tell a slow turn from a bias (the bench's hand, moving at ~1 deg/s from the first second on, gave
+    # VQF a 1.4 deg/s "bias" with a 0.07 deg/s sigma: its heading drifted 17 deg in 27 s, noiseless
+    # data included), but a turn of 1 deg/s moves gravity by 0.17 m/s^2 a second. 0.025 is twice the
+    # MTx's accelerometer noise (0.011 m/s^2 RMS at 30 Hz); the bench's hand showed 0.04-0.05.
+    static_max_acc_std_mps2: float = 0.025
 
     def validate(self) -> None:
         if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
@@ -75,6 +81,10 @@ class OrientationOptions:
         for name, value in (("tau_acc_s", self.tau_acc_s), ("tau_mag_s", self.tau_mag_s)):
             if not value > 0:
                 raise ValueError(f"orientation options: {name} must be > 0 s, got {value}")
+        for name, value in (("static_max_std_radps", self.static_max_std_radps),
+                            ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
+            if not value > 0:
+                raise ValueError(f"orientation options: {name} must be > 0, got {value}")
 
     def vqf_kwargs(self) -> dict[str, float | bool]:
         kwargs: dict[str, float | bool] = {
@@ -144,10 +154,16 @@ def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
     return (idx - last_invalid) > holdoff
 
 
-def static_bias_radps(gyr: np.ndarray, options: OrientationOptions) -> np.ndarray | None:
-    """The gyro bias from a still start (rows of rad/s), or None if the MTx moved or rows are missing."""
+def static_bias_radps(gyr: np.ndarray, acc: np.ndarray, options: OrientationOptions) -> np.ndarray | None:
+    """The gyro bias from a still start (rows of rad/s and m/s^2), or None if the MTx moved (its gyro
+    or its accelerometer varied more than the options allow) or rows are missing."""
     g = np.asarray(gyr, dtype=float)
-    if len(g) < 2 or not np.isfinite(g).all() or (g.std(axis=0) > options.static_max_std_radps).any():
+    a = np.asarray(acc, dtype=float)
+    if len(g) < 2 or a.shape != g.shape or not (np.isfinite(g).all() and np.isfinite(a).all()):
+        return None
+    if (g.std(axis=0) > options.static_max_std_radps).any():
+        return None
+    if (a.std(axis=0) > options.static_max_acc_std_mps2).any():
         return None
     return g.mean(axis=0)
 
@@ -192,7 +208,7 @@ def estimate(
     if mag is None:
         if 0 < k < n:
             first = vqf.updateBatch(gyr_a[:k], acc_a[:k])["quat6D"]
-            _apply_static_bias(vqf, gyr_a[:k], options)
+            _apply_static_bias(vqf, gyr_a[:k], acc_a[:k], options)
             rest = vqf.updateBatch(gyr_a[k:], acc_a[k:])["quat6D"]
             return quat_global_from_enu(np.concatenate([first, rest]))
         return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a)["quat6D"])
@@ -206,14 +222,15 @@ def estimate(
     mag_a[~use] = 0.0  # VQF's own "no magnetometer sample" marker
     if 0 < k < n:
         first = vqf.updateBatch(gyr_a[:k], acc_a[:k], mag_a[:k])["quat9D"]
-        _apply_static_bias(vqf, gyr_a[:k], options)
+        _apply_static_bias(vqf, gyr_a[:k], acc_a[:k], options)
         rest = vqf.updateBatch(gyr_a[k:], acc_a[k:], mag_a[k:])["quat9D"]
         return quat_global_from_enu(np.concatenate([first, rest]))
     return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a, mag_a)["quat9D"])
 
 
-def _apply_static_bias(vqf: VQF, gyr_start: np.ndarray, options: OrientationOptions) -> bool:
-    bias = static_bias_radps(gyr_start, options)
+def _apply_static_bias(vqf: VQF, gyr_start: np.ndarray, acc_start: np.ndarray,
+                       options: OrientationOptions) -> bool:
+    bias = static_bias_radps(gyr_start, acc_start, options)
     if bias is None:
         return False
     # sigma: the mean of n samples of the MTx's ~0.011 rad/s noise, floored at 0.05 deg/s
@@ -239,6 +256,7 @@ class OrientationEstimator:
         self._zero = np.zeros(3)
         self._static_n = _static_samples(self.rate_hz, self.options)
         self._static_gyr: list[np.ndarray] | None = [] if self._static_n > 0 else None
+        self._static_acc: list[np.ndarray] | None = [] if self._static_n > 0 else None
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
@@ -267,9 +285,11 @@ class OrientationEstimator:
         self._vqf.update(g, a, m if use else self._zero)
         if self._static_gyr is not None:
             self._static_gyr.append(g.copy())
+            self._static_acc.append(a.copy())
             if len(self._static_gyr) == self._static_n:
-                _apply_static_bias(self._vqf, np.array(self._static_gyr), self.options)
-                self._static_gyr = None
+                _apply_static_bias(self._vqf, np.array(self._static_gyr), np.array(self._static_acc),
+                                   self.options)
+                self._static_gyr = self._static_acc = None
         return self.quat_global_sensor
 
     @property

@@ -199,8 +199,9 @@ METHODS: dict[str, dict] = {
     # to 0.5 mm more on the walking rows and lost 10 mm more on the bench; a tilt noise of 1 (2) deg
     # at 10 Hz kept 60 (25) % of the walking rows' gain and half (a sixth) of the bench's loss; Xi's
     # heading at 10 Hz as well helped T1 latero-flexion's orientation (1.24 -> 1.00 deg) and cost the
-    # arm rows' (abduction 0.96 -> 1.10). Not the default: on the datasheet profile (3 runs) the bench
-    # diverges, 1382 mm against the paper method's 609 and tight-walk's 291.
+    # arm rows' (abduction 0.96 -> 1.10). Not the default: the bench diverges (seeds 0-2, after the
+    # static start's fix: 815 mm, tight-walk 70 mm; on the datasheet profile before it 1382 mm, the
+    # paper's method 609): with the sensor out at 80 cm it is not robust yet.
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
