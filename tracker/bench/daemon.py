@@ -135,7 +135,12 @@ def start_subscriber(listen: str, out: Path, n: int, timeout_s: float, base: str
 # ------------------------------------------------------------------------------------------------------
 # the benchmark
 # ------------------------------------------------------------------------------------------------------
-def _config_text(xm_url: str, coil_url: str, listen: str, connect: str, n_segments: int) -> str:
+def _config_text(xm_url: str, coil_url: str, listen: str, connect: str, n_segments: int,
+                 hemisphere: tuple[float, float, float], mag_noise_T: float) -> str:
+    """The daemon's configuration for the rig, as its user would write it: the devices as real ones,
+    and the [magnetic] hemisphere and noise of this body and these MTx (the daemon cannot know them
+    from a pty; left at the defaults, the up hemisphere mirrored every segment of the walk: ~1 m
+    off, four of six restarting from a fix every few cycles)."""
     segs = "\n".join(
         f'"{did:08X}" = "{name}"'
         for did, name in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments], strict=True)
@@ -149,6 +154,9 @@ source_did = "00300100"
 {segs}
 [coil]
 transport = "{coil_url}"
+[magnetic]
+hemisphere = [{hemisphere[0]:.6f}, {hemisphere[1]:.6f}, {hemisphere[2]:.6f}]
+mag_noise_T = {mag_noise_T:.3e}
 [zenoh]
 listen = ["{listen}"]
 connect = ["{connect}"]
@@ -179,6 +187,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
 
     from tracker.config import DeviceId, load_config
     from tracker.simrig import SimRig
+    from tracker.simulation.profiles import get_profile
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-daemon-"))
     port_d, port_s = free_port(), free_port()
@@ -221,7 +230,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
         cfg_path = tmp / "bench.toml"
         cfg_path.write_text(
             _config_text(rig.xm_url, rig.coil_url, f"tcp/127.0.0.1:{port_d}", f"tcp/127.0.0.1:{port_s}",
-                         n_segments)
+                         n_segments, rig.hemisphere(), max(get_profile(rig.profile).mag.noise_rms, 1e-9))
         )
         out = tmp / "sub.json"
         n_target = 10_000_000  # the subscriber runs until the daemon goes
