@@ -113,17 +113,13 @@ def reset_jacobian(dtheta_hat: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * skew(dtheta_hat)
 
 
-def _vec3(value, name: str) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
-    if a.shape != (3,):
-        raise FilterInputError(f"{name} must be a 3-vector, got shape {a.shape}")
-    x, y, z = a.tolist()
-    if not math.isfinite(x + y + z):  # a NaN or inf anywhere (or an overflow: garbage too)
-        raise FilterInputError(f"{name} is not finite: {a}")
-    return a
-
-
 _F3 = tuple[float, float, float]
+
+
+def _vec3(value, name: str) -> np.ndarray:
+    """A finite 3-vector as an array, or FilterInputError naming it (the checks of _floats3)."""
+    _floats3(value, name)
+    return np.asarray(value, dtype=float)
 
 
 def _floats3(value, name: str) -> _F3:
