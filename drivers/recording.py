@@ -22,9 +22,10 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Attachment, Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Metadata
 from mcap.writer import CompressionType, Writer
+
+from drivers.mcap_read import mcap_records
 
 RAW = "raw"
 JSON = "json"
@@ -217,8 +218,9 @@ class RecordingReader:
         self._count = 0
         self._scan()
 
-    def _records(self, note_errors: bool) -> Iterator[Any]:
-        """The file's records, in order, up to the first damaged or missing one."""
+    def _records(self, note_errors: bool) -> Iterator[tuple]:
+        """The file's records, in order, up to the first damaged or missing one: ("message",
+        channel_id, log_time_ns, data) or (record,) for a Channel, Metadata or Attachment."""
         try:
             f = open(self.path, "rb")  # noqa: SIM115 (closed below; a generator may stop half-way)
         except OSError as e:
@@ -227,11 +229,10 @@ class RecordingReader:
                 self.error = f"{type(e).__name__}: {e}"
             return
         try:
-            reader = StreamReader(f, validate_crcs=True)
-            yield from reader.records
+            yield from mcap_records(f)
         except Exception as e:  # noqa: BLE001
-            # A crash leaves a partial record (or chunk) at the end; garbage gives McapError, EOFError,
-            # struct.error, zstd / lz4 errors, CRC mismatches: keep everything before it, never crash.
+            # A crash leaves a partial record (or chunk) at the end; garbage gives RecordingFormatError,
+            # EOFError, struct.error, zstd / lz4 errors, CRC mismatches: keep everything before it.
             if note_errors:
                 self.truncated = True
                 self.error = f"{type(e).__name__}: {e}"
@@ -241,12 +242,14 @@ class RecordingReader:
     def _scan(self) -> None:
         known: set[int] = set()
         for rec in self._records(note_errors=True):
+            if len(rec) == 4:
+                self._count += rec[1] in known
+                continue
+            (rec,) = rec
             if isinstance(rec, Channel):
                 known.add(rec.id)
                 self.channels[rec.topic] = rec.message_encoding
                 self.channel_metadata[rec.topic] = dict(rec.metadata)
-            elif isinstance(rec, Message):
-                self._count += rec.channel_id in known
             elif isinstance(rec, Metadata):
                 self.metadata_records[rec.name] = dict(rec.metadata)
                 if rec.name == METADATA_NAME:
@@ -257,18 +260,19 @@ class RecordingReader:
     def _iter_messages(self, want: set[str]) -> Iterator[tuple[str, int, bytes]]:
         by_id: dict[int, str] = {}
         seen = 0
+        count = self._count
         for rec in self._records(note_errors=False):
-            if isinstance(rec, Channel):
-                by_id[rec.id] = rec.topic
-            elif isinstance(rec, Message):
-                name = by_id.get(rec.channel_id)
+            if len(rec) == 4:
+                name = by_id.get(rec[1])
                 if name is None:
                     continue
                 seen += 1
-                if seen > self._count:  # the file grew since the scan: stay consistent with len()
+                if seen > count:  # the file grew since the scan: stay consistent with len()
                     return
                 if not want or name in want:
-                    yield (name, rec.log_time, bytes(rec.data))
+                    yield (name, rec[2], rec[3])
+            elif isinstance(rec[0], Channel):
+                by_id[rec[0].id] = rec[0].topic
 
     def __iter__(self) -> Iterator[tuple[str, int, bytes]]:
         return self._iter_messages(set())
