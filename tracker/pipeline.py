@@ -38,6 +38,7 @@ from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, Sch
 from tracker.coil_model import CoilSet
 from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
+from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
 from tracker.magnetic.calibration import coil_set_from_options
@@ -114,6 +115,14 @@ class PipelineOptions:
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
+    # The coils' field is the same at p and -p, so a fix cannot tell which side of the source the
+    # sensor is on: the configured hemisphere decides at each (re)start, and one wrong for a segment
+    # (a thigh below the source with "up" configured) mirrors it for good (arm abduction 0.9 m RMS,
+    # thigh walking 1.0 m and 26 restarts). Tight coupling: from each (re)start until it is decided,
+    # the cycles' 6-DOF fixes are weighed against the inertial motion (tracker.fusion.hemisphere); a
+    # segment found on the far side restarts there (counted in SegmentStats, named in the status).
+    # None: the configured hemisphere always.
+    hemisphere_vote: HemisphereVoteOptions | None = field(default_factory=HemisphereVoteOptions)
     fixes_per_sample: int = 1  # finished pulse cycles whose application starts per sample, at most
     # The work finished cycles cost (their demodulation, fix, updates, re-propagation to now) is spread
     # over samples in units of about one predict (~25 us; a pulse update counts PULSE_UPDATE_UNITS, a
@@ -233,6 +242,8 @@ class SegmentStats:
     late_fixes: int = 0  # referred to a sample older than history_s: dropped
     filter_errors: int = 0
     reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
+    hemisphere_flips: int = 0  # restarts on the other side of the source (PipelineOptions.hemisphere_vote)
+    hemisphere_sign: int = 1  # +1: the configured hemisphere; -1: its mirror, learnt from the motion
     last_fix: MagneticFix | None = None
 
 
@@ -258,6 +269,8 @@ class _Segment:
         self.monitor = DisturbanceMonitor()
         self.rejected_in_a_row = 0
         self.stats = SegmentStats()
+        vote = opts.hemisphere_vote if opts.coupling == "tight" else None
+        self.vote = HemisphereVote(opts.rate_hz, self.log_max, vote) if vote is not None else None
 
 
 class Pipeline:
@@ -285,6 +298,7 @@ class Pipeline:
         self._failed_coils: set[int] = set()
         self._silent_runs: dict[int, int] = {}  # coil -> pulses in a row heard far below prediction
         self.silent_coils: set[int] = set()
+        self._mirrored_magnetic: MagneticOptions | None = None  # options.magnetic on the far side
         self._prev_inertial: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_fixes: deque[tuple[_Segment, list[PulseField]]] = deque()
         self._job: Iterator[int] | None = None  # the finished cycle being applied, a slice per sample
@@ -479,6 +493,8 @@ class Pipeline:
             return None
         seg.flags &= ~_SOURCE_LOST
         f_mG = self._f_mG
+        if seg.vote is not None and seg.vote.listening:
+            seg.vote.add_sample(s.index, (matrix_from_quat(q_xi) @ f_s - f_mG).tolist(), seg_steps)
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
                 seg.filter = None  # too long in the dark: start again from the next fix
@@ -588,14 +604,22 @@ class Pipeline:
         R_gm = entry.R_global_source
         return R_gm.T @ (entry.snapshot.position_m + R_gm @ self._r_lever)
 
+    def _magnetic_options(self, hemisphere_sign: int) -> MagneticOptions:
+        m = self.options.magnetic
+        if hemisphere_sign > 0:
+            return m
+        if self._mirrored_magnetic is None:
+            self._mirrored_magnetic = replace(m, hemisphere=tuple(-h for h in m.hemisphere))
+        return self._mirrored_magnetic
+
     def _solve(self, seg: _Segment, fields: list[PulseField], entry: _Logged,
-               use_prediction: bool = True) -> MagneticFix:
+               use_prediction: bool = True, hemisphere_sign: int = 1) -> MagneticFix:
         R_gm = entry.R_global_source
         prediction = None
         if use_prediction and entry.snapshot is not None:
             cov = entry.snapshot.pose_covariance[:3, :3]
             prediction = Prediction(self._predicted_source_frame_m(entry), R_gm.T @ cov @ R_gm)
-        fix = solve_fields(fields, self.coils, self.options.magnetic, prediction)
+        fix = solve_fields(fields, self.coils, self._magnetic_options(hemisphere_sign), prediction)
         seg.stats.last_fix = fix
         if not fix.ok:
             seg.stats.fixes_failed += 1
@@ -615,7 +639,8 @@ class Pipeline:
             seg.stats.late_fixes += 1
             return
         entry = seg.log[i]
-        fix = self._solve(seg, fields, entry, use_prediction=not initialise)
+        fix = self._solve(seg, fields, entry, use_prediction=not initialise,
+                          hemisphere_sign=seg.stats.hemisphere_sign)
         yield SOLVE_UNITS
         if not fix.ok:
             return
@@ -631,11 +656,13 @@ class Pipeline:
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
         if initialise or entry.snapshot is None:
             if initialise or seg.filter is None:
-                filt = FusionFilter(o.rate_hz, position_meas, entry.quat_xi, options=o.filter)
                 seg.stats.reinitialisations += int(restart)
-                if self.capture is not None:
-                    self.capture("init", seg.name, entry.index, (position_meas, entry.quat_xi))
-                yield from self._commit(seg, i, filt, {}, update_index=entry.index)
+                yield from self._start(seg, i, position_meas)
+                if seg.vote is not None and seg.vote.listening:
+                    # the speed from the state it replaces; none: taken as fast (the vote's sigma large)
+                    snap = entry.snapshot
+                    speed = math.hypot(*snap.velocity_mps.tolist()) if snap is not None else 1.0
+                    yield from self._voted(seg, entry.index, q_G, lever_G, speed)
             return
         filt = copy.copy(entry.snapshot)
         cov_mag = cov_G if o.fix_covariance == "solver" else None
@@ -712,7 +739,7 @@ class Pipeline:
         self._judged(seg, accepted, float(sum(nis_values)) if nis_values else float("nan"))
         if not accepted and seg.rejected_in_a_row >= o.reinit_after_rejections:
             # The state no longer explains the fields (a bad state gates out good data for ever):
-            # start again from this cycle's own 6-DOF fix, on the configured hemisphere.
+            # start again from this cycle's own 6-DOF fix, on the segment's hemisphere.
             yield from self._apply_loose(seg, fields, initialise=True, restart=True)
             return
         if applied:
@@ -723,6 +750,54 @@ class Pipeline:
                 if o.xi_update:
                     self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
+        if seg.vote is not None and seg.vote.listening:
+            yield from self._vote_hemisphere(seg, fields)
+
+    def _start(self, seg: _Segment, i: int, position_m: np.ndarray, flipped: bool = False) -> Iterator[int]:
+        """A new filter at log position i, at this relative position and the segment's own Xi
+        (``flipped``: on the side the hemisphere vote chose)."""
+        entry = seg.log[i]
+        filt = FusionFilter(self.options.rate_hz, position_m, entry.quat_xi, options=self.options.filter)
+        if seg.vote is not None:
+            seg.vote.flipped() if flipped else seg.vote.restart()
+        if self.capture is not None:
+            self.capture("init", seg.name, entry.index, (position_m, entry.quat_xi))
+        yield from self._commit(seg, i, filt, {}, update_index=entry.index)
+
+    def _vote_hemisphere(self, seg: _Segment, fields: list[PulseField]) -> Iterator[int]:
+        """This cycle's 6-DOF fix as evidence of the segment's side of the source (see
+        PipelineOptions.hemisphere_vote); found on the far side, it starts again there, from the
+        fix's mirror image."""
+        ok = [f.index for f in fields if f.ok]
+        # at the pulses' middle (the fix is their mean), not the end of the series
+        i = self._position(seg, int(round(sum(ok) / len(ok)))) if ok else None
+        if i is None or seg.log[i].snapshot is None:
+            return
+        entry = seg.log[i]
+        speed_mps = math.hypot(*entry.snapshot.velocity_mps.tolist())
+        fix = solve_fields(fields, self.coils, self._magnetic_options(seg.stats.hemisphere_sign))
+        yield SOLVE_UNITS
+        dof = max(3 * len(fix.coils_used) - 6, 1)
+        if not fix.ok or fix.residual_nis > self.options.gate_nis_scale * chi2_gate(dof):
+            return  # no fix, or fields that fit no pose (metal): no evidence either way
+        R_gm = entry.R_global_source
+        lever_G = R_gm @ self._r_lever
+        q_G, _, _ = fix_to_global(fix, Rotation.from_matrix(R_gm))
+        yield from self._voted(seg, entry.index, q_G, lever_G, speed_mps)
+
+    def _voted(self, seg: _Segment, index: int, q_G: np.ndarray, lever_G: np.ndarray,
+               speed_mps: float) -> Iterator[int]:
+        """A fix for the hemisphere vote; found on the far side, start again there, from its mirror."""
+        seg.vote.add_fix(index, q_G, lever_G, speed_mps)
+        if seg.vote.decision < 0:
+            seg.stats.hemisphere_sign = -seg.stats.hemisphere_sign
+            seg.stats.hemisphere_flips += 1
+            i = self._position(seg, index)  # the log may have moved on meanwhile
+            if i is not None:
+                yield from self._start(seg, i, -q_G - lever_G, flipped=True)
+            else:
+                seg.vote.flipped()  # the next fix starts the segment on the new side
+                seg.filter = None
 
     def tight_options(self, filt: FusionFilter) -> TightOptions:
         """A pulse's field changes while the sensor moves during it, and the demodulator fits one value

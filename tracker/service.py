@@ -1063,6 +1063,10 @@ class Service:
         if self.pipeline is not None:
             faults += tuple(f"coil silent: coil {'XYZ'[c]} reported firing, but no field is heard"
                             for c in sorted(self.pipeline.silent_coils))
+            faults += tuple(
+                f"segment {name}: on the far side of the configured [magnetic] hemisphere, as its motion "
+                "showed (now tracked there); configure the side it is on"
+                for name, st in self.pipeline.segment_stats().items() if st.hemisphere_sign < 0)
         states = {d.state for d in self.devices.values()}
         if self._stop.is_set():
             state = "stopping"
