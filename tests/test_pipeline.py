@@ -2,11 +2,14 @@
 simulation's ground truth (tracker.evaluation.table runs the whole byte path)."""
 
 import copy
+import math
 import random
+import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from tracker.evaluation.table import options_for_profile, records_of, run_scenario
 from tracker.magnetic.options import MagneticOptions
@@ -350,3 +353,64 @@ def test_xi_tilt_at_ten_hertz_cuts_the_causal_error_of_a_walking_arm():
     (tilt,) = run_scenario("arm_walking", 0, "paper", o_tilt)
     assert tilt.position_rms_mm < 0.9 * walk.position_rms_mm
     assert tilt.orientation_rms_deg < walk.orientation_rms_deg + 0.05
+
+
+def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
+    """xi_every_max_bias_sigma_radps: while the segment's VQF has not pinned its gyro bias down (its
+    bias sigma above the limit: VQF's tilt then errs by about that times tau_acc, slowly) the periodic
+    Xi is skipped; within it, it is applied as apply_xi would."""
+    from tracker.fusion.filter import FusionFilter
+    from tracker.pipeline import apply_xi
+
+    p = _pipeline(sim, "tight-walk-tilt")
+    limit = p.options.xi_every_max_bias_sigma_radps
+    assert limit is not None and p.options.xi_every_samples == 12
+    q_xi = Rotation.from_rotvec([0.02, -0.01, 0.05]).as_quat(scalar_first=True)
+    filt = FusionFilter(120.0, [0.3, 0.1, 0.2], [1.0, 0.0, 0.0, 0.0])
+    skipped = copy.copy(filt)
+    p.periodic_xi(skipped, 24, q_xi, 1.5 * limit)
+    assert np.array_equal(skipped.covariance, filt.covariance)
+    assert np.array_equal(skipped.R_global_sensor, filt.R_global_sensor)
+    p.periodic_xi(skipped, 24, q_xi, math.nan)  # no estimate: not applied either
+    assert np.array_equal(skipped.covariance, filt.covariance)
+    applied, expected = copy.copy(filt), copy.copy(filt)
+    p.periodic_xi(applied, 24, q_xi, 0.5 * limit)
+    cov = p.xi_covariance()
+    cov[2, 2] = p.options.xi_every_heading_noise_rad**2
+    apply_xi(expected, q_xi, cov)
+    assert not np.array_equal(applied.covariance, filt.covariance)
+    assert np.array_equal(applied.covariance, expected.covariance)
+    p.periodic_xi(skipped, 25, q_xi, 0.5 * limit)  # not one of every 12 samples
+    assert np.array_equal(skipped.covariance, filt.covariance)
+
+
+def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(sim):
+    """The condition on VQF's bias sigma is decided on the sigma logged at each sample: the live
+    filter, its re-propagation and the smoother's pass 2 call periodic_xi with the same Xi and sigma
+    at each sample (so they apply or skip the same updates)."""
+    from tracker.smoothing import SmoothedRun
+
+    p = _pipeline(sim, "tight-walk-tilt")
+    seen: dict[int, set] = {}
+    callers: set[str] = set()
+    original = p.periodic_xi
+
+    def recording(filt, index, quat_xi, sigma):
+        seen.setdefault(index, set()).add((tuple(quat_xi), sigma))
+        callers.add(sys._getframe(1).f_code.co_name)
+        original(filt, index, quat_xi, sigma)
+
+    p.periodic_xi = recording
+    run = SmoothedRun(p)
+    decoder = InputDecoder()
+    smoothed = []
+    for ch, t, data in records_of(sim):
+        for item in decoder.feed(ch, data, t):
+            smoothed += run.feed(item)
+    smoothed += run.finish()
+    assert smoothed
+    assert callers == {"_segment_sample", "_advance", "_step"}  # live, re-propagation, smoother
+    assert len(seen) > 1000
+    assert all(len(v) == 1 for v in seen.values())  # one (Xi, sigma) per sample, whoever applied it
+    limit = p.options.xi_every_max_bias_sigma_radps
+    assert any(s <= limit for v in seen.values() for _, s in v)

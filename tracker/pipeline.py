@@ -112,6 +112,11 @@ class PipelineOptions:
     # 0.17 m/s^2 of gravity into a_net; VQF's tilt (0.3-0.4 deg on the arm and trunk rows) holds it.
     xi_every_samples: int | None = None
     xi_every_heading_noise_rad: float | None = None
+    xi_every_tilt_noise_rad: float | None = None  # per horizontal axis of G; None: xi_tilt_noise_rad's
+    # The periodic Xi only while the segment's VQF knows its gyro bias to within this (VQF's own bias
+    # sigma, rad/s); None: always. Why: VQF's tilt error is about its bias error times tau_acc (3 s),
+    # slow (correlation time 2-4 s), and not white noise at 10 Hz.
+    xi_every_max_bias_sigma_radps: float | None = None
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
@@ -214,6 +219,7 @@ METHODS: dict[str, dict] = {
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
+                            xi_every_max_bias_sigma_radps=math.radians(0.2),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
 DEFAULT_METHOD = "tight-walk"
@@ -230,6 +236,7 @@ class _Logged:
     f_source_G: np.ndarray
     R_global_source: np.ndarray
     quat_xi: np.ndarray  # the segment MTx's own fused orientation at k
+    xi_bias_sigma_radps: float  # its VQF's gyro-bias sigma at k (rad/s): periodic_xi's condition
     snapshot: FusionFilter | None  # the filter after its predict to k
 
 
@@ -488,6 +495,7 @@ class Pipeline:
         seg.last_index = s.index
         for _ in range(min(seg_steps, o.max_gap_samples)):
             q_xi = seg.orientation.update(w_s, f_s, mag_s, mag_valid)
+        xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps if o.xi_every_samples else math.nan
         if not source_ok:
             seg.flags |= _SOURCE_LOST
             return None
@@ -503,10 +511,10 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
-                    self.periodic_xi(seg.filter, s.index, q_xi)
+                    self.periodic_xi(seg.filter, s.index, q_xi, xi_bias_sigma)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
-        entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi,
+        entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi, xi_bias_sigma,
                         copy.copy(seg.filter) if seg.filter is not None else None)
         log = seg.log
         log.append(entry)
@@ -844,20 +852,27 @@ class Pipeline:
             i += 1
             e = log[i]
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
-            self.periodic_xi(filt, e.index, e.quat_xi)
+            self.periodic_xi(filt, e.index, e.quat_xi, e.xi_bias_sigma_radps)
             snapshots[i] = copy.copy(filt)
             yield 1
         return i
 
-    def periodic_xi(self, filt: FusionFilter, index: int, quat_xi) -> None:
-        """Xi at sample ``index`` if it is one of every ``xi_every_samples`` (see PipelineOptions)."""
+    def periodic_xi(self, filt: FusionFilter, index: int, quat_xi, xi_bias_sigma_radps: float) -> None:
+        """Xi at sample ``index`` if it is one of every ``xi_every_samples`` and its VQF's gyro-bias
+        sigma (rad/s) is within ``xi_every_max_bias_sigma_radps`` (see PipelineOptions)."""
         o = self.options
         k = o.xi_every_samples
-        if k and index % k == 0:
-            cov = self.xi_covariance()
-            if o.xi_every_heading_noise_rad is not None:
-                cov[2, 2] = o.xi_every_heading_noise_rad**2
-            apply_xi(filt, quat_xi, cov)
+        if not k or index % k:
+            return
+        limit = o.xi_every_max_bias_sigma_radps
+        if limit is not None and not xi_bias_sigma_radps <= limit:
+            return
+        cov = self.xi_covariance()
+        if o.xi_every_tilt_noise_rad is not None:
+            cov[0, 0] = cov[1, 1] = o.xi_every_tilt_noise_rad**2
+        if o.xi_every_heading_noise_rad is not None:
+            cov[2, 2] = o.xi_every_heading_noise_rad**2
+        apply_xi(filt, quat_xi, cov)
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
         """One sample's predict; across a gap the held inputs are not the motion, so P widens by an

@@ -40,6 +40,7 @@ class _Sample:
     f_source_G: np.ndarray
     R_global_source: np.ndarray
     quat_xi: np.ndarray
+    xi_bias_sigma_radps: float
     quat_global_source: np.ndarray
     w_source: np.ndarray
 
@@ -75,7 +76,7 @@ class SmoothedRun:
             e = a
             q_gm, w_m = b
             seg.samples.append(_Sample(e.index, e.steps, e.f_sensor, e.w_sensor, e.f_source_G,
-                                       e.R_global_source, e.quat_xi, q_gm, w_m))
+                                       e.R_global_source, e.quat_xi, e.xi_bias_sigma_radps, q_gm, w_m))
         else:
             seg.measurements.append((kind, int(a), b))
 
@@ -124,7 +125,8 @@ class SmoothedRun:
         elif seg.filt is not None:
             try:
                 self.pipeline.predict_sample(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
-                self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi)  # as the causal pass does
+                # as the causal pass does, on the bias sigma it logged
+                self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi, s.xi_bias_sigma_radps)
             except FilterInputError:
                 pass
         if seg.filt is None:
