@@ -368,7 +368,7 @@ def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
     q_xi = Rotation.from_rotvec([0.02, -0.01, 0.05]).as_quat(scalar_first=True)
     filt = FusionFilter(120.0, [0.3, 0.1, 0.2], [1.0, 0.0, 0.0, 0.0])
     skipped = copy.copy(filt)
-    p.periodic_xi(skipped, 24, q_xi, 1.5 * limit)
+    assert p.periodic_xi(skipped, 24, q_xi, 1.5 * limit) is False
     assert np.array_equal(skipped.covariance, filt.covariance)
     assert np.array_equal(skipped.R_global_sensor, filt.R_global_sensor)
     p.periodic_xi(skipped, 24, q_xi, math.nan)  # no estimate: not applied either
@@ -380,8 +380,28 @@ def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
     apply_xi(expected, q_xi, cov)
     assert not np.array_equal(applied.covariance, filt.covariance)
     assert np.array_equal(applied.covariance, expected.covariance)
-    p.periodic_xi(skipped, 25, q_xi, 0.5 * limit)  # not one of every 12 samples
+    assert p.periodic_xi(skipped, 25, q_xi, 0.5 * limit) is None  # not one of every 12 samples
     assert np.array_equal(skipped.covariance, filt.covariance)
+    # xi_every_tilt_noise_rad: the periodic Xi's own tilt noise instead of xi_tilt_noise_rad
+    p.options = replace(p.options, xi_every_tilt_noise_rad=math.radians(2.0))
+    wider, expected = copy.copy(filt), copy.copy(filt)
+    assert p.periodic_xi(wider, 24, q_xi, 0.5 * limit) is True
+    cov[0, 0] = cov[1, 1] = math.radians(2.0) ** 2
+    apply_xi(expected, q_xi, cov)
+    assert np.array_equal(wider.covariance, expected.covariance)
+    assert not np.array_equal(wider.covariance, applied.covariance)
+
+
+def test_tilt_at_ten_hertz_leaves_the_bench_alone_whose_vqf_never_learns_its_bias():
+    """The bench's hand never rests: its VQF's gyro-bias sigma stays above 0.3 deg/s, so no periodic
+    Xi is applied and tight-walk-tilt is tight-walk there, bit for bit (seed 1 diverged to 2351 mm
+    with the periodic Xi applied regardless, tight-walk 127 mm)."""
+    walk = options_for_profile(method_options("tight-walk"), "paper")
+    tilt = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    (a,) = run_scenario("bench", 1, "paper", walk)
+    (b,) = run_scenario("bench", 1, "paper", tilt)
+    assert b.position_rms_mm == a.position_rms_mm < 200.0
+    assert b.orientation_rms_deg == a.orientation_rms_deg
 
 
 def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(sim):
@@ -398,7 +418,7 @@ def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(si
     def recording(filt, index, quat_xi, sigma):
         seen.setdefault(index, set()).add((tuple(quat_xi), sigma))
         callers.add(sys._getframe(1).f_code.co_name)
-        original(filt, index, quat_xi, sigma)
+        return original(filt, index, quat_xi, sigma)
 
     p.periodic_xi = recording
     run = SmoothedRun(p)
@@ -414,3 +434,6 @@ def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(si
     assert all(len(v) == 1 for v in seen.values())  # one (Xi, sigma) per sample, whoever applied it
     limit = p.options.xi_every_max_bias_sigma_radps
     assert any(s <= limit for v in seen.values() for _, s in v)
+    stats = p.segment_stats()[sim.imu_names[1]]
+    assert stats.periodic_xi_applied > 100  # counted once per sample, live
+    assert stats.periodic_xi_applied + stats.periodic_xi_skipped <= len(seen) // 12 + 1

@@ -114,8 +114,10 @@ class PipelineOptions:
     xi_every_heading_noise_rad: float | None = None
     xi_every_tilt_noise_rad: float | None = None  # per horizontal axis of G; None: xi_tilt_noise_rad's
     # The periodic Xi only while the segment's VQF knows its gyro bias to within this (VQF's own bias
-    # sigma, rad/s); None: always. Why: VQF's tilt error is about its bias error times tau_acc (3 s),
-    # slow (correlation time 2-4 s), and not white noise at 10 Hz.
+    # sigma, rad/s, logged per sample); None: always. Why: VQF's tilt error is about its bias error
+    # times tau_acc (3 s) and slow (correlation time 1-4 s), not white noise at 10 Hz: a VQF that never
+    # saw its MTx at rest (the bench's hand: sigma 0.4-0.5 deg/s, tilt 1-6 deg off) must not hold the
+    # filter's tilt (the body rows' VQF, after the static start: 0.09-0.11 deg/s).
     xi_every_max_bias_sigma_radps: float | None = None
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
@@ -204,18 +206,21 @@ METHODS: dict[str, dict] = {
                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
     # "tight-walk" with Xi's tilt every 12 samples (10 Hz) as well, its heading left to the pulses and
-    # the cycle's Xi: the relative tilt between cycles leaks gravity into a_net. 10 runs per row
-    # against "tight-walk" (both with the sliced deferred work): position RMS lower on eight of the
-    # ten rows (arm walking 18.9 -> 15.0 mm, T1 walking 25.4 -> 21.4, thigh 23.8 -> 20.9, T1 rotation
-    # 16.9 -> 15.8, abduction 17.9 -> 17.0), T1 flexion 20.5 -> 20.8, the bench 89 -> 131 mm (VQF's own
-    # orientation there is ~10 deg off, and trusting its tilt costs; the paper's method: 486 mm);
-    # orientation lower on nine rows, the bench 8.7 -> 10.4 deg. Seeds 0-2: every 6 samples gained up
-    # to 0.5 mm more on the walking rows and lost 10 mm more on the bench; a tilt noise of 1 (2) deg
-    # at 10 Hz kept 60 (25) % of the walking rows' gain and half (a sixth) of the bench's loss; Xi's
-    # heading at 10 Hz as well helped T1 latero-flexion's orientation (1.24 -> 1.00 deg) and cost the
-    # arm rows' (abduction 0.96 -> 1.10). Not the default: the bench diverges (seeds 0-2, after the
-    # static start's fix: 815 mm, tight-walk 70 mm; on the datasheet profile before it 1382 mm, the
-    # paper's method 609): with the sensor out at 80 cm it is not robust yet.
+    # the cycle's Xi: the relative tilt between cycles leaks gravity into a_net. Only while the
+    # segment's VQF knows its gyro bias (its bias sigma <= 0.2 deg/s): VQF's tilt errs by about its
+    # bias error times tau_acc (3 s), slowly (correlation time 1-4 s), and the bench's hand never
+    # rests, so its VQF keeps its starting 0.5 deg/s sigma (0.40 after 30 s) and a 1-6 deg tilt error
+    # (seed 1); applied as white 0.5 deg noise at 10 Hz it drew the filter's tilt sigma to 0.28 deg
+    # (orientation NEES 300-1100) and the position off by metres (seed 1: 2351 mm, tight-walk 127).
+    # With the static start the body rows' sigma is 0.09-0.11 deg/s and they keep the whole gain.
+    # 10 runs per row against "tight-walk": position RMS lower on eight rows (arm walking 18.9 -> 15.0
+    # mm, T1 walking 25.4 -> 21.4, thigh 23.8 -> 20.9, T1 rotation 16.9 -> 15.8, T1 latero-flexion
+    # 16.7 -> 15.6, abduction 17.9 -> 17.0, near metal 32.9 -> 31.6), the bench equal bit for bit
+    # (60.1 mm: no periodic Xi there), T1 flexion 20.5 -> 20.8 (seed scatter: seeds 10-19 21.9 -> 21.6,
+    # 0-19 21.3 -> 21.2); orientation equal or lower on every row. Tried and measured worse: no
+    # heading row (the bench still 2353 mm), the tilt noise inflated by sqrt(3 s / 0.1 s) (no
+    # divergence, the walking gain gone), Xi's tilt error as a Markov state (tau 3 s: half the
+    # walking gain; tau 10 s: the thigh's orientation 1.50 -> 2.20 deg).
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
@@ -251,6 +256,8 @@ class SegmentStats:
     reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
     hemisphere_flips: int = 0  # restarts on the other side of the source (PipelineOptions.hemisphere_vote)
     hemisphere_sign: int = 1  # +1: the configured hemisphere; -1: its mirror, learnt from the motion
+    periodic_xi_applied: int = 0  # live: periodic Xi updates applied (PipelineOptions.xi_every_samples)
+    periodic_xi_skipped: int = 0  # live: ... skipped, VQF's gyro bias not yet known well enough
     last_fix: MagneticFix | None = None
 
 
@@ -511,7 +518,10 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
-                    self.periodic_xi(seg.filter, s.index, q_xi, xi_bias_sigma)
+                    applied = self.periodic_xi(seg.filter, s.index, q_xi, xi_bias_sigma)
+                    if applied is not None:  # counted live only (the re-propagation repeats it)
+                        seg.stats.periodic_xi_applied += applied
+                        seg.stats.periodic_xi_skipped += not applied
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi, xi_bias_sigma,
@@ -857,22 +867,24 @@ class Pipeline:
             yield 1
         return i
 
-    def periodic_xi(self, filt: FusionFilter, index: int, quat_xi, xi_bias_sigma_radps: float) -> None:
+    def periodic_xi(self, filt: FusionFilter, index: int, quat_xi, xi_bias_sigma_radps: float) -> bool | None:
         """Xi at sample ``index`` if it is one of every ``xi_every_samples`` and its VQF's gyro-bias
-        sigma (rad/s) is within ``xi_every_max_bias_sigma_radps`` (see PipelineOptions)."""
+        sigma (rad/s) is within ``xi_every_max_bias_sigma_radps`` (see PipelineOptions). Returns
+        whether it was applied, None on the samples between."""
         o = self.options
         k = o.xi_every_samples
         if not k or index % k:
-            return
+            return None
         limit = o.xi_every_max_bias_sigma_radps
         if limit is not None and not xi_bias_sigma_radps <= limit:
-            return
+            return False
         cov = self.xi_covariance()
         if o.xi_every_tilt_noise_rad is not None:
             cov[0, 0] = cov[1, 1] = o.xi_every_tilt_noise_rad**2
         if o.xi_every_heading_noise_rad is not None:
             cov[2, 2] = o.xi_every_heading_noise_rad**2
         apply_xi(filt, quat_xi, cov)
+        return True
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
         """One sample's predict; across a gap the held inputs are not the motion, so P widens by an
