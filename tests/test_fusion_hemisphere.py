@@ -108,8 +108,8 @@ def _mirrored_run(scenario: str, seed: int, flip: int):
 def test_a_segment_configured_on_the_wrong_side_is_found_on_the_right_one():
     """T1 flexion with the hemisphere configured upside down: without the vote the segment is
     mirrored to the end (1.0 m RMS, 9 restarts); with it, one flip and the last 5 s as on the right
-    side (21 mm, as configured right). Configured right: no flip (0 of 20 runs of ten scenarios
-    flipped, the vote's evidence measured in the issue's note)."""
+    side (21 mm, as configured right). Configured right: no flip (none of 60 runs of the ten
+    scenarios, seeds 0-5, flipped; README, Real hardware)."""
     stats, last_mm = _mirrored_run("t1_flexion", 0, -1)
     assert stats.hemisphere_flips == 1 and stats.hemisphere_sign == -1
     assert last_mm < 0.05, last_mm

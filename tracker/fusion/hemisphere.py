@@ -18,16 +18,17 @@ so the "second difference" D of the fixes must match the inertial I on the right
 image the fixes are -q_G - L (q_G: the coil centre to the sensor, L = R_GM r: the source MTx's place
 relative to the coil centre), for the configured one q_G - L. With D - I Gaussian of sigma per axis,
 the log-odds of the configured side over the mirror grow by (|D_mirror - I|^2 - |D - I|^2) / (2
-sigma^2) per triple of consecutive fixes, each triple's share capped at ``max_step`` (one bad triple
-cannot decide); the side is decided when they pass +-``log_odds``. A still sensor gives D = I = 0 on
-both sides: no evidence, no decision.
+sigma^2) per triple (each new fix closes one per entry of ``spacings``: fixes 1 and 2 apart), each
+triple's share capped at ``max_step`` (one bad triple cannot decide); the side is decided when they
+pass +-``log_odds``. A still sensor gives D = I = 0 on both sides: no evidence, no decision.
 
-sigma^2 = inertial_m^2 + sum over the three fixes of (c_k sigma_k)^2, c = (lam - 1, lam, 1) their
-weights in D. The inertial integral is off by ~1 deg of relative tilt, 0.17 m/s^2, over two 0.6 s
-cycles (~0.06 m). A fix is off by ``fix_m`` (5-15 mm) when still, and by about the distance moved
+sigma^2 = (inertial_mps2 t2 (t2 - t1) / 2)^2 + the sum over the three fixes of (c_k sigma_k)^2, with
+c = (lam - 1, lam, 1) their weights in D: the first term is what a constant error of the relative
+acceleration leaves in I. A fix is off by ``fix_m`` when still, and by about the distance moved
 during its pulses when not (the 6-DOF solution takes the sensor as still; magnetic.md sec. 3):
-``motion_s`` times the relative speed (walking: 0.1-0.3 m, the paper method's fixes of arm walking
-are 0.1 m RMS off). Tracking layer, no I/O.
+``motion_s`` times the relative speed (walking: 0.1-0.3 m; the paper method's fixes of arm walking
+are 0.1 m RMS off). Calibrated on the simulation's residuals (still triples 31 mm RMS per axis,
+moving 0.1-0.2 m), erring on the large side. Tracking layer, no I/O.
 """
 
 from __future__ import annotations
@@ -39,12 +40,18 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class HemisphereVoteOptions:
-    inertial_m: float = 0.02  # per axis, of the inertial second difference
+    # per axis, of the relative acceleration integrated: the inertial second difference is off by
+    # this times t2 (t2 - t1) / 2 (a constant error; 0.06 m/s^2 ~ 0.3 deg of relative tilt)
+    inertial_mps2: float = 0.06
     fix_m: float = 0.01  # per axis, of a still sensor's fix
     motion_s: float = 0.5  # a moving sensor's fix is off by this times its relative speed, per axis
     max_step: float = 3.0  # log-odds one triple may add or take
     log_odds: float = math.log(1000.0)  # decide at 1000:1
-    max_span_s: float = 2.0  # triples whose fixes span more are skipped (a gap, missed cycles)
+    # each new fix closes a triple per spacing (its fixes this many fixes apart): the second
+    # difference of a smooth motion grows as the spacing squared and a fix's noise does not (the slow
+    # rows decide with 2), but a swing of about twice the spacing aliases (walking decides with 1)
+    spacings: tuple[int, ...] = (1, 2)
+    max_span_s: float = 3.0  # triples whose fixes span more are skipped (a gap, missed cycles)
     # undecided after this many triples (~36 s of cycles): stop listening (the fixes cost a solve
     # each); a restart after a run of rejected cycles opens the question again
     max_triples: int = 60
@@ -63,7 +70,8 @@ class HemisphereVote:
         self.decision = 0
         self.log_odds = 0.0
         self.triples = 0
-        self._fixes: deque[tuple] = deque(maxlen=3)  # (index, q, L, sigma, X, V) of the last three
+        # (index, q, L, sigma, X, V) of the last 2 spacing + 1 fixes
+        self._fixes: deque[tuple] = deque(maxlen=2 * max(self.options.spacings) + 1)
 
     @property
     def listening(self) -> bool:
@@ -81,7 +89,7 @@ class HemisphereVote:
         self.decision = 0
         self.log_odds = 0.0
         self.triples = 0
-        self._fixes: deque[tuple] = deque(maxlen=3)
+        self._fixes: deque[tuple] = deque(maxlen=2 * max(self.options.spacings) + 1)
 
     def flipped(self) -> None:
         """The segment moved to the other side on this vote's decision: that side is the decided one."""
@@ -111,8 +119,9 @@ class HemisphereVote:
         o = self.options
         sigma_m = o.fix_m + o.motion_s * abs(float(speed_mps))
         self._fixes.append((index, q, L, sigma_m, *state))
-        if len(self._fixes) == 3:
-            self._vote()
+        for n in self.options.spacings:
+            if len(self._fixes) >= 2 * n + 1 and not self.decision:
+                self._vote(n)
 
     def _inertial_at(self, index: int):
         for k, X, V in reversed(self._inertial):
@@ -122,14 +131,19 @@ class HemisphereVote:
                 return None
         return None
 
-    def _vote(self) -> None:
-        (k0, q0, L0, s0, X0, V0), (k1, q1, L1, s1, X1, _), (k2, q2, L2, s2, X2, _) = self._fixes
+    def _vote(self, n: int) -> None:
+        f = self._fixes
+        (k0, q0, L0, s0, X0, V0), (k1, q1, L1, s1, X1, _), (k2, q2, L2, s2, X2, _) = (
+            f[-2 * n - 1],
+            f[-n - 1],
+            f[-1],
+        )
         t1, t2 = (k1 - k0) * self.dt, (k2 - k0) * self.dt
         o = self.options
         if t1 <= 0 or t2 <= t1 or t2 > o.max_span_s:
             return
         lam = t2 / t1
-        var = o.inertial_m**2 + ((lam - 1.0) * s0) ** 2 + (lam * s1) ** 2 + s2**2
+        var = (o.inertial_mps2 * t2 * (t2 - t1) / 2) ** 2 + ((lam - 1.0) * s0) ** 2 + (lam * s1) ** 2 + s2**2
         here = mirror = 0.0
         for a in range(3):
             inertial = X2[a] - X0[a] - V0[a] * t2 - lam * (X1[a] - X0[a] - V0[a] * t1)
