@@ -115,3 +115,18 @@ def test_a_segment_configured_on_the_wrong_side_is_found_on_the_right_one():
     assert last_mm < 0.05, last_mm
     stats, last_mm = _mirrored_run("t1_flexion", 0, +1)
     assert stats.hemisphere_flips == 0 and stats.hemisphere_sign == 1 and last_mm < 0.05
+
+
+def test_samples_of_a_vqf_that_does_not_know_its_gyro_bias_are_no_evidence():
+    """The bench's hand never rests, its VQF's tilt is degrees off, and its inertial second
+    differences 0.1-0.5 m: before this condition its vote flipped one run in ten to the wrong side."""
+    vote = HemisphereVote(RATE_HZ, history=400)
+    limit = vote.options.max_gyro_bias_sigma_radps
+    lever = (0.0, 0.0, 0.0)
+    for k in range(600):
+        vote.add_sample(k, (1.0, 0.0, 0.0), gyro_bias_sigma_radps=2 * limit if k % 60 == 50 else 0.5 * limit)
+        if k % 36 == 0:
+            vote.add_fix(k, (0.1 * k / 36, 0.2, 0.3), lever)  # at most two fixes between bad samples
+    assert vote.triples == 0 and vote.log_odds == 0.0
+    vote.add_sample(600, (1.0, 0.0, 0.0), gyro_bias_sigma_radps=math.nan)  # unknown: not known
+    assert len(vote._inertial) == 0

@@ -24,11 +24,12 @@ pass +-``log_odds``. A still sensor gives D = I = 0 on both sides: no evidence, 
 
 sigma^2 = (inertial_mps2 t2 (t2 - t1) / 2)^2 + the sum over the three fixes of (c_k sigma_k)^2, with
 c = (lam - 1, lam, 1) their weights in D: the first term is what a constant error of the relative
-acceleration leaves in I. A fix is off by ``fix_m`` when still, and by about the distance moved
-during its pulses when not (the 6-DOF solution takes the sensor as still; magnetic.md sec. 3):
-``motion_s`` times the relative speed (walking: 0.1-0.3 m; the paper method's fixes of arm walking
-are 0.1 m RMS off). Calibrated on the simulation's residuals (still triples 31 mm RMS per axis,
-moving 0.1-0.2 m), erring on the large side. Tracking layer, no I/O.
+acceleration leaves in I. A fix is off by ``fix_m`` or its own sigma (the solver's, which grows as
+r^4), whichever is larger, when still, and by about the distance moved during its pulses when not
+(the 6-DOF solution takes the sensor as still; magnetic.md sec. 3): ``motion_s`` times the
+relative speed (walking: 0.1-0.3 m; the paper method's fixes of arm walking are 0.1 m RMS off).
+Calibrated on the simulation's residuals (still triples 31 mm RMS per axis, moving 0.1-0.2 m),
+erring on the large side. Tracking layer, no I/O.
 """
 
 from __future__ import annotations
@@ -43,6 +44,11 @@ class HemisphereVoteOptions:
     # per axis, of the relative acceleration integrated: the inertial second difference is off by
     # this times t2 (t2 - t1) / 2 (a constant error; 0.06 m/s^2 ~ 0.3 deg of relative tilt)
     inertial_mps2: float = 0.06
+    # ... which holds only while both MTx's VQF know their gyro bias: an unknown bias of b tilts VQF
+    # by about b tau_acc (3 s), slowly (the bench's hand, which never rests: 1-6 deg, 0.2-1 m/s^2,
+    # inertial second differences 0.1-0.5 m off, and a false flip). Above this bias sigma (rad/s,
+    # VQF's own) the samples are no evidence and the triples across them are dropped.
+    max_gyro_bias_sigma_radps: float = math.radians(0.2)
     fix_m: float = 0.01  # per axis, of a still sensor's fix
     motion_s: float = 0.5  # a moving sensor's fix is off by this times its relative speed, per axis
     max_step: float = 3.0  # log-odds one triple may add or take
@@ -95,9 +101,13 @@ class HemisphereVote:
         """The segment moved to the other side on this vote's decision: that side is the decided one."""
         self.decision = 1
 
-    def add_sample(self, index: int, a_net_G, steps: int = 1) -> None:
+    def add_sample(self, index: int, a_net_G, steps: int = 1, gyro_bias_sigma_radps: float = 0.0) -> None:
         """Sample ``index``'s relative acceleration in G (m/s^2: R_GS f_S - R_GM f_M), after ``steps``
-        sample periods (a gap holds it)."""
+        sample periods (a gap holds it); gyro_bias_sigma_radps: the larger of the two VQF's."""
+        if not gyro_bias_sigma_radps <= self.options.max_gyro_bias_sigma_radps:
+            self._inertial.clear()  # no triple may span this sample
+            self._fixes.clear()
+            return
         dt = steps * self.dt
         X, V = self._X, self._V
         for k, a in enumerate(a_net_G):
@@ -105,10 +115,11 @@ class HemisphereVote:
             X[k] += V[k] * dt
         self._inertial.append((index, tuple(X), tuple(V)))
 
-    def add_fix(self, index: int, q_coil_G, lever_G, speed_mps: float = 0.0) -> None:
+    def add_fix(self, index: int, q_coil_G, lever_G, speed_mps: float = 0.0, sigma_m: float = 0.0) -> None:
         """A 6-DOF fix at sample ``index``: q_coil_G the coil centre to the sensor in G (m, the
         configured side), lever_G = R_GM r, the source MTx's place from the coil centre in G (m),
-        speed_mps the relative speed then (the filter's: the same on either side)."""
+        speed_mps the relative speed then (the filter's: the same on either side), sigma_m the fix's
+        own position sigma per axis (the solver's; it grows as r^4, 0.1 m and more at 80 cm)."""
         if not self.listening:
             return
         state = self._inertial_at(index)
@@ -117,7 +128,7 @@ class HemisphereVote:
         q = tuple(float(v) for v in q_coil_G)
         L = tuple(float(v) for v in lever_G)
         o = self.options
-        sigma_m = o.fix_m + o.motion_s * abs(float(speed_mps))
+        sigma_m = max(o.fix_m, float(sigma_m)) + o.motion_s * abs(float(speed_mps))
         self._fixes.append((index, q, L, sigma_m, *state))
         for n in self.options.spacings:
             if len(self._fixes) >= 2 * n + 1 and not self.decision:
