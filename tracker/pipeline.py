@@ -227,7 +227,7 @@ METHODS: dict[str, dict] = {
                             xi_every_max_bias_sigma_radps=math.radians(0.2),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
-DEFAULT_METHOD = "tight-walk"
+DEFAULT_METHOD = "tight-walk-tilt"
 
 
 @dataclass(slots=True)
@@ -509,7 +509,10 @@ class Pipeline:
         seg.flags &= ~_SOURCE_LOST
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
-            seg.vote.add_sample(s.index, (matrix_from_quat(q_xi) @ f_s - f_mG).tolist(), seg_steps)
+            bias_sigma = max(seg.orientation.gyr_bias_sigma_radps,
+                             self._source_orientation.gyr_bias_sigma_radps)
+            a_net = (matrix_from_quat(q_xi) @ f_s - f_mG).tolist()
+            seg.vote.add_sample(s.index, a_net, seg_steps, bias_sigma)
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
                 seg.filter = None  # too long in the dark: start again from the next fix
@@ -680,7 +683,7 @@ class Pipeline:
                     # the speed from the state it replaces; none: taken as fast (the vote's sigma large)
                     snap = entry.snapshot
                     speed = math.hypot(*snap.velocity_mps.tolist()) if snap is not None else 1.0
-                    yield from self._voted(seg, entry.index, q_G, lever_G, speed)
+                    yield from self._voted(seg, entry.index, q_G, lever_G, speed, fix)
             return
         filt = copy.copy(entry.snapshot)
         cov_mag = cov_G if o.fix_covariance == "solver" else None
@@ -801,12 +804,13 @@ class Pipeline:
         R_gm = entry.R_global_source
         lever_G = R_gm @ self._r_lever
         q_G, _, _ = fix_to_global(fix, Rotation.from_matrix(R_gm))
-        yield from self._voted(seg, entry.index, q_G, lever_G, speed_mps)
+        yield from self._voted(seg, entry.index, q_G, lever_G, speed_mps, fix)
 
     def _voted(self, seg: _Segment, index: int, q_G: np.ndarray, lever_G: np.ndarray,
-               speed_mps: float) -> Iterator[int]:
+               speed_mps: float, fix: MagneticFix) -> Iterator[int]:
         """A fix for the hemisphere vote; found on the far side, start again there, from its mirror."""
-        seg.vote.add_fix(index, q_G, lever_G, speed_mps)
+        sigma_m = math.sqrt(max(float(np.trace(fix.cov6[:3, :3])), 0.0) / 3.0)
+        seg.vote.add_fix(index, q_G, lever_G, speed_mps, sigma_m)
         if seg.vote.decision < 0:
             seg.stats.hemisphere_sign = -seg.stats.hemisphere_sign
             seg.stats.hemisphere_flips += 1
