@@ -50,6 +50,23 @@ async def _collect(xm: XbusMaster, last_index: int) -> list:
     return out
 
 
+def _stream(last_index: int, *, stop: bool = False, driver: dict | None = None, **sim_kw):
+    """Start the driver on a simulated XM (``sim_kw``, not in real time), collect samples up to
+    ``last_index``, stop (``stop``) and close it: the samples, the driver's counters, the sim's stats."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, **sim_kw) as sim:
+            xm = await _connect(sim, **(driver or {}))
+            await xm.start()
+            samples = await _collect(xm, last_index)
+            if stop:
+                await xm.stop()
+            await xm.close()
+            return samples, xm.counters(), sim.stats
+
+    return run(main())
+
+
 def test_sixty_seconds_of_three_mtx_arrive_with_values_and_index():
     n_samples = int(60 * RATE_HZ)
 
@@ -90,17 +107,7 @@ def test_dropped_and_corrupted_samples_are_reported_as_exact_gaps():
     faults = SimFaults(drop={10, 11, 12, 500}, corrupt={1000, 1001})
     ticks = []
 
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=1200, faults=faults,
-                                       on_tick=ticks.append) as sim:
-            xm = await _connect(sim)
-            await xm.start()
-            samples = await _collect(xm, 1199)
-            await xm.stop()
-            await xm.close()
-            return samples, xm.counters()
-
-    samples, c = run(main())
+    samples, c, _ = _stream(1199, stop=True, max_samples=1200, faults=faults, on_tick=ticks.append)
     lost = {10, 11, 12, 500, 1000, 1001}
     assert [s.index for s in samples] == [n for n in range(1200) if n not in lost]
     gaps = {s.index: s.gap for s in samples if s.gap}
@@ -114,16 +121,7 @@ def test_dropped_and_corrupted_samples_are_reported_as_exact_gaps():
 def test_garbage_between_frames_loses_nothing_valid():
     faults = SimFaults(garbage_every=3, garbage_bytes=40, garbage_preambles=True, seed=7)
 
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=3000, faults=faults) as sim:
-            xm = await _connect(sim)
-            await xm.start()
-            samples = await _collect(xm, 2999)
-            await xm.stop()
-            await xm.close()
-            return samples, xm.counters(), sim.stats
-
-    samples, c, stats = run(main())
+    samples, c, stats = _stream(2999, stop=True, max_samples=3000, faults=faults)
     assert [s.index for s in samples] == list(range(3000))
     assert all(s.gap == 0 for s in samples)
     assert stats.garbage_bytes > 0 and c["bytes_skipped"] == stats.garbage_bytes
@@ -135,29 +133,13 @@ def test_garbage_between_frames_loses_nothing_valid():
 def test_duplicate_is_dropped_and_counted():
     faults = SimFaults(duplicate={5, 6})
 
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=20, faults=faults) as sim:
-            xm = await _connect(sim)
-            await xm.start()
-            samples = await _collect(xm, 19)
-            await xm.close()
-            return samples, xm.counters()
-
-    samples, c = run(main())
+    samples, c, _ = _stream(19, max_samples=20, faults=faults)
     assert [s.index for s in samples] == list(range(20))
     assert c["duplicates"] == 2 and c["gaps"] == 0
 
 
 def test_counter_wraps_and_the_index_runs_on():
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=40, counter0=65520) as sim:
-            xm = await _connect(sim)
-            await xm.start()
-            samples = await _collect(xm, 65520 + 39)
-            await xm.close()
-            return samples
-
-    samples = run(main())
+    samples, _, _ = _stream(65520 + 39, max_samples=40, counter0=65520)
     assert [s.index for s in samples] == list(range(65520, 65560))
     assert [s.counter for s in samples] == [n & 0xFFFF for n in range(65520, 65560)]
     assert samples[16].counter == 0 and samples[16].index == 65536
@@ -168,16 +150,7 @@ def test_counter_wraps_and_the_index_runs_on():
 def test_gap_across_the_wrap():
     faults = SimFaults(drop={65534, 65535, 65536})
 
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=10, counter0=65530,
-                                       faults=faults) as sim:
-            xm = await _connect(sim)
-            await xm.start()
-            samples = await _collect(xm, 65539)
-            await xm.close()
-            return samples
-
-    samples = run(main())
+    samples, _, _ = _stream(65539, max_samples=10, counter0=65530, faults=faults)
     assert [s.index for s in samples] == [65530, 65531, 65532, 65533, 65537, 65538, 65539]
     assert samples[4].gap == 3 and samples[4].counter == 1
 
@@ -301,16 +274,9 @@ def test_stall_longer_than_the_data_timeout():
 
 
 def test_short_stall_loses_nothing():
-    async def main():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=200,
-                                       faults=SimFaults(stall={50: 0.15})) as sim:
-            xm = await _connect(sim, data_timeout_s=1.0)
-            await xm.start()
-            samples = await _collect(xm, 199)
-            await xm.close()
-            return samples
-
-    assert [s.index for s in run(main())] == list(range(200))
+    samples, _, _ = _stream(199, driver={"data_timeout_s": 1.0}, max_samples=200,
+                            faults=SimFaults(stall={50: 0.15}))
+    assert [s.index for s in samples] == list(range(200))
 
 
 def test_mtx_dropping_off_the_bus_is_a_device_error_naming_it():
