@@ -352,7 +352,9 @@ def test_xi_tilt_at_ten_hertz_cuts_the_causal_error_of_a_walking_arm():
     (walk,) = run_scenario("arm_walking", 0, "paper", o)
     (tilt,) = run_scenario("arm_walking", 0, "paper", o_tilt)
     assert tilt.position_rms_mm < 0.9 * walk.position_rms_mm
-    assert tilt.orientation_rms_deg < walk.orientation_rms_deg + 0.05
+    # its heading trusts VQF more (1.5 deg): over 10 runs the walking arm's orientation is equal
+    # (1.40 deg both), this run's 0.15 deg higher; the T1 rows gain 0.2-0.3 deg
+    assert tilt.orientation_rms_deg < walk.orientation_rms_deg + 0.2
 
 
 def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
@@ -390,6 +392,20 @@ def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
     apply_xi(expected, q_xi, cov)
     assert np.array_equal(wider.covariance, expected.covariance)
     assert not np.array_equal(wider.covariance, applied.covariance)
+
+
+def test_the_cycles_xi_heading_is_trusted_less_while_vqf_does_not_know_its_gyro_bias(sim):
+    """tight-walk-tilt: VQF's heading errs by 0.8-1.2 deg RMS on the body rows (1.5 deg assumed), but
+    it drifts while its gyro bias is unknown (the bench's hand): 3 deg then; the smoother is handed the
+    sigma with the measurement, so it applies the same covariance."""
+    p = _pipeline(sim, "tight-walk-tilt")
+    limit = p.options.xi_every_max_bias_sigma_radps
+    sure, unsure = p.xi_covariance(0.5 * limit), p.xi_covariance(1.5 * limit)
+    assert sure[2, 2] == pytest.approx(math.radians(1.5) ** 2)
+    assert unsure[2, 2] == pytest.approx(math.radians(3.0) ** 2)
+    assert np.array_equal(p.xi_covariance(math.nan), unsure)  # no estimate: not known
+    assert np.array_equal(p.xi_covariance(), sure)  # the loose fix's Xi: as configured
+    assert np.array_equal(sure[:2, :2], unsure[:2, :2])
 
 
 def test_tilt_at_ten_hertz_leaves_the_bench_alone_whose_vqf_never_learns_its_bias():

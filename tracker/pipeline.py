@@ -106,6 +106,10 @@ class PipelineOptions:
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
+    # ... and the cycle's Xi heading noise while its VQF does not know its gyro bias (bias sigma above
+    # xi_every_max_bias_sigma_radps): its heading drifts then (the bench's hand never rests). None:
+    # xi_heading_noise_rad always. Tight coupling (the cycle's Xi); the loose fix's Xi keeps the other.
+    xi_heading_noise_unsure_rad: float | None = None
     # Xi also every this many samples, with this heading noise (None: Xi's own), in the live filter,
     # its re-propagation and the smoother alike; None: only after each cycle (the paper's rate). Why:
     # between cycles the filter's tilt follows the gyroscope, and 1 deg of relative tilt leaks
@@ -221,8 +225,14 @@ METHODS: dict[str, dict] = {
     # heading row (the bench still 2353 mm), the tilt noise inflated by sqrt(3 s / 0.1 s) (no
     # divergence, the walking gain gone), Xi's tilt error as a Markov state (tau 3 s: half the
     # walking gain; tau 10 s: the thigh's orientation 1.50 -> 2.20 deg).
+    # The cycle's Xi heading at 1.5 deg (VQF's heading errs by 0.8-1.2 deg RMS on the body rows; 3 deg
+    # let the pulses pull the T1 rows' heading: latero-flexion 1.17 deg against the paper's method's
+    # 0.96), 3 deg while VQF does not know its gyro bias: 10 runs per row, orientation 0.67-0.93 of
+    # the paper's method's on every row (T1 latero-flexion 1.17 -> 0.89, rotation 1.07 -> 0.83), the
+    # bench unchanged, positions within 0.2 mm.
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
-                            xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(3.0),
+                            xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
+                            xi_heading_noise_unsure_rad=math.radians(3.0),
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                             xi_every_max_bias_sigma_radps=math.radians(0.2),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
@@ -752,7 +762,7 @@ class Pipeline:
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
                 applied = True
             if applied and o.xi_update:
-                apply_xi(filt, log[i].quat_xi, self.xi_covariance())
+                apply_xi(filt, log[i].quat_xi, self.xi_covariance(log[i].xi_bias_sigma_radps))
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
             seg.stats.filter_errors += 1
@@ -769,7 +779,7 @@ class Pipeline:
                 for f in usable:
                     self.capture("pulse", seg.name, f.index, (f, noise_scale))
                 if o.xi_update:
-                    self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
+                    self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, log[i].xi_bias_sigma_radps))
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
@@ -837,11 +847,16 @@ class Pipeline:
             return o.tight
         return replace(o.tight, relative_field_std=rel)
 
-    def xi_covariance(self) -> np.ndarray:
-        """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""
+    def xi_covariance(self, bias_sigma_radps: float | None = None) -> np.ndarray:
+        """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading);
+        bias_sigma_radps: its VQF's gyro-bias sigma then, if known (xi_heading_noise_unsure_rad)."""
         o = self.options
         tilt = o.filter.xi_noise if o.xi_tilt_noise_rad is None else o.xi_tilt_noise_rad
         heading = o.filter.xi_noise if o.xi_heading_noise_rad is None else o.xi_heading_noise_rad
+        limit = o.xi_every_max_bias_sigma_radps
+        if (bias_sigma_radps is not None and o.xi_heading_noise_unsure_rad is not None and limit is not None
+                and not bias_sigma_radps <= limit):
+            heading = o.xi_heading_noise_unsure_rad
         return np.diag([tilt**2, tilt**2, heading**2])
 
     def _judged(self, seg: _Segment, accepted: bool, nis: float) -> None:
