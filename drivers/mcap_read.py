@@ -26,8 +26,9 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Attachment, Channel, Metadata
 
 MAGIC = b"\x89MCAP0\r\n"
-_HEADER, _FOOTER, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x02, 0x04, 0x05, 0x06
+_FOOTER, _CHANNEL, _MESSAGE, _CHUNK = 0x02, 0x04, 0x05, 0x06
 _ATTACHMENT, _METADATA, _DATA_END = 0x09, 0x0C, 0x0F
+_PARSED = {_CHANNEL: Channel, _METADATA: Metadata, _ATTACHMENT: Attachment}  # by the mcap package
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # + channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, uncompressed crc, compression length
@@ -125,9 +126,8 @@ def mcap_records(f: BinaryIO) -> Iterator[McapItem]:
                 raise RecordingFormatError(f"a message of {length} bytes at byte {offset}")
             channel_id, _, log_time = struct.unpack_from("<HIQ", content, 0)
             yield ("message", channel_id, log_time, content[22:])
-        elif opcode in (_CHANNEL, _METADATA, _ATTACHMENT):
-            parse = {_CHANNEL: Channel, _METADATA: Metadata, _ATTACHMENT: Attachment}[opcode].read
-            yield (parse(ReadDataStream(BytesIO(content))),)
+        elif opcode in _PARSED:
+            yield (_PARSED[opcode].read(ReadDataStream(BytesIO(content))),)
         elif opcode == _FOOTER:
             if f.read(len(MAGIC)) != MAGIC:
                 raise RecordingFormatError(f"no closing magic after the footer at byte {offset}")

@@ -473,6 +473,7 @@ class Pipeline:
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
             self._f_mG = R_gm @ f_m
+            self._source_bias_sigma = self._source_orientation.gyr_bias_sigma_radps
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
         for seg in self._segments:
             pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
@@ -512,17 +513,15 @@ class Pipeline:
         seg.last_index = s.index
         for _ in range(min(seg_steps, o.max_gap_samples)):
             q_xi = seg.orientation.update(w_s, f_s, mag_s, mag_valid)
-        xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps if o.xi_every_samples else math.nan
+        xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
         if not source_ok:
             seg.flags |= _SOURCE_LOST
             return None
         seg.flags &= ~_SOURCE_LOST
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
-            bias_sigma = max(seg.orientation.gyr_bias_sigma_radps,
-                             self._source_orientation.gyr_bias_sigma_radps)
             a_net = (matrix_from_quat(q_xi) @ f_s - f_mG).tolist()
-            seg.vote.add_sample(s.index, a_net, seg_steps, bias_sigma)
+            seg.vote.add_sample(s.index, a_net, seg_steps, max(xi_bias_sigma, self._source_bias_sigma))
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
                 seg.filter = None  # too long in the dark: start again from the next fix
@@ -635,6 +634,12 @@ class Pipeline:
         R_gm = entry.R_global_source
         return R_gm.T @ (entry.snapshot.position_m + R_gm @ self._r_lever)
 
+    def _fits_the_coils(self, fix: MagneticFix) -> bool:
+        """The fix's fields fit a pose of the coils (its residual passes the gate); metal near the
+        sensor or the source distorts them so that none does."""
+        dof = max(3 * len(fix.coils_used) - 6, 1)
+        return fix.residual_nis <= self.options.gate_nis_scale * chi2_gate(dof)
+
     def _magnetic_options(self, hemisphere_sign: int) -> MagneticOptions:
         m = self.options.magnetic
         if hemisphere_sign > 0:
@@ -675,7 +680,7 @@ class Pipeline:
         yield SOLVE_UNITS
         if not fix.ok:
             return
-        if restart and fix.residual_nis > o.gate_nis_scale * chi2_gate(max(3 * len(fix.coils_used) - 6, 1)):
+        if restart and not self._fits_the_coils(fix):
             # the fields fit no pose of the coils (metal distorts them): keep predicting rather than
             # restart from a wrong fix
             return
@@ -808,8 +813,7 @@ class Pipeline:
         speed_mps = math.hypot(*entry.snapshot.velocity_mps.tolist())
         fix = solve_fields(fields, self.coils, self._magnetic_options(seg.stats.hemisphere_sign))
         yield SOLVE_UNITS
-        dof = max(3 * len(fix.coils_used) - 6, 1)
-        if not fix.ok or fix.residual_nis > self.options.gate_nis_scale * chi2_gate(dof):
+        if not fix.ok or not self._fits_the_coils(fix):
             return  # no fix, or fields that fit no pose (metal): no evidence either way
         R_gm = entry.R_global_source
         lever_G = R_gm @ self._r_lever

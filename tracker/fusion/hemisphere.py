@@ -73,6 +73,9 @@ class HemisphereVote:
         self._X = [0.0, 0.0, 0.0]
         self._V = [0.0, 0.0, 0.0]
         self._inertial: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
+        self._forget_evidence()
+
+    def _forget_evidence(self) -> None:
         self.decision = 0
         self.log_odds = 0.0
         self.triples = 0
@@ -92,10 +95,7 @@ class HemisphereVote:
             return
         self._X, self._V = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         self._inertial.clear()
-        self.decision = 0
-        self.log_odds = 0.0
-        self.triples = 0
-        self._fixes: deque[tuple] = deque(maxlen=2 * max(self.options.spacings) + 1)
+        self._forget_evidence()
 
     def flipped(self) -> None:
         """The segment moved to the other side on this vote's decision: that side is the decided one."""
