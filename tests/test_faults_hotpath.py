@@ -1,6 +1,7 @@
-"""The per-sample fast paths the benchmarks led to (tracker/fusion/filter.py) give scipy's numbers bit for
-bit, so no pose changes by their use: quat_from_matrix against Rotation.from_matrix(...).as_quat, on
-random rotations and at its branch edges (half turns, ties of the diagonal), with the same sign."""
+"""The per-sample fast paths the benchmarks led to (tracker/so3.py, tracker/fusion/filter.py) give scipy's
+and numpy's numbers, so no pose changes by their use: quat_from_matrix against Rotation.from_matrix(...)
+.as_quat bit for bit, on random rotations and at its branch edges (half turns, ties of the diagonal),
+with the same sign; log_so3 against as_rotvec and the small Cholesky against numpy's, to rounding."""
 
 from __future__ import annotations
 
@@ -37,3 +38,38 @@ def test_the_filter_reports_scipys_quaternion_and_covariance_block():
         assert np.array_equal(f.quat_global_sensor, ref)
     idx = np.r_[0:3, 6:9]
     assert np.array_equal(f.pose_covariance, f.covariance[np.ix_(idx, idx)])
+
+
+def test_log_so3_equals_scipys_rotvec():
+    """Xi's and the fix's orientation innovation: scipy's as_rotvec to rounding, small angles, random ones,
+    and near a half turn (where the axis' sign is free: either answer is the same rotation)."""
+    from tracker.so3 import log_so3
+
+    rng = np.random.default_rng(11)
+    rots = [Rotation.random(5000, random_state=3), Rotation.from_rotvec(rng.normal(size=(500, 3)) * 1e-5),
+            Rotation.from_rotvec(rng.normal(size=(500, 3)) * 1e-3), Rotation.from_matrix(np.array(_edges()))]
+    for r in rots:
+        ref = r.as_rotvec()
+        mine = np.array([log_so3(m) for m in r.as_matrix()])
+        err = np.minimum(np.abs(mine - ref).max(axis=1), np.abs(mine + ref).max(axis=1))
+        assert err.max() < 5e-15
+        near_pi = np.linalg.norm(ref, axis=1) > np.pi - 1e-6
+        assert np.abs(mine - ref).max(axis=1)[~near_pi].max() < 5e-15
+
+
+def test_small_cholesky_inverse_matches_numpy_and_refuses_what_is_not_positive_definite():
+    """The innovation covariance's factor on Python floats (filter._cholesky_inverse), against numpy's."""
+    from tracker.fusion.filter import _cholesky_inverse
+
+    rng = np.random.default_rng(4)
+    for m in (1, 2, 3, 6, 7):
+        for scale in (1.0, 1e-18):  # a field covariance in T^2 is ~1e-18
+            a = rng.normal(size=(m, m))
+            S = (a @ a.T + 0.1 * np.eye(m)) * scale
+            L_inv = _cholesky_inverse(S)
+            np.testing.assert_allclose(L_inv, np.linalg.inv(np.linalg.cholesky(S)), rtol=1e-10, atol=0)
+            np.testing.assert_allclose(L_inv.T @ L_inv, np.linalg.inv(S), rtol=1e-9)
+    assert _cholesky_inverse(np.diag([1.0, -1.0, 1.0])) is None
+    assert _cholesky_inverse(np.diag([1.0, 0.0, 1.0])) is None
+    assert _cholesky_inverse(np.diag([1.0, np.nan, 1.0])) is None
+    assert _cholesky_inverse(-np.eye(8)) is None

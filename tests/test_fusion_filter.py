@@ -304,7 +304,7 @@ def test_history_is_bounded_and_complete(motion_samples):
     hist = flt.history
     assert len(hist) == 100 and hist[0].step == 51 and hist[-1].step == 150
     for rec in hist:
-        assert rec.transition.shape == (24, 24) and rec.P_prior.shape == (24, 24)
+        assert rec.transition.shape == (15, 15) and rec.P_prior.shape == (15, 15)
         if rec.step % FIX_EVERY == 0:
             assert rec.correction is not None
             assert np.trace(rec.P_post[:15, :15]) < np.trace(rec.P_prior[:15, :15])

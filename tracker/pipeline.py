@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import N_CORE, FilterInputError, FusionFilter
+from tracker.fusion.filter import N_CORE, TH_IDX, FilterInputError, FusionFilter
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.options import FilterOptions
@@ -47,7 +47,7 @@ from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import cross3, matrix_from_quat
+from tracker.so3 import cross3, log_so3, matrix_from_quat
 
 # VQF with its own defaults plus the static start (OrientationOptions.static_init_s): the MTx's gyro
 # bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated
@@ -246,9 +246,9 @@ class _Logged:
 
     index: int
     steps: int  # predict steps taken to reach k (1, or the gap + 1)
-    f_sensor: np.ndarray
-    w_sensor: np.ndarray
-    f_source_G: np.ndarray
+    f_sensor: tuple[float, float, float]  # the predict's inputs, as Python floats (FusionFilter.predict)
+    w_sensor: tuple[float, float, float]
+    f_source_G: tuple[float, float, float]
     R_global_source: np.ndarray
     quat_xi: np.ndarray  # the segment MTx's own fused orientation at k
     xi_bias_sigma_radps: float  # its VQF's gyro-bias sigma at k (rad/s): periodic_xi's condition
@@ -472,7 +472,7 @@ class Pipeline:
             R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
-            self._f_mG = R_gm @ f_m
+            self._f_mG = tuple((R_gm @ f_m).tolist())
             self._source_bias_sigma = self._source_orientation.gyr_bias_sigma_radps
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
         for seg in self._segments:
@@ -503,7 +503,8 @@ class Pipeline:
     def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
         o = self.options
         f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
-        sensor_ok = math.isfinite(sum(f_s.tolist()) + sum(w_s.tolist()))
+        f_st, w_st = tuple(f_s.tolist()), tuple(w_s.tolist())
+        sensor_ok = math.isfinite(sum(f_st) + sum(w_st))
         flags = _GAP if s.gap or steps > 1 else 0
         if not sensor_ok:
             seg.flags |= _SENSOR_LOST
@@ -520,7 +521,7 @@ class Pipeline:
         seg.flags &= ~_SOURCE_LOST
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
-            a_net = (matrix_from_quat(q_xi) @ f_s - f_mG).tolist()
+            a_net = (matrix_from_quat(q_xi) @ f_s - np.array(f_mG)).tolist()
             seg.vote.add_sample(s.index, a_net, seg_steps, max(xi_bias_sigma, self._source_bias_sigma))
         if seg.filter is not None:
             if seg_steps > o.max_gap_samples:
@@ -529,14 +530,14 @@ class Pipeline:
                 seg.epoch += 1
             else:
                 try:
-                    self.predict_sample(seg.filter, f_s, w_s, f_mG, seg_steps)
+                    self.predict_sample(seg.filter, f_st, w_st, f_mG, seg_steps)
                     applied = self.periodic_xi(seg.filter, s.index, q_xi, xi_bias_sigma)
                     if applied is not None:  # counted live only (the re-propagation repeats it)
                         seg.stats.periodic_xi_applied += applied
                         seg.stats.periodic_xi_skipped += not applied
                 except FilterInputError:
                     seg.stats.filter_errors += 1
-        entry = _Logged(s.index, seg_steps, f_s.copy(), w_s.copy(), f_mG, self._R_gm, q_xi, xi_bias_sigma,
+        entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_bias_sigma,
                         copy.copy(seg.filter) if seg.filter is not None else None)
         log = seg.log
         log.append(entry)
@@ -1032,11 +1033,12 @@ def coil_centre_offset(R_global_source, w_source_radps, r_lever_m):
 def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):
     """Correct the filter's orientation with an MTx's own fused orientation Xi (an orientation-only
     measurement: z = Log(Xi R^T) = dtheta + Xi's error, a global rotation vector)."""
-    xi = matrix_from_quat(quat_xi_wxyz)
-    z = Rotation.from_matrix(xi @ filt.R_global_sensor.T).as_rotvec()
-    H = np.zeros((3, N_CORE))
-    H[:, 6:9] = np.eye(3)
-    return filt.update_linear(z, H, cov_xi)
+    z = log_so3(matrix_from_quat(quat_xi_wxyz) @ filt.R_global_sensor.T)
+    return filt.update_linear(z, _H_XI, cov_xi)
+
+
+_H_XI = np.zeros((3, N_CORE))  # Xi's measurement matrix: the orientation error, nothing else
+_H_XI[:, TH_IDX] = np.eye(3)
 
 
 class _IndexView:

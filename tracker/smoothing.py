@@ -35,9 +35,9 @@ LAG_S = 6.0  # future each smoothed step sees at least (s): the bias states reme
 class _Sample:
     index: int
     steps: int
-    f_sensor: np.ndarray
-    w_sensor: np.ndarray
-    f_source_G: np.ndarray
+    f_sensor: tuple[float, float, float]  # as the pipeline logs them (_Logged)
+    w_sensor: tuple[float, float, float]
+    f_source_G: tuple[float, float, float]
     R_global_source: np.ndarray
     quat_xi: np.ndarray
     xi_bias_sigma_radps: float

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from tracker.fusion.options import FilterOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import exp_so3, exp_so3_rows, quat_from_matrix, skew
+from tracker.so3 import exp_so3, exp_so3_rows, log_so3, quat_from_matrix, skew
 
 # Error-state indices.
 P_IDX = slice(0, 3)
@@ -61,6 +61,7 @@ _POSE_IX = np.ix_(POSE_INDICES, POSE_INDICES)  # built once: np.ix_ per pose cos
 _A_VARYING = np.array([r * N_CORE + c for r in range(3, 6) for c in range(6, 9)]
                       + [r * N_CORE + c for r in range(6, 9) for c in range(12, 15)])
 _RENORM_STEPS = 256  # re-orthonormalise R every this many predicts (rounding drift ~1e-16 per step)
+_SMALL = 6  # measurement dimensions up to this are factored on Python floats (numpy's linalg: ~13 us a call)
 
 
 class FilterInputError(ValueError):
@@ -92,6 +93,7 @@ class StepRecord:
     ``P_prior`` are after the predict to this step, ``post`` and ``P_post`` after the update(s) at it
     (the same objects when there was none). ``correction`` is the error state injected at this step
     (None without update): the smoother's dx_k|k is zero after the reset, dx_k|k-1 is minus it.
+    All over the 15 core states: the magnetic ones are white and have no history.
     """
 
     step: int
@@ -124,6 +126,14 @@ def _vec3(value, name: str) -> np.ndarray:
 
 def _floats3(value, name: str) -> _F3:
     """A finite 3-vector as Python floats (the predict's inputs), or FilterInputError naming it."""
+    if type(value) is tuple and len(value) == 3:  # the pipeline's own form (floats from tolist): no array
+        try:
+            x, y, z = float(value[0]), float(value[1]), float(value[2])
+        except (TypeError, ValueError):
+            raise FilterInputError(f"{name} must be a 3-vector of numbers, got {value!r}") from None
+        if not math.isfinite(x + y + z):
+            raise FilterInputError(f"{name} is not finite: {value}")
+        return x, y, z
     a = np.asarray(value, dtype=float)
     if a.shape != (3,):
         raise FilterInputError(f"{name} must be a 3-vector, got shape {a.shape}")
@@ -150,6 +160,12 @@ def _rotation_matrix(value, name: str) -> np.ndarray:
     raise FilterInputError(f"{name} must be a quaternion (4,) or a rotation matrix (3, 3), got {a.shape}")
 
 
+def _rows(R: np.ndarray) -> tuple[_F3, _F3, _F3]:
+    """A 3x3 matrix as three row tuples of Python floats (the filter's nominal R)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    return (a, b, c), (d, e, f), (g, h, i)
+
+
 def _spd(value, n: int, name: str) -> np.ndarray:
     a = np.asarray(value, dtype=float)
     if a.shape != (n, n):
@@ -158,11 +174,51 @@ def _spd(value, n: int, name: str) -> np.ndarray:
         raise FilterInputError(f"{name} is not finite")
     if np.abs(a - a.T).max() > 1e-9 * max(1.0, float(np.abs(a).max())):
         raise FilterInputError(f"{name} is not symmetric")
-    try:
-        np.linalg.cholesky(a)
-    except np.linalg.LinAlgError:
-        raise FilterInputError(f"{name} is not positive definite") from None
-    return 0.5 * (a + a.T)
+    a = 0.5 * (a + a.T)
+    if _cholesky_inverse(a) is None:
+        raise FilterInputError(f"{name} is not positive definite")
+    return a
+
+
+def _cholesky_inverse(S: np.ndarray) -> np.ndarray | None:
+    """L^-1 of the Cholesky factor S = L L^T (lower triangular), or None when S is not positive definite.
+
+    Why by hand: S is the innovation covariance of one measurement (3x3 for a pulse or Xi, 6x6 for a
+    fix); numpy's cholesky, inv and solve each cost ~13 us of call overhead at this size, this loop a
+    few. Above _SMALL it is numpy's. S^-1 = L^-T L^-1 and NIS = |L^-1 z|^2 follow from it.
+    """
+    m = S.shape[0]
+    if m > _SMALL:
+        try:
+            return np.linalg.inv(np.linalg.cholesky(S))
+        except np.linalg.LinAlgError:
+            return None
+    rows = S.tolist()
+    L = [[0.0] * m for _ in range(m)]
+    for i in range(m):
+        Li = L[i]
+        for j in range(i + 1):
+            Lj = L[j]
+            acc = rows[i][j]
+            for k in range(j):
+                acc -= Li[k] * Lj[k]
+            if i == j:
+                if not acc > 0.0:  # also NaN
+                    return None
+                Li[i] = math.sqrt(acc)
+            else:
+                Li[j] = acc / Lj[j]
+    inv = [[0.0] * m for _ in range(m)]
+    for i in range(m):
+        Li, inv_i = L[i], inv[i]
+        d = 1.0 / Li[i]
+        inv_i[i] = d
+        for j in range(i):
+            acc = 0.0
+            for k in range(j, i):
+                acc += Li[k] * inv[k][j]
+            inv_i[j] = -acc * d
+    return np.array(inv)
 
 
 class FusionFilter:
@@ -193,11 +249,15 @@ class FusionFilter:
         self.dt = dt = 1.0 / self.rate_hz
         self.n = n = opts.n_states
 
-        self._p = _vec3(position_m, "initial position_m").copy()
-        self._v = np.zeros(3) if velocity_mps is None else _vec3(velocity_mps, "initial velocity_mps").copy()
-        self._R = _rotation_matrix(quat_global_sensor, "initial quat_global_sensor")
-        self._ba = np.zeros(3) if acc_bias_mps2 is None else _vec3(acc_bias_mps2, "initial acc_bias").copy()
-        self._bw = np.zeros(3) if gyr_bias_radps is None else _vec3(gyr_bias_radps, "initial gyr_bias").copy()
+        # The nominal state as tuples of Python floats (R: three row tuples): the predict works on floats
+        # (see _predict_one), and building five arrays per step only to unpack them at the next cost more
+        # than building them when read.
+        zero = (0.0, 0.0, 0.0)
+        self._p = _floats3(position_m, "initial position_m")
+        self._v = zero if velocity_mps is None else _floats3(velocity_mps, "initial velocity_mps")
+        self._R = _rows(_rotation_matrix(quat_global_sensor, "initial quat_global_sensor"))
+        self._ba = zero if acc_bias_mps2 is None else _floats3(acc_bias_mps2, "initial acc_bias")
+        self._bw = zero if gyr_bias_radps is None else _floats3(gyr_bias_radps, "initial gyr_bias")
 
         # Markov decay per step, Eq. 13-14: exp(-beta dt), beta = 1 / tau.
         self._decay_a = math.exp(-dt / opts.acc_bias_tau_s)
@@ -223,8 +283,6 @@ class FusionFilter:
         if opts.uses_xi:
             mag_var[6:9] = opts.xi_noise**2
         self._mag_cov_default = np.diag(mag_var)
-        self._P_predicted_template = np.zeros((n, n))
-        self._P_predicted_template[N_CORE:, N_CORE:] = self._mag_cov_default
 
         # ---- A = I + dt F, Eq. 10-17; constant blocks set once, two blocks per step ----
         # F (continuous, error = truth - nominal, global orientation error), derived from
@@ -247,16 +305,15 @@ class FusionFilter:
         self._A_flat = A.reshape(-1)  # a view: the per-step writes go through it
 
         # ---- initial covariance ----
-        P = np.zeros((n, n))
+        # Only the core's is kept (15x15): the magnetic errors are white (Eq. 15-16), drawn afresh for
+        # every measurement with its own R, never correlated with the core before it (see update).
         d = np.zeros(N_CORE)
         d[P_IDX] = opts.initial_position_std**2
         d[V_IDX] = opts.initial_velocity_std**2
         d[TH_IDX] = opts.initial_orientation_std**2
         d[BA_IDX] = opts.initial_acc_bias_std**2
         d[BW_IDX] = opts.initial_gyr_bias_std**2
-        P[:N_CORE, :N_CORE] = np.diag(d)
-        P[N_CORE:, N_CORE:] = self._mag_cov_default
-        self._P = P
+        self._P = np.diag(d)
 
         self._prev_inputs: tuple[_F3, _F3, _F3] | None = None
         self._step = 0
@@ -296,11 +353,11 @@ class FusionFilter:
         f0, f1, f2 = f_s
         w0, w1, w2 = w_s
         m0, m1, m2 = f_m
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R.tolist()
-        bw0, bw1, bw2 = self._bw.tolist()
-        ba0, ba1_, ba2 = self._ba.tolist()
-        p0, p1, p2 = self._p.tolist()
-        v0, v1, v2 = self._v.tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R
+        bw0, bw1, bw2 = self._bw
+        ba0, ba1_, ba2 = self._ba
+        p0, p1, p2 = self._p
+        v0, v1, v2 = self._v
 
         # Nominal, trapezoid between samples k-1 and k. Orientation, Eq. 1: R_k = R_(k-1) Exp(w dt) with
         # the mean bias-corrected rate (exact for a constant rate).
@@ -342,30 +399,24 @@ class FusionFilter:
             -h * (r20 + n20), -h * (r21 + n21), -h * (r22 + n22),
         )  # fmt: skip
         A = self._A_core
-        core = A @ self._P[:N_CORE, :N_CORE] @ A.T + self._Q_core
-        # Eq. 15-16: the magnetic errors of the next fix are independent of everything so far (the
-        # template holds their default block and zero cross terms).
-        P_new = self._P_predicted_template.copy()
-        P_new[:N_CORE, :N_CORE] = 0.5 * (core + core.T)  # exactly symmetric despite rounding
-        self._P = P_new
+        core = A @ self._P @ A.T + self._Q_core
+        self._P = P_new = 0.5 * (core + core.T)  # exactly symmetric despite rounding
 
-        self._R = np.array(((n00, n01, n02), (n10, n11, n12), (n20, n21, n22)))
-        self._p = np.array((q0, q1, q2))
-        self._v = np.array((u0, u1, u2))
-        self._ba = np.array((b0, b1, b2))
+        self._R = ((n00, n01, n02), (n10, n11, n12), (n20, n21, n22))
+        self._p = (q0, q1, q2)
+        self._v = (u0, u1, u2)
+        self._ba = (b0, b1, b2)
         dw = self._decay_w
-        self._bw = np.array((dw * bw0, dw * bw1, dw * bw2))
+        self._bw = (dw * bw0, dw * bw1, dw * bw2)
         self._prev_inputs = (f_s, w_s, f_m)
         self._step += 1
         if self._steps_since_update is not None:
             self._steps_since_update += 1
         if self._step % _RENORM_STEPS == 0:
-            self._R = Rotation.from_matrix(self._R).as_matrix()
+            self._R = _rows(Rotation.from_matrix(self._R).as_matrix())
         if self._history is not None:
-            A_full = np.zeros((self.n, self.n))
-            A_full[:N_CORE, :N_CORE] = A
             nominal = self.nominal
-            self._history.append([self._step, A_full, nominal, P_new, nominal, P_new, None])
+            self._history.append([self._step, A.copy(), nominal, P_new, nominal, P_new, None])
 
     def __copy__(self) -> FusionFilter:
         """A shallow copy (what copy.copy made, at a tenth of its cost: the pipeline snapshots every
@@ -383,7 +434,7 @@ class FusionFilter:
         little the velocity is known, stays as the prediction grew it."""
         if not 0.0 <= factor <= 1.0:
             raise FilterInputError(f"damp_velocity: factor must lie in [0, 1], got {factor!r}")
-        self._v = self._v * factor
+        self._v = tuple(factor * c for c in self._v)
 
     def add_uncertainty(self, position_var_m2: float = 0.0, velocity_var_m2ps2: float = 0.0) -> None:
         """Widen P where the inputs were not what the model assumed (a gap bridged with held samples):
@@ -419,6 +470,7 @@ class FusionFilter:
         opts = self.options
         model = opts.measurement_model
         q_meas = _vec3(position_m, "position_m")
+        R_T = np.array(self._R).T
         R_psi = R_xi = None
         if model in ("eq18", "eq21"):
             if quat_global_sensor_mag is None:
@@ -436,10 +488,8 @@ class FusionFilter:
         n = self.n
         # The measurement errors of this fix are fresh white states (Eq. 15-16): their block of P is
         # their covariance, uncorrelated with the rest (also if two updates share a sample).
-        P = self._P.copy()
-        P[:N_CORE, N_CORE:] = 0.0
-        P[N_CORE:, :N_CORE] = 0.0
-        P[N_CORE:, N_CORE:] = 0.0
+        P = np.zeros((n, n))
+        P[:N_CORE, :N_CORE] = self._P
         P[15:21, 15:21] = C_mag
         if C_xi is not None:
             P[21:24, 21:24] = C_xi
@@ -449,15 +499,15 @@ class FusionFilter:
         #   Psi R^T = Exp(Psi_eps) Exp(dtheta) R R^T  ->  Log(Psi R^T) ~ dtheta + Psi_eps.
         z = np.empty(6)
         H = np.zeros((6, n))
-        z[0:3] = q_meas - self._p
+        z[0:3] = q_meas - np.array(self._p)
         H[0:3, P_IDX] = np.eye(3)  # Eq. 18, 20, 21 first row: p_eps + q_eps
         H[0:3, Q_IDX] = np.eye(3)
         H[3:6, TH_IDX] = np.eye(3)
         if model == "eq18":  # Theta_eps + Psi_eps
-            z[3:6] = Rotation.from_matrix(R_psi @ self._R.T).as_rotvec()
+            z[3:6] = log_so3(R_psi @ R_T)
             H[3:6, PSI_IDX] = np.eye(3)
         elif model == "eq20":  # Theta_eps + Xi_eps
-            z[3:6] = Rotation.from_matrix(R_xi @ self._R.T).as_rotvec()
+            z[3:6] = log_so3(R_xi @ R_T)
             H[3:6, XI_IDX] = np.eye(3)
         else:
             # Eq. 21: one orientation measurement, the weighted sum of Psi and Xi, the weights "assigned
@@ -469,8 +519,8 @@ class FusionFilter:
             inv_sum = np.linalg.inv(C_psi + C_xi)
             W_psi = C_xi @ inv_sum
             W_xi = C_psi @ inv_sum
-            z_psi = Rotation.from_matrix(R_psi @ self._R.T).as_rotvec()
-            z_xi = Rotation.from_matrix(R_xi @ self._R.T).as_rotvec()
+            z_psi = log_so3(R_psi @ R_T)
+            z_xi = log_so3(R_xi @ R_T)
             z[3:6] = W_psi @ z_psi + W_xi @ z_xi
             H[3:6, PSI_IDX] = W_psi
             H[3:6, XI_IDX] = W_xi
@@ -484,32 +534,32 @@ class FusionFilter:
         z (m,), H_core (m, 15), R (m, m) SPD. The same gate, Joseph form, injection and reset apply.
         """
         z_a = np.asarray(z, dtype=float)
-        if z_a.ndim != 1 or not np.isfinite(z_a).all():
+        if z_a.ndim != 1 or not math.isfinite(sum(z_a.tolist())):
             raise FilterInputError(f"z must be a finite vector, got {z_a!r}")
         m = z_a.size
         H_a = np.asarray(H_core, dtype=float)
-        if H_a.shape != (m, N_CORE) or not np.isfinite(H_a).all():
+        if H_a.shape != (m, N_CORE) or not math.isfinite(H_a.sum()):
             raise FilterInputError(f"H_core must be a finite ({m}, {N_CORE}) matrix, got shape {H_a.shape}")
         R_a = _spd(R, m, "R")
-        H = np.zeros((m, self.n))
-        H[:, :N_CORE] = H_a
-        return self._kalman_update(self._P.copy(), z_a, H, R_a)
+        # Only the core takes part: H is zero on the magnetic states, so neither S nor the core's gain
+        # and posterior depend on their block (and their own posterior is redrawn at the next step).
+        return self._kalman_update(self._P, z_a, H_a, R_a)
 
     def _kalman_update(
         self, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray | None = None
     ) -> UpdateResult:
+        """The update on P over the core (15) or over core and magnetic states (n): H (m, len(P))."""
         dof = z.size
         PHt = P @ H.T
         S = H @ PHt
         if R is not None:
             S = S + R
         S = 0.5 * (S + S.T)
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            raise FilterInputError("innovation covariance S is not positive definite") from None
+        L_inv = _cholesky_inverse(S)
+        if L_inv is None:
+            raise FilterInputError("innovation covariance S is not positive definite")
         # NIS = z^T S^-1 z via the Cholesky factor: |L^-1 z|^2.
-        y = np.linalg.solve(L, z)
+        y = L_inv @ z
         nis = float(y @ y)
         self._last_nis = nis
         gate = self.options.gate_chi2
@@ -518,30 +568,31 @@ class FusionFilter:
             self._rejected += 1
             return UpdateResult(False, nis, dof, f"chi-square gate: NIS {nis:.3g} > {gate:g}")
 
-        K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1 (S symmetric)
+        K = PHt @ (L_inv.T @ L_inv)  # P H^T S^-1
         dx = K @ z
         # Joseph form, kept symmetric: P+ = (I - K H) P (I - K H)^T + K R K^T (R of Eq. 6 is zero for
         # the magnetic fix, whose noise lives in the white states; update_linear passes its own R).
-        IKH = np.eye(self.n) - K @ H
-        P_post = IKH @ P @ IKH.T
+        # Only the core's posterior is kept (the magnetic states' is redrawn at the next measurement).
+        IKH = np.eye(P.shape[0]) - K @ H
+        P_post = (IKH @ P @ IKH.T)[:N_CORE, :N_CORE]
         if R is not None:
             P_post += K @ R @ K.T
-        P_post = 0.5 * (P_post + P_post.T)
 
         # Injection into the nominal state, then reset of the error mean to zero.
-        self._p = self._p + dx[P_IDX]
-        self._v = self._v + dx[V_IDX]
+        c = dx[:N_CORE].tolist()
+        p, v, ba, bw = self._p, self._v, self._ba, self._bw
+        self._p = (p[0] + c[0], p[1] + c[1], p[2] + c[2])
+        self._v = (v[0] + c[3], v[1] + c[4], v[2] + c[5])
         dth = dx[TH_IDX]
-        self._R = exp_so3(dth) @ self._R
-        self._ba = self._ba + dx[BA_IDX]
-        self._bw = self._bw + dx[BW_IDX]
+        self._R = _rows(exp_so3(dth) @ np.array(self._R))
+        self._ba = (ba[0] + c[9], ba[1] + c[10], ba[2] + c[11])
+        self._bw = (bw[0] + c[12], bw[1] + c[13], bw[2] + c[14])
         # Reset: the other states reset with identity, the orientation with reset_jacobian J, so
         # P <- G P G^T with G = I but for its orientation block: J applied to those rows and columns.
         J = reset_jacobian(dth)
         P_post[TH_IDX, :] = J @ P_post[TH_IDX, :]
         P_post[:, TH_IDX] = P_post[:, TH_IDX] @ J.T
         self._P = 0.5 * (P_post + P_post.T)
-        # The magnetic states' posterior is discarded at the next predict (white, Eq. 15-16).
 
         self._last_accepted = True
         self._steps_since_update = 0
@@ -550,9 +601,10 @@ class FusionFilter:
             if self._history and self._history[-1][0] == self._step:
                 rec = self._history[-1]
                 rec[4], rec[5] = nominal, self._P
-                rec[6] = dx if rec[6] is None else rec[6] + dx
+                rec[6] = dx[:N_CORE] if rec[6] is None else rec[6] + dx[:N_CORE]
             else:  # an update before any predict: no transition into this step
-                self._history.append([self._step, None, nominal, P, nominal, self._P, dx])
+                self._history.append([self._step, None, nominal, P[:N_CORE, :N_CORE].copy(), nominal, self._P,
+                                      dx[:N_CORE]])
         return UpdateResult(True, nis, dof)
 
     # ------------------------------------------------------------------------------------------------
@@ -560,15 +612,15 @@ class FusionFilter:
     # ------------------------------------------------------------------------------------------------
     @property
     def position_m(self) -> np.ndarray:
-        return self._p.copy()
+        return np.array(self._p)
 
     @property
     def velocity_mps(self) -> np.ndarray:
-        return self._v.copy()
+        return np.array(self._v)
 
     @property
     def R_global_sensor(self) -> np.ndarray:
-        return self._R.copy()
+        return np.array(self._R)
 
     @property
     def quat_global_sensor(self) -> np.ndarray:
@@ -577,19 +629,29 @@ class FusionFilter:
 
     @property
     def acc_bias_mps2(self) -> np.ndarray:
-        return self._ba.copy()
+        return np.array(self._ba)
 
     @property
     def gyr_bias_radps(self) -> np.ndarray:
-        return self._bw.copy()
+        return np.array(self._bw)
 
     @property
     def nominal(self) -> NominalState:
-        return NominalState(self._p.copy(), self._v.copy(), self._R.copy(), self._ba.copy(), self._bw.copy())
+        return NominalState(np.array(self._p), np.array(self._v), np.array(self._R), np.array(self._ba),
+                            np.array(self._bw))
 
     @property
     def covariance(self) -> np.ndarray:
-        """The full error-state covariance (n x n), a copy."""
+        """The error-state covariance (n x n) as the next measurement sees it: the core's (15x15, see
+        :attr:`core_covariance`) and the magnetic states' default R, uncorrelated (Eq. 15-16)."""
+        P = np.zeros((self.n, self.n))
+        P[:N_CORE, :N_CORE] = self._P
+        P[N_CORE:, N_CORE:] = self._mag_cov_default
+        return P
+
+    @property
+    def core_covariance(self) -> np.ndarray:
+        """The covariance of the 15 core error states (p, v, dtheta, b_a, b_w), a copy."""
         return self._P.copy()
 
     @property
@@ -624,9 +686,9 @@ class FusionFilter:
             segment=segment,
             index=int(index),
             time_s=int(index) / self.rate_hz,
-            position_m=self._p.copy(),
-            position_source_m=R_gm.T @ self._p,
-            velocity_mps=self._v.copy(),
+            position_m=np.array(self._p),
+            position_source_m=R_gm.T @ np.array(self._p),
+            velocity_mps=np.array(self._v),
             quat_global_sensor=self.quat_global_sensor,
             quat_global_source=Rotation.from_matrix(R_gm).as_quat(scalar_first=True),
             covariance=self.pose_covariance,

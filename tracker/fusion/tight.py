@@ -206,7 +206,7 @@ def apply_pulse(
         m = m._replace(R_T2=m.R_T2 * noise_scale)
     nu = np.asarray(field.field_T, dtype=float) - m.predicted_T
     if gate_chi2 is not None:
-        P = filt.covariance[:N_CORE, :N_CORE]
+        P = filt.core_covariance
         value = nis(nu, m.H_core @ P @ m.H_core.T + m.R_T2)
         if value > gate_chi2:
             return UpdateResult(False, value, 3, f"chi-square gate: NIS {value:.3g} > {gate_chi2:g}")
