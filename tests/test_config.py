@@ -127,6 +127,8 @@ def _err(text: str) -> str:
         ('[simulation]\nscenario = "moonwalk"\n', "config.toml: simulation.scenario: "),
         ('[simulation]\nprofile = "loud"\n', "config.toml: simulation.profile: unknown noise profile 'loud'"),
         ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
+        ("[orientation]\nearth_field_norm = 1.0\n", "config.toml: orientation: orientation options: give"),
+        ("[orientation]\ntau = 1.0\n", "config.toml: orientation.tau: unknown key"),
     ],
 )
 def test_each_mistake_names_file_key_and_problem(text, message):
@@ -173,6 +175,20 @@ def test_dump_reads_back_to_the_same_configuration(path):
     cfg = load_config(path)
     again = loads(C.dumps(cfg), file="dump.toml")
     assert again == cfg
+
+
+def test_orientation_keys_change_the_trackers_settings_not_vqfs_defaults():
+    """[orientation] is laid over tracker.orientation.UNDER_COILS: a key given changes only itself."""
+    from tracker.orientation import UNDER_COILS, OrientationOptions
+
+    assert loads("").orientation == UNDER_COILS != OrientationOptions()
+    cfg = loads("[orientation]\nearth_field_norm = 1.0\nearth_field_dip_deg = 67.3\n")
+    assert cfg.orientation.earth_field_dip_deg == 67.3
+    assert cfg.orientation.tau_mag_s == UNDER_COILS.tau_mag_s and cfg.orientation.static_field
+    assert loads(C.dumps(cfg), file="dump.toml") == cfg
+    from tracker.service import pipeline_options  # and the daemon's pipeline gets them
+
+    assert pipeline_options(cfg).orientation == cfg.orientation
 
 
 def test_dids_accept_label_hex_and_toml_integers():

@@ -212,3 +212,54 @@ def test_a_slow_turn_at_the_start_is_not_taken_for_a_gyro_bias():
     turning_gyr = still_gyr + np.array([rate, 0.0, 0.0])
     assert (turning_gyr.std(axis=0) < opts.static_max_std_radps).all()  # the gyro alone cannot tell
     assert static_bias_radps(turning_gyr, turning_acc, opts) is None
+
+
+def test_a_still_start_gives_vqf_the_earth_field_it_sees():
+    """static_field: the first second's usable magnetometer rows (the coils' samples and hold-off left
+    out) against its specific force give VQF its reference norm and dip; streaming and batch alike,
+    bit for bit. Without it VQF has none until it has turned faster than 20 deg/s for 5 s (0, 0)."""
+    R = Rotation.from_euler("zyx", [40.0, 10.0, -5.0], degrees=True)
+    n = 600
+    rng = np.random.default_rng(3)
+    gyr, acc, mag, on = coil_schedule_inputs(n)
+    _, acc, mag_earth = static_inputs(R, n, 0.98 * B_EARTH_G)
+    mag = mag_earth + np.where(on[:, None], R.inv().apply([0.0, 3.0, 0.0]), 0.0)
+    gyr = gyr + rng.normal(0.0, 0.011, (n, 3))
+    acc = acc + rng.normal(0.0, 0.011, (n, 3))
+    mag = mag + rng.normal(0.0, 0.002, (n, 3))
+    opts = OrientationOptions(static_field=True)
+    est = OrientationEstimator(RATE_HZ, opts)
+    plain = OrientationEstimator(RATE_HZ)
+    q_stream = []
+    for k in range(n):
+        q_stream.append(est.update(gyr[k], acc[k], mag[k], not on[k]))
+        plain.update(gyr[k], acc[k], mag[k], not on[k])
+    norm, dip = est.mag_reference
+    assert norm == pytest.approx(0.98, abs=2e-3) and dip == pytest.approx(DIP_DEG, abs=0.3)
+    assert plain.mag_reference == (0.0, 0.0)
+    assert not est.mag_disturbed and plain.mag_disturbed
+    q_batch = estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=opts)
+    assert np.array_equal(q_batch, np.array(q_stream))
+    # a configured field wins over the measured one
+    given = OrientationEstimator(RATE_HZ, OrientationOptions(static_field=True, earth_field_norm=1.0,
+                                                             earth_field_dip_deg=60.0))
+    for k in range(n):
+        given.update(gyr[k], acc[k], mag[k], not on[k])
+    assert abs(given.mag_reference[1] - 60.0) < 2.0  # VQF adapts it slowly, but not to the 67.3 seen
+
+
+def test_a_moving_start_leaves_the_earth_field_to_vqf():
+    """No static start (the MTx turns at 30 deg/s about a horizontal axis): no field reference from it,
+    the same quaternions as without static_field."""
+    n = 240
+    t = np.arange(n) / RATE_HZ
+    rate = math.radians(30.0)
+    R = Rotation.from_rotvec(np.outer(rate * t, [1.0, 0.0, 0.0]))
+    acc = R.inv().apply(np.tile([0.0, 0.0, G], (n, 1)))
+    mag = R.inv().apply(np.tile(1.1 * B_EARTH_G, (n, 1)))
+    gyr = np.tile([rate, 0.0, 0.0], (n, 1))
+    est = OrientationEstimator(RATE_HZ, OrientationOptions(static_field=True))
+    plain = OrientationEstimator(RATE_HZ)
+    for k in range(n):
+        assert np.array_equal(est.update(gyr[k], acc[k], mag[k]), plain.update(gyr[k], acc[k], mag[k]))
+    assert est.mag_reference == plain.mag_reference

@@ -25,6 +25,7 @@ from pathlib import Path, PurePath
 from typing import Any, Literal
 
 from drivers.samples import COIL_NAMES, PulseSchedule
+from tracker.orientation import UNDER_COILS, OrientationOptions
 
 EX_CONFIG = 78  # sysexits.h: configuration error; systemd's RestartPreventExitStatus=78
 EMBEDDED_DEFAULT = "<embedded default>"
@@ -169,12 +170,13 @@ def _expected_word(hint: Any) -> str:
     return getattr(hint, "__name__", str(hint))
 
 
-def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "") -> Any:
+def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "", base: Any = None) -> Any:
     """Build dataclass ``cls`` from TOML ``table``: keys are field names, values checked by type hint.
 
     Unknown keys and wrong types raise ConfigError naming ``file`` and the dotted key; missing keys
-    take the field's default (a field without default is required). A ValueError raised by the
-    dataclass's own ``__post_init__`` becomes a ConfigError on ``key_prefix``.
+    take the field's default (a field without default is required), or ``base``'s value when a base
+    instance is given. A ValueError raised by the dataclass's own ``__post_init__`` becomes a
+    ConfigError on ``key_prefix``.
     """
     if not isinstance(table, dict):
         raise ConfigError(file, key_prefix, f"expected a table, got {_describe(table)}")
@@ -188,10 +190,10 @@ def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "") -> An
         kwargs[key] = _convert(hints[key], value, file=file, key=_join(key_prefix, key))
     for name, f in fields.items():
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if name not in kwargs and required:
+        if name not in kwargs and required and base is None:
             raise ConfigError(file, _join(key_prefix, name), "missing (this key is required)")
     try:
-        obj = cls(**kwargs)
+        obj = cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
         if callable(getattr(obj, "validate", None)):  # option classes that check themselves on demand
             obj.validate()
         return obj
@@ -446,6 +448,7 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     filter: FilterOptions = field(default_factory=lambda: _default_of(FilterOptions))
     magnetic: MagneticOptions = field(default_factory=lambda: _default_of(MagneticOptions))
+    orientation: OrientationOptions = field(default_factory=lambda: UNDER_COILS)
     source: str = field(default=EMBEDDED_DEFAULT, compare=False)
 
     @property
@@ -517,7 +520,10 @@ def config_from_dict(table: dict, *, file: str = EMBEDDED_DEFAULT, base_dir: Pat
         if name not in _SECTIONS:
             raise ConfigError(file, name, f"unknown section (known sections: {', '.join(_SECTIONS)})")
         sections[name] = value
-    cfg = from_table(Config, sections, file=file)
+    # [orientation] changes the tracker's settings (UNDER_COILS), not VQF's published defaults
+    orientation = from_table(OrientationOptions, sections.pop("orientation", {}), file=file,
+                             key_prefix="orientation", base=UNDER_COILS)
+    cfg = dataclasses.replace(from_table(Config, sections, file=file), orientation=orientation)
     coil = cfg.coil
     if coil.calibration_file is not None:
         coil = dataclasses.replace(coil, calibration_file=_resolve(coil.calibration_file, base_dir))

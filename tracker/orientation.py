@@ -61,6 +61,14 @@ class OrientationOptions:
     # data included), but a turn of 1 deg/s moves gravity by 0.17 m/s^2 a second. 0.025 is twice the
     # MTx's accelerometer noise (0.011 m/s^2 RMS at 30 Hz); the bench's hand showed 0.04-0.05.
     static_max_acc_std_mps2: float = 0.025
+    # ... and, with static_field, the earth field's norm and dip over the start's usable magnetometer
+    # samples (at least static_field_min_samples) become VQF's reference, unless earth_field_norm/dip
+    # are given. Why: VQF accepts its first reference only after 5 s of consistent field while turning
+    # faster than 20 deg/s (magNewFirstTime, magNewMinGyr); a source MTx on the lower back rarely turns
+    # that fast, so on a 10-minute walk its VQF never had one, called every sample disturbed and drifted
+    # 14 deg in heading (UNDER_COILS turns this on; off, VQF as published).
+    static_field: bool = False
+    static_field_min_samples: int = 10
 
     def validate(self) -> None:
         if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
@@ -81,6 +89,9 @@ class OrientationOptions:
         for name, value in (("tau_acc_s", self.tau_acc_s), ("tau_mag_s", self.tau_mag_s)):
             if not value > 0:
                 raise ValueError(f"orientation options: {name} must be > 0 s, got {value}")
+        if not (isinstance(self.static_field_min_samples, int) and self.static_field_min_samples >= 1):
+            raise ValueError("orientation options: static_field_min_samples must be an integer >= 1, "
+                             f"got {self.static_field_min_samples!r}")
         for name, value in (("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
@@ -105,6 +116,17 @@ class OrientationOptions:
 # (the test checks it against scipy). Elementwise, so one row and a batch round identically, and the
 # per-sample cost stays at a few additions (the daemon runs one per MTx per sample).
 _C = math.sqrt(0.5)
+
+
+# The tracker's settings (tracker.pipeline's default, the daemon's [orientation]): under the coils only
+# 40 % of the samples reach VQF's heading correction (the schedule's pulses and their hold-off mask
+# samples 0-42 of 72), and VQF's per-sample tau_mag of 9 s then acts as 22 s. 4.5 s makes it 11 s.
+# Measured (tracker eval-long, README "Long runs"): minute 10 of a simulated walk without rest at
+# 17-23 mm / 1.7-2.7 deg instead of 29-42 mm / 3.6-5.4 deg at 9 s (seeds 0-1, static_field on in
+# both; without it 48-81 mm / 7.8-8.6 deg); Table I (10 runs per row) within 0.1 mm and 0.01-0.03 deg
+# lower, but the bench +1.4 mm / +0.12 deg; on BROAD, gated as under the coils, 1.80 -> 1.88 deg (the
+# real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)).
+UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -208,7 +230,7 @@ def estimate(
     if mag is None:
         if 0 < k < n:
             first = vqf.updateBatch(gyr_a[:k], acc_a[:k])["quat6D"]
-            _apply_static_bias(vqf, gyr_a[:k], acc_a[:k], options)
+            _apply_static_start(vqf, gyr_a[:k], acc_a[:k], None, options)
             rest = vqf.updateBatch(gyr_a[k:], acc_a[k:])["quat6D"]
             return quat_global_from_enu(np.concatenate([first, rest]))
         return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a)["quat6D"])
@@ -222,20 +244,43 @@ def estimate(
     mag_a[~use] = 0.0  # VQF's own "no magnetometer sample" marker
     if 0 < k < n:
         first = vqf.updateBatch(gyr_a[:k], acc_a[:k], mag_a[:k])["quat9D"]
-        _apply_static_bias(vqf, gyr_a[:k], acc_a[:k], options)
+        _apply_static_start(vqf, gyr_a[:k], acc_a[:k], mag_a[:k], options)
         rest = vqf.updateBatch(gyr_a[k:], acc_a[k:], mag_a[k:])["quat9D"]
         return quat_global_from_enu(np.concatenate([first, rest]))
     return quat_global_from_enu(vqf.updateBatch(gyr_a, acc_a, mag_a)["quat9D"])
 
 
-def _apply_static_bias(vqf: VQF, gyr_start: np.ndarray, acc_start: np.ndarray,
-                       options: OrientationOptions) -> bool:
+def static_field_reference(acc: np.ndarray, mag: np.ndarray) -> tuple[float, float] | None:
+    """(norm in the magnetometer's unit, dip in degrees, positive downward) of the earth field seen by a
+    still MTx: the mean field against the mean specific force (which points up), VQF's definition of
+    the dip (-asin(B_up / |B|)). None without rows or with a zero field or force."""
+    if len(acc) == 0 or len(mag) == 0:
+        return None
+    b = np.mean(mag, axis=0)
+    up = np.mean(acc, axis=0)
+    nb, nu = float(np.linalg.norm(b)), float(np.linalg.norm(up))
+    if not (nb > 0 and nu > 0 and math.isfinite(nb + nu)):
+        return None
+    s = float(np.clip(b @ up / (nb * nu), -1.0, 1.0))
+    return nb, -math.degrees(math.asin(s))
+
+
+def _apply_static_start(vqf: VQF, gyr_start: np.ndarray, acc_start: np.ndarray, mag_start: np.ndarray | None,
+                        options: OrientationOptions) -> bool:
+    """The static start's gyro bias (and, with options.static_field, its earth-field reference) for VQF.
+    mag_start: the start's magnetometer rows, the unusable ones zero (VQF's marker), or None."""
     bias = static_bias_radps(gyr_start, acc_start, options)
     if bias is None:
         return False
     # sigma: the mean of n samples of the MTx's ~0.011 rad/s noise, floored at 0.05 deg/s
     sigma = max(float(gyr_start.std(axis=0).max()) / np.sqrt(len(gyr_start)), math.radians(0.05))
     vqf.setBiasEstimate(np.ascontiguousarray(bias), sigma)
+    if options.static_field and options.earth_field_norm is None and mag_start is not None:
+        usable = mag_start.any(axis=1)
+        if int(usable.sum()) >= options.static_field_min_samples:
+            ref = static_field_reference(acc_start[usable], mag_start[usable])
+            if ref is not None:
+                vqf.setMagRef(ref[0], math.radians(ref[1]))
     return True
 
 
@@ -257,6 +302,7 @@ class OrientationEstimator:
         self._static_n = _static_samples(self.rate_hz, self.options)
         self._static_gyr: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._static_acc: list[np.ndarray] | None = [] if self._static_n > 0 else None
+        self._static_mag: list[np.ndarray] | None = [] if self._static_n > 0 else None
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
@@ -282,14 +328,16 @@ class OrientationEstimator:
                 raise ValueError(f"OrientationEstimator.update: mag must be (3,), got {m.shape}")
             use = self._since_invalid > self._holdoff and math.isfinite(sum(m.tolist()))
         self._mag_used = use
-        self._vqf.update(g, a, m if use else self._zero)
+        m_used = m if use else self._zero
+        self._vqf.update(g, a, m_used)
         if self._static_gyr is not None:
             self._static_gyr.append(g.copy())
             self._static_acc.append(a.copy())
+            self._static_mag.append(m_used.copy())
             if len(self._static_gyr) == self._static_n:
-                _apply_static_bias(self._vqf, np.array(self._static_gyr), np.array(self._static_acc),
-                                   self.options)
-                self._static_gyr = self._static_acc = None
+                _apply_static_start(self._vqf, np.array(self._static_gyr), np.array(self._static_acc),
+                                    np.array(self._static_mag), self.options)
+                self._static_gyr = self._static_acc = self._static_mag = None
         return self.quat_global_sensor
 
     @property

@@ -45,7 +45,7 @@ from tracker.magnetic.calibration import coil_set_from_options
 from tracker.magnetic.demodulation import PulseDemodulator, PulseField, PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
-from tracker.orientation import OrientationEstimator, OrientationOptions
+from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
 from tracker.so3 import cross3, log_so3, matrix_from_quat
 
@@ -53,7 +53,7 @@ from tracker.so3 import cross3, log_so3, matrix_from_quat
 # bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated
 # bias tilts the source by several degrees (measured: source orientation RMS 4.1 deg -> 1.3 deg over
 # 15 simulated runs; /tmp-free reproduction: tracker eval, source_orientation_rms_deg).
-TRACKER_ORIENTATION = OrientationOptions()
+TRACKER_ORIENTATION = UNDER_COILS
 
 # The cost of deferred work in units of about one predict with its snapshot (~25 us; run_deferred
 # spends PipelineOptions.deferred_units_per_sample of them per sample): one pulse's measurement update
@@ -211,12 +211,16 @@ METHODS: dict[str, dict] = {
                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
     # "tight-walk" with Xi's tilt every 12 samples (10 Hz) as well, its heading left to the pulses and
     # the cycle's Xi: the relative tilt between cycles leaks gravity into a_net. Only while the
-    # segment's VQF knows its gyro bias (its bias sigma <= 0.2 deg/s): VQF's tilt errs by about its
+    # segment's VQF knows its gyro bias (its bias sigma <= 0.3 deg/s): VQF's tilt errs by about its
     # bias error times tau_acc (3 s), slowly (correlation time 1-4 s), and the bench's hand never
     # rests, so its VQF keeps its starting 0.5 deg/s sigma (0.40 after 30 s) and a 1-6 deg tilt error
     # (seed 1); applied as white 0.5 deg noise at 10 Hz it drew the filter's tilt sigma to 0.28 deg
     # (orientation NEES 300-1100) and the position off by metres (seed 1: 2351 mm, tight-walk 127).
     # With the static start the body rows' sigma is 0.09-0.11 deg/s and they keep the whole gain.
+    # The limit was 0.2 deg/s until 2026-12-18 late: VQF's sigma grows without rest (0.107 -> 0.289 in
+    # 10 minutes of walking, its tilt still 0.5 deg off), so a long walk lost the periodic Xi after 4.5
+    # minutes; at 0.3 after about 11 (tracker eval-long, seeds 0-1, minutes 6-10: orientation 1.0-2.6
+    # -> 0.4-2.6 deg, seed 1's minute 10 1.67 -> 0.59), the bench (0.40 and more) still without it.
     # 10 runs per row against "tight-walk": position RMS lower on eight rows (arm walking 18.9 -> 15.0
     # mm, T1 walking 25.4 -> 21.4, thigh 23.8 -> 20.9, T1 rotation 16.9 -> 15.8, T1 latero-flexion
     # 16.7 -> 15.6, abduction 17.9 -> 17.0, near metal 32.9 -> 31.6), the bench equal bit for bit
@@ -234,7 +238,7 @@ METHODS: dict[str, dict] = {
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
                             xi_heading_noise_unsure_rad=math.radians(3.0),
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
-                            xi_every_max_bias_sigma_radps=math.radians(0.2),
+                            xi_every_max_bias_sigma_radps=math.radians(0.3),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
 DEFAULT_METHOD = "tight-walk-tilt"
@@ -1005,6 +1009,11 @@ class Pipeline:
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}
+
+    @property
+    def source_orientation(self) -> OrientationEstimator:
+        """The source MTx's orientation estimator (Phi), for status and evaluation; not to be fed."""
+        return self._source_orientation
 
 
 def coil_on_in_cycle(schedule) -> tuple[bool, ...]:

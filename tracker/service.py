@@ -141,6 +141,7 @@ def pipeline_options(
         kw["filter"] = cfg.filter
     if dataclasses.is_dataclass(mag):
         kw["magnetic"] = mag
+    kw["orientation"] = cfg.orientation
     if source_imu_offset_m is not None:
         kw["source_imu_offset_m"] = tuple(float(v) for v in source_imu_offset_m)
     return method_options(cfg.tracking.method, PipelineOptions(**kw))

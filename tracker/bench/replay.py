@@ -13,51 +13,18 @@ run the pipeline of the paper's method, collect the poses: what ``tracker replay
 
 from __future__ import annotations
 
-import copy
 import statistics
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 NAME = "replay"
 DESCRIPTION = "replay of a 10-minute recording (paper method, one remote sensor), times real time"
-BASE_SCENARIO = "arm_walking"
-WALK_END_S = 22.0  # arm_walking walks from 4 s to 22 s at 1.2 m/s, then stops by 24 s and rests to 26 s
-WALK_SPEED_MPS = 1.2
-
-
-def stretched_walk(duration_s: float):
-    """arm_walking with its steady walking phase lengthened so that the scenario lasts ``duration_s``."""
-    from tracker.simulation.scenario import SCENARIO_DIR, parse_scenario
-
-    path = SCENARIO_DIR / f"{BASE_SCENARIO}.toml"
-    text = path.read_text(encoding="utf-8")
-    doc = tomllib.loads(text)
-    extra = duration_s - float(doc["scenario"]["duration"])
-    if extra < 0:
-        raise ValueError(f"stretched_walk: {duration_s} s is shorter than {BASE_SCENARIO}")
-    doc = copy.deepcopy(doc)
-    doc["scenario"]["duration"] = duration_s
-    doc["scenario"]["name"] = f"{BASE_SCENARIO}_{int(duration_s)}s"
-    doc.pop("paper", None)
-    for body in doc["body"]:
-        for kf in body.get("keyframes", []):
-            if kf["t"] >= WALK_END_S:
-                kf["t"] += extra
-                if "position" in kf and body["parent"] == "world":
-                    kf["position"] = [kf["position"][0] + WALK_SPEED_MPS * extra, *kf["position"][1:]]
-        for per in body.get("periodic", []):
-            env = per.get("envelope")
-            if env:
-                per["envelope"] = [e + extra if e >= WALK_END_S else e for e in env]
-    return parse_scenario(doc, f"<{BASE_SCENARIO} stretched to {duration_s:g} s>", text)
-
-
 def write_long_recording(path: Path, duration_s: float) -> float:
     """Simulate and write the recording; returns its duration in seconds."""
     from tracker.simulation.export import write_recording
     from tracker.simulation.generate import generate
+    from tracker.simulation.scenario import stretched_walk
 
     res = generate(stretched_walk(duration_s), seed=0, profile="paper", keep_internal=False, oversample=2)
     write_recording(res, path, command="tracker bench replay")

@@ -72,7 +72,7 @@ def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:
     return [(ch, t, b) for t, _, ch, b in items]
 
 
-def _angle_error_deg(quats_wxyz: list, truth: Rotation) -> np.ndarray:
+def angle_error_deg(quats_wxyz: list, truth: Rotation) -> np.ndarray:
     """The smallest rotation between estimated and true orientations, per sample (deg)."""
     if not quats_wxyz:
         return np.array([])
@@ -128,8 +128,8 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
         est_M = np.array([p.position_source_m for p in P]).reshape(-1, 3)
         e_pos = np.linalg.norm(est_G - true_G, axis=1) * 1e3
         e_pos_M = np.linalg.norm(est_M - true_M, axis=1) * 1e3
-        e_ori = _angle_error_deg([p.quat_global_sensor for p in P], res.truth[name].rotation[ks])
-        e_src = _angle_error_deg([p.quat_global_source for p in P], res.truth["source"].rotation[ks])
+        e_ori = angle_error_deg([p.quat_global_sensor for p in P], res.truth[name].rotation[ks])
+        e_src = angle_error_deg([p.quat_global_source for p in P], res.truth["source"].rotation[ks])
         fixes = [(i, q) for seg, i, q in pipeline.fix_log if seg == name and i - k0 >= WARMUP_S * res.rate_hz]
         e_mag = np.array([np.linalg.norm(q - res.relative_position_m(name)[i - k0]) * 1e3 for i, q in fixes])
         series = {}

@@ -670,3 +670,33 @@ def _parse_disturbances(r: _Reader, doc: dict, L: float, T: float, imu_names: se
                 f"{dw}.kind", f"unknown disturbance {kind!r} (ferromagnetic, magnet, coil_failure, dropout)"
             )
     return out
+
+
+# ---- long runs (tracker bench replay, tracker eval-long) -------------------------------------------
+_WALK_SCENARIO = "arm_walking"
+_WALK_END_S = 22.0  # arm_walking walks from 4 s to 22 s at 1.2 m/s, then stops by 24 s and rests to 26 s
+_WALK_SPEED_MPS = 1.2
+
+
+def stretched_walk(duration_s: float) -> Scenario:
+    """arm_walking with its steady walking phase lengthened so that the scenario lasts ``duration_s``."""
+    path = SCENARIO_DIR / f"{_WALK_SCENARIO}.toml"
+    text = path.read_text(encoding="utf-8")
+    doc = tomllib.loads(text)
+    extra = duration_s - float(doc["scenario"]["duration"])
+    if extra < 0:
+        raise ValueError(f"stretched_walk: {duration_s} s is shorter than {_WALK_SCENARIO}")
+    doc["scenario"]["duration"] = duration_s
+    doc["scenario"]["name"] = f"{_WALK_SCENARIO}_{int(duration_s)}s"
+    doc.pop("paper", None)
+    for body in doc["body"]:
+        for kf in body.get("keyframes", []):
+            if kf["t"] >= _WALK_END_S:
+                kf["t"] += extra
+                if "position" in kf and body["parent"] == "world":
+                    kf["position"] = [kf["position"][0] + _WALK_SPEED_MPS * extra, *kf["position"][1:]]
+        for per in body.get("periodic", []):
+            env = per.get("envelope")
+            if env:
+                per["envelope"] = [e + extra if e >= _WALK_END_S else e for e in env]
+    return parse_scenario(doc, f"<{_WALK_SCENARIO} stretched to {duration_s:g} s>", text)
