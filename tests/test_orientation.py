@@ -263,3 +263,22 @@ def test_a_moving_start_leaves_the_earth_field_to_vqf():
     for k in range(n):
         assert np.array_equal(est.update(gyr[k], acc[k], mag[k]), plain.update(gyr[k], acc[k], mag[k]))
     assert est.mag_reference == plain.mag_reference
+
+
+def test_broad_with_the_trackers_settings_under_the_coils(broad_dir, tmp_path):
+    """`--gate-paper-schedule --tracker-settings`: UNDER_COILS on the real trials, gated as under the
+    coils. Not held to plain VQF (exit 0, the check does not apply), but a working estimator still:
+    its mean within 0.2 deg of VQF's own settings gated alike (measured 1.88 against 1.80 deg)."""
+    import json
+
+    from tracker.cli import main
+
+    runs = {}
+    for extra in ([], ["--tracker-settings"]):
+        out = tmp_path / f"broad{len(extra)}.json"
+        args = ["eval-orientation", "--data", str(broad_dir), "--gate-paper-schedule", "--json", str(out)]
+        assert main(args + extra) == 0
+        runs[bool(extra)] = json.loads(out.read_text())
+    assert runs[True]["tracker_settings"] and not runs[False]["tracker_settings"]
+    ours, vqf_gated = runs[True]["mean_total_deg"]["ours"], runs[False]["mean_total_deg"]["ours"]
+    assert ours != vqf_gated and abs(ours - vqf_gated) < 0.2

@@ -22,13 +22,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="ignore the magnetometer as if the paper's coils fired (3 x 60 ms per 600 ms, plus the "
         "hold-off): what the gating costs; the 0.1 deg check then does not apply",
     )
+    parser.add_argument(
+        "--tracker-settings",
+        action="store_true",
+        help="the tracker's settings under the coils (tracker.orientation.UNDER_COILS: static_field, "
+        "tau_mag_s 4.5 s) instead of VQF's published ones; the 0.1 deg check then does not apply",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     from tracker.evaluation.broad import TOLERANCE_DEG, evaluate
+    from tracker.orientation import UNDER_COILS
 
+    options = UNDER_COILS if args.tracker_settings else None
+    checked = not (args.gate_paper_schedule or args.tracker_settings)
     try:
-        results = evaluate(args.data, gate_paper_schedule=args.gate_paper_schedule)
+        results = evaluate(args.data, options, gate_paper_schedule=args.gate_paper_schedule)
     except (FileNotFoundError, ValueError) as exc:
         print(f"eval-orientation: {exc}", file=sys.stderr)
         return 2
@@ -46,10 +55,12 @@ def main(args: argparse.Namespace) -> int:
     mean_ours = sum(r.ours.total_deg for r in results) / n
     mean_vqf = sum(r.vqf.total_deg for r in results) / n
     worst = max(r.max_difference_deg for r in results)
-    ok = worst <= TOLERANCE_DEG or args.gate_paper_schedule
+    ok = worst <= TOLERANCE_DEG or not checked
     print(f"mean total RMSE: ours {mean_ours:.3f} deg, vqf {mean_vqf:.3f} deg over {n} trials (deg)")
-    if args.gate_paper_schedule:
-        verdict = f"gated as under the coils: the {TOLERANCE_DEG} deg check does not apply"
+    if not checked:
+        what = " and ".join(w for w, on in (("gated as under the coils", args.gate_paper_schedule),
+                                           ("the tracker's settings", args.tracker_settings)) if on)
+        verdict = f"{what}: the {TOLERANCE_DEG} deg check does not apply"
     else:
         verdict = f"{'within' if ok else 'OUTSIDE'} {TOLERANCE_DEG} deg"
     print(f"largest difference ours - vqf: {worst:.2e} deg ({verdict})")
@@ -58,6 +69,7 @@ def main(args: argparse.Namespace) -> int:
             "metric": "BROAD RMSE over movement samples, deg (total, heading, inclination)",
             "tolerance_deg": TOLERANCE_DEG,
             "gate_paper_schedule": args.gate_paper_schedule,
+            "tracker_settings": args.tracker_settings,
             "trials": [r.as_dict() for r in results],
             "mean_total_deg": {"ours": mean_ours, "vqf": mean_vqf},
             "within_tolerance": ok,
