@@ -64,7 +64,7 @@ async def started(svc: Service, timeout_s: float = 20.0) -> asyncio.Task:
     try:
         await wait_for(lambda: svc.counters.poses > 0 or task.done(), timeout_s, "the first pose")
     except AssertionError:
-        task.cancel()
+        await stopped_anyway(svc, task)
         raise
     if task.done():
         raise AssertionError(f"the service ended early with {task.result()}")
@@ -74,6 +74,19 @@ async def started(svc: Service, timeout_s: float = 20.0) -> asyncio.Task:
 async def stop(svc: Service, task: asyncio.Task) -> int:
     svc.request_stop("test")
     return await asyncio.wait_for(task, 10.0)
+
+
+async def stopped_anyway(svc: Service, task: asyncio.Task) -> None:
+    """After a failed wait: stop the service the way the daemon stops (its zenoh session closed), not by
+    cancelling it. Why: a task cancelled and then cancelled again by asyncio.run's clean-up skipped the
+    close, and zenoh's threads then kept the interpreter (and the whole pytest run) from exiting."""
+    if task.done():
+        return
+    svc.request_stop("test failed")
+    try:
+        await asyncio.wait_for(asyncio.shield(task), 10.0)
+    except BaseException:  # noqa: BLE001 (the test's own failure is what gets reported)
+        task.cancel()
 
 
 def open_fds() -> int:

@@ -12,7 +12,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from faults_support import Timed, open_fds, sim_config, started, stop, wait_for
+from faults_support import Timed, open_fds, sim_config, started, stop, stopped_anyway, wait_for
 
 from drivers.samples import BusSample
 from tracker.pose import PoseFlags
@@ -66,15 +66,19 @@ def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path)
 
     async def main():
         task = await started(svc)
-        await wait_for(lambda: len(out.poses) >= 100, 10, "100 poses")
-        for cycle in range(20):
-            last = out.poses[-1].index
-            svc.rig.xm.disconnect(reconnect_after_s=0.1)
-            # publishing again within 3 s of the link coming back, every time
-            await wait_for(lambda: out.poses[-1].index > last + 20, 3.5, f"poses after cycle {cycle}")  # noqa: B023
-            if cycle in (3, 19):
-                await asyncio.sleep(0.3)  # let the reconnect's leftovers finish
-                marks.append((open_fds(), len(asyncio.all_tasks()), tracemalloc.get_traced_memory()[0]))
+        try:
+            await wait_for(lambda: len(out.poses) >= 100, 10, "100 poses")
+            for cycle in range(20):
+                last = out.poses[-1].index
+                svc.rig.xm.disconnect(reconnect_after_s=0.1)
+                # publishing again within 3 s of the link coming back, every time
+                await wait_for(lambda: out.poses[-1].index > last + 20, 3.5, f"poses after cycle {cycle}")  # noqa: B023
+                if cycle in (3, 19):
+                    await asyncio.sleep(0.3)  # let the reconnect's leftovers finish
+                    marks.append((open_fds(), len(asyncio.all_tasks()), tracemalloc.get_traced_memory()[0]))
+        except AssertionError:
+            await stopped_anyway(svc, task)
+            raise
         return await stop(svc, task)
 
     tracemalloc.start()
@@ -328,3 +332,27 @@ def test_an_mtx_dropping_off_the_bus_the_others_go_on(mtx_dropped):
 def test_an_mtx_dropping_off_the_bus_is_lost_in_the_status(mtx_dropped):
     _, _, st, _ = mtx_dropped
     assert st.devices["mtx-00300102"] == "lost", st.devices
+
+
+def test_a_test_that_gives_up_still_stops_the_daemon_and_its_zenoh_threads(tmp_path):
+    """faults_support.started timing out (a machine too busy for the rig): the service is stopped the
+    daemon's way, so its zenoh session is closed and no zenoh thread outlives it. Cancelling it instead
+    left the session open, and its threads kept the whole pytest run from exiting (seen twice)."""
+    import threading
+
+    before = {t.ident for t in threading.enumerate()}
+    svc = Service(sim_config(tmp_path))
+
+    async def main():
+        await started(svc, timeout_s=0.5)  # too short for a first pose: the start-up alone takes ~2 s
+
+    with pytest.raises(AssertionError, match="the first pose"):
+        asyncio.run(main())
+    assert svc.publisher is None
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        left = [t for t in threading.enumerate() if t.ident not in before and t.is_alive()]
+        if not left:
+            break
+        time.sleep(0.05)
+    assert not left, [t.name for t in left]
