@@ -68,6 +68,9 @@ def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path)
         task = await started(svc)
         try:
             await wait_for(lambda: len(out.poses) >= 100, 10, "100 poses")
+            # traced from here on only: the marks compare cycles 3 and 19, and tracing every allocation
+            # of the start-up slowed this in-process rig to 10-20 samples/s on a busy 2-core machine
+            tracemalloc.start()
             for cycle in range(20):
                 last = out.poses[-1].index
                 svc.rig.xm.disconnect(reconnect_after_s=0.1)
@@ -81,7 +84,6 @@ def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path)
             raise
         return await stop(svc, task)
 
-    tracemalloc.start()
     try:
         rc = asyncio.run(main())
     finally:
