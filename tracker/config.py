@@ -187,7 +187,15 @@ def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "", base:
         if key not in fields:
             known = ", ".join(sorted(fields))
             raise ConfigError(file, _join(key_prefix, key), f"unknown key (known keys: {known})")
-        kwargs[key] = _convert(hints[key], value, file=file, key=_join(key_prefix, key))
+        f = fields[key]
+        if (dataclasses.is_dataclass(hints[key]) and isinstance(value, dict)
+                and f.default_factory is not dataclasses.MISSING):
+            # a section given in part is laid over the section's own default (Config.orientation's is
+            # the tracker's UNDER_COILS, not OrientationOptions()), not over its class's defaults
+            kwargs[key] = from_table(hints[key], value, file=file, key_prefix=_join(key_prefix, key),
+                                     base=f.default_factory())
+        else:
+            kwargs[key] = _convert(hints[key], value, file=file, key=_join(key_prefix, key))
     for name, f in fields.items():
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         if name not in kwargs and required and base is None:
@@ -520,10 +528,7 @@ def config_from_dict(table: dict, *, file: str = EMBEDDED_DEFAULT, base_dir: Pat
         if name not in _SECTIONS:
             raise ConfigError(file, name, f"unknown section (known sections: {', '.join(_SECTIONS)})")
         sections[name] = value
-    # [orientation] changes the tracker's settings (UNDER_COILS), not VQF's published defaults
-    orientation = from_table(OrientationOptions, sections.pop("orientation", {}), file=file,
-                             key_prefix="orientation", base=UNDER_COILS)
-    cfg = dataclasses.replace(from_table(Config, sections, file=file), orientation=orientation)
+    cfg = from_table(Config, sections, file=file)
     coil = cfg.coil
     if coil.calibration_file is not None:
         coil = dataclasses.replace(coil, calibration_file=_resolve(coil.calibration_file, base_dir))
