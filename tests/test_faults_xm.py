@@ -6,13 +6,14 @@ and a counter wrap, an MTx falling off the bus. And the pipeline itself across g
 from __future__ import annotations
 
 import asyncio
+import gc
 import random
+import sys
 import time
-import tracemalloc
 
 import numpy as np
 import pytest
-from faults_support import Timed, open_fds, sim_config, started, stop, stopped_anyway, wait_for
+from faults_support import Timed, open_fds, rss_mb, sim_config, started, stop, stopped_anyway, wait_for
 
 from drivers.samples import BusSample
 from tracker.pose import PoseFlags
@@ -68,9 +69,6 @@ def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path)
         task = await started(svc)
         try:
             await wait_for(lambda: len(out.poses) >= 100, 10, "100 poses")
-            # traced from here on only: the marks compare cycles 3 and 19, and tracing every allocation
-            # of the start-up slowed this in-process rig to 10-20 samples/s on a busy 2-core machine
-            tracemalloc.start()
             for cycle in range(20):
                 last = out.poses[-1].index
                 svc.rig.xm.disconnect(reconnect_after_s=0.1)
@@ -78,22 +76,23 @@ def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path)
                 await wait_for(lambda: out.poses[-1].index > last + 20, 3.5, f"poses after cycle {cycle}")  # noqa: B023
                 if cycle in (3, 19):
                     await asyncio.sleep(0.3)  # let the reconnect's leftovers finish
-                    marks.append((open_fds(), len(asyncio.all_tasks()), tracemalloc.get_traced_memory()[0]))
+                    del out.poses[:-1], out.times[:-1]  # the test's own list of poses is no leak
+                    gc.collect()
+                    marks.append((open_fds(), len(asyncio.all_tasks()), sys.getallocatedblocks(), rss_mb()))
         except AssertionError:
             await stopped_anyway(svc, task)
             raise
         return await stop(svc, task)
 
-    try:
-        rc = asyncio.run(main())
-    finally:
-        tracemalloc.stop()
+    rc = asyncio.run(main())
     assert rc == 0
-    (fd3, tasks3, mem3), (fd19, tasks19, mem19) = marks
+    (fd3, tasks3, blocks3, rss3), (fd19, tasks19, blocks19, rss19) = marks
     assert fd19 <= fd3, (fd3, fd19)
     assert tasks19 <= tasks3, (tasks3, tasks19)
-    # 16 cycles in between: the pipeline's bounded logs and zenoh's buffers are warm by cycle 3
-    assert mem19 - mem3 < 3e6, (mem3, mem19)
+    # 16 cycles in between (about 2000 samples): the pipeline's bounded logs and zenoh's buffers are
+    # warm by cycle 3. Counted, not traced: tracemalloc slowed this in-process rig to 7 samples/s in CI.
+    assert blocks19 - blocks3 < 4000, (blocks3, blocks19)  # Python objects: +600 to +1200 here
+    assert rss19 - rss3 < 8.0, (rss3, rss19)  # and what zenoh and numpy allocate outside them
     assert svc.devices["xm"].reconnects >= 20
 
 
