@@ -38,6 +38,14 @@ class CoilBoardError(RuntimeError):
     """The board refused a command (NAK), did not answer, or speaks another protocol."""
 
 
+class BoardRefused(CoilBoardError):
+    """The board answered a command with a NAK; ``reason`` is its P.NakReason (or the raw number)."""
+
+    def __init__(self, message: str, reason: P.NakReason | int) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
 @dataclass(frozen=True, slots=True)
 class BoardInfo:
     serial: int
@@ -73,9 +81,13 @@ class LinkStats:
     dropped: int  # damaged frames (CRC, COBS, length)
     bytes_skipped: int
     retransmits: int
+    arm_retries: int = 0  # arms tried again because their start had passed when the board read them
 
 
 Event = ScheduleArmed | PulseEvent | CoilFault | BoardStatus
+
+# Tries of an arm whose computed start the board found passed (leads of lead_s, 2 lead_s, 4 lead_s)
+ARM_TRIES = 3
 
 _NAK_TEXT = {
     P.NakReason.UNKNOWN_TYPE: "unknown command",
@@ -197,6 +209,7 @@ class CoilDriver:
         self._seq_in = P.SeqTracker()
         self._seq_out = 0
         self._retransmits = 0
+        self._arm_retries = 0
         self._pending: dict[int, asyncio.Future] = {}
         self._lock = asyncio.Lock()
         self._events: asyncio.Queue[Event | None] = asyncio.Queue()
@@ -286,12 +299,30 @@ class CoilDriver:
           first sample after it: ``reference=(status.sync_count + 1, first_index)``.
         - ``now_index``: the latest XM sample the caller has; the board's count is read now and taken to
           be ``now_index + latency_samples`` (good to a few samples; :func:`check_alignment` corrects).
-        ``start_index`` defaults to ``lead_s`` ahead, on the phase of a previous arm if there was one.
+        ``start_index`` defaults to ``lead_s`` ahead, on the phase of a previous arm if there was one;
+        if that start has passed by the time the board reads the command (a busy host), the arm is
+        tried again from a fresh count with twice the lead, up to ARM_TRIES times. A ``start_index``
+        given is tried once.
         """
         if (now_index is None) == (reference is None):
             raise ValueError("arm: give exactly one of now_index or reference")
         if n_cycles is not None and not 1 <= n_cycles <= P.U32_MAX:
             raise ValueError(f"arm: n_cycles = {n_cycles} must be 1..{P.U32_MAX} or None (until stop)")
+        tries = 1 if start_index is not None else ARM_TRIES
+        for attempt in range(tries):
+            lead_s = self.lead_s * 2**attempt
+            try:
+                return await self._arm_once(now_index, reference, start_index, n_cycles, lead_s)
+            except BoardRefused as e:
+                if e.reason != P.NakReason.START_IN_PAST or attempt == tries - 1:
+                    raise
+                self._arm_retries += 1
+        raise AssertionError("unreachable")
+
+    async def _arm_once(
+        self, now_index: int | None, reference: tuple[int, int] | None, start_index: int | None,
+        n_cycles: int | None, lead_s: float,
+    ) -> ScheduleArmed:
         status = await self.read_status()
         if reference is None:
             ref_count, ref_index = status.sync_count, int(now_index) + self.latency_samples
@@ -299,7 +330,7 @@ class CoilDriver:
             ref_count, ref_index = int(reference[0]) & P.U32_MAX, int(reference[1])
         now_est = ref_index + signed32(status.sync_count - ref_count)
         if start_index is None:
-            start_index = now_est + max(1, math.ceil(self.lead_s * self.schedule.rate_hz))
+            start_index = now_est + max(1, math.ceil(lead_s * self.schedule.rate_hz))
             if self._phase is not None:  # keep the phase of the pulses the tracker already knows
                 period = self.schedule.period_samples
                 behind = start_index - self._phase
@@ -394,6 +425,7 @@ class CoilDriver:
             dropped=d.dropped,
             bytes_skipped=d.bytes_skipped,
             retransmits=self._retransmits,
+            arm_retries=self._arm_retries,
         )
 
     # ------------------------------------------------------------------------------------- internals
@@ -427,12 +459,12 @@ class CoilDriver:
                 self._pending.pop(seq, None)
         if isinstance(reply, P.Nak):
             try:
-                why = _NAK_TEXT[P.NakReason(reply.reason)]
+                reason: P.NakReason | int = P.NakReason(reply.reason)
+                why = _NAK_TEXT[reason]
             except ValueError:
-                why = f"reason {reply.reason}"
-            raise CoilBoardError(
-                f"{self.transport.url}: board refused {type(msg).__name__}: {why} (detail {reply.detail})"
-            )
+                reason, why = reply.reason, f"reason {reply.reason}"
+            text = f"{self.transport.url}: board refused {type(msg).__name__}: {why} (detail {reply.detail})"
+            raise BoardRefused(text, reason)
         return reply
 
     async def _keepalive_loop(self) -> None:

@@ -20,6 +20,7 @@ import usb.backend
 import usb.core
 
 from drivers.coil_driver import (
+    BoardRefused,
     CoilBoardError,
     CoilDriver,
     ScheduleError,
@@ -68,8 +69,17 @@ class Rig:
             await asyncio.wait_for(self._collector, 2)
         await self.board.stop()
 
-    async def settle(self) -> None:
-        await asyncio.sleep(0.05)
+    async def settle(self, quiet_s: float = 0.15, timeout_s: float = 5.0) -> None:
+        """Wait until no event has arrived for ``quiet_s`` (the board's bytes are through the pty and the
+        driver): a fixed 50 ms was not enough with the machine's cores busy, where the tty layer's flush
+        to the reading side waits for a CPU too."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        seen, since = len(self.events), loop.time()
+        while loop.time() - since < quiet_s and loop.time() < deadline:
+            await asyncio.sleep(0.025)
+            if len(self.events) != seen:
+                seen, since = len(self.events), loop.time()
 
     def of(self, kind):
         return [e for e in self.events if isinstance(e, kind)]
@@ -384,6 +394,41 @@ def test_board_refuses_what_it_cannot_do():
     run(scenario())
 
 
+def test_an_arm_whose_start_passed_on_a_busy_host_is_tried_again_with_a_longer_lead():
+    """The host stalls between reading the board's count and the board reading ARM (the XM ticks on
+    meanwhile): a stall of 40 samples, past the 0.25 s = 30 samples of lead, is refused once and the
+    driver arms again from a fresh count with twice the lead; stalls longer than every lead end in
+    the board's refusal, with its reason."""
+
+    async def scenario():
+        async with Rig() as rig:
+            await rig.driver.open()
+            read_status = rig.driver.read_status
+            stalls: list[int] = [40]
+            edge = [N0]
+
+            async def stalled_read_status():
+                st = await read_status()
+                for _ in range(stalls.pop(0) if stalls else 0):
+                    rig.board.on_sync_tick(edge[0])
+                    edge[0] += 1
+                return st
+
+            rig.driver.read_status = stalled_read_status
+            armed = await rig.driver.arm(reference=(rig.board.sync_count + 1, N0))
+            first = (armed, edge[0] - 1, rig.driver.stats.arm_retries)
+            await rig.driver.stop()
+            stalls.extend([500, 500, 500])
+            with pytest.raises(BoardRefused, match="start sample already passed") as refused:
+                await rig.driver.arm(now_index=edge[0] - 1)
+            return first, refused.value, rig.driver.stats.arm_retries, stalls
+
+    (armed, last_edge, retries), refused, retries_after, stalls_left = run(scenario())
+    assert retries == 1
+    assert armed.start_index >= last_edge + 60  # the second try's lead: 2 x 0.25 s at 120 Hz
+    assert refused.reason == P.NakReason.START_IN_PAST and retries_after == 1 + 2 and stalls_left == []
+
+
 # ------------------------------------------------------------------------------------- alignment
 def _source_mag(board: SimulatedCoilBoard, n: np.ndarray, gain: float, *, seed: int, clip: float = 1.53,
                 tau_s: float = 0.016, noise: float = 0.004) -> np.ndarray:
@@ -425,9 +470,11 @@ def test_alignment_check_detects_and_corrects_a_wrong_offset(gain, error):
         gen = _fire_misaligned(error)
         rig, armed = await gen.__anext__()
         n = np.arange(N0, N0 + 60 + 72 * 20)
-        mag = _source_mag(rig.board, n, gain, seed=error + 10)
+        # off the loop, as the service runs the check: 1-3 s of computing on it lapsed the board's 1 s
+        # keep-alive (the driver's keep-alive task could not run) and the last cycles never fired
+        mag = await asyncio.to_thread(_source_mag, rig.board, n, gain, seed=error + 10)
         keep = np.random.default_rng(1).random(n.size) > 0.03  # a few samples lost on the bus
-        result = check_alignment(n[keep], mag[keep], rig.schedule, armed.start_index)
+        result = await asyncio.to_thread(check_alignment, n[keep], mag[keep], rig.schedule, armed.start_index)
         applied = rig.driver.apply_alignment(result)
         mark = len(rig.events)
         with contextlib.suppress(StopAsyncIteration):

@@ -53,7 +53,8 @@ def test_disk_filling_up_stops_the_recording_with_a_status_tracking_goes_on(tiny
         await wait_for(lambda: svc.recorder is not None and svc.recorder.error is not None, 40, "a full disk")
         t_full = time.monotonic()
         st = svc.status()
-        await asyncio.sleep(1.5)
+        n_full = len(out.poses)
+        await wait_for(lambda: len(out.poses) > n_full + 150, 15, "poses after the disk filled")  # ~1.3 s
         return await stop(svc, task), st, t_full
 
     rc, st, t_full = asyncio.run(main())

@@ -75,7 +75,10 @@ def test_slow_and_vanishing_subscribers_never_stall_the_pipeline(tmp_path):
     assert len(poses) > 0.9 * expected, (len(poses), expected)
     gaps = np.diff(times)
     worst = int(np.argmax(gaps))
-    assert gaps[worst] < 0.25, (gaps[worst], times[worst] - t0)  # never held up (a sample is 8 ms)
+    # never held up: a put blocked behind the slow subscriber's queue would show as throughput (above)
+    # and one blocked behind the killed subscriber's link until its lease ends (10 s) as a gap of
+    # seconds. Not tighter: with two CPU hogs on this 2-core machine the loop alone paused 0.32 s once.
+    assert gaps[worst] < 1.0, (gaps[worst], times[worst] - t0)
     assert np.all(np.diff([p.index for p in poses]) == 1)  # no sample lost in the pipeline
     assert svc.publisher is None and svc.counters.pipeline_errors == 0
 
@@ -86,9 +89,9 @@ def test_puts_and_queries_into_the_daemons_keys_change_nothing(tmp_path):
     cfg = sim_config(tmp_path)
     svc = Service(cfg)
 
-    async def main():
-        task = await started(svc)
-        await asyncio.sleep(1.2)  # the status queryable answers the last 1 Hz status
+    def client() -> tuple:
+        """The other application, on its own thread: zenoh's calls block, and on the daemon's loop they
+        held up the in-process simulated XM (on a busy machine past its 1 s MTData watchdog)."""
         s = zenoh.open(_client(cfg.zenoh.listen[0], mode="peer"))
         try:
             before_cfg = _get(s, "wearable/demo/config")
@@ -99,12 +102,18 @@ def test_puts_and_queries_into_the_daemons_keys_change_nothing(tmp_path):
                 s.delete(key)
             replies = [r.ok.payload.to_bytes() for r in s.get("wearable/demo/config", payload=b'{"zenoh":{}}',
                                                              timeout=2.0) if r.ok]
-            await asyncio.sleep(1.5)
+            time.sleep(1.5)
             after_cfg = _get(s, "wearable/demo/config")
             after_state = json.loads(_get(s, "wearable/demo/status"))["state"]
         finally:
             s.close()
-        return await stop(svc, task), before_cfg, after_cfg, before_state, after_state, replies
+        return before_cfg, after_cfg, before_state, after_state, replies
+
+    async def main():
+        task = await started(svc)
+        await asyncio.sleep(1.2)  # the status queryable answers the last 1 Hz status
+        seen = await asyncio.to_thread(client)
+        return (await stop(svc, task), *seen)
 
     cfg0 = svc.cfg
     rc, before_cfg, after_cfg, before_state, after_state, replies = asyncio.run(main())

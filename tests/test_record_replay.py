@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from faults_support import wait_for
 
 from drivers.recording import RecordingReader, RecordingWriter
 from tracker.bench.daemon import free_port
@@ -126,14 +127,19 @@ def test_live_run_through_an_xm_disconnect_replays_bit_for_bit(tmp_path):
     live pose bit for bit (host times included: they are the recorded log times)."""
     cfg = _sim_config(tmp_path)
     live = []
-    svc = Service(cfg, record_path=tmp_path / "live.mcap", duration_s=7.0, on_pose=live.append)
+    svc = Service(cfg, record_path=tmp_path / "live.mcap", on_pose=live.append)
 
     async def main():
+        # stopped on what happened, not after a fixed wall time (a busy machine starts up slowly)
         task = asyncio.create_task(svc.run())
-        while svc.counters.poses < 200:
-            await asyncio.sleep(0.05)
+        await wait_for(lambda: svc.counters.poses >= 200 or task.done(), 30, "200 poses")
         svc.rig.xm.disconnect(reconnect_after_s=0.4)
-        return await task
+        await wait_for(lambda: svc.devices["xm"].state != "streaming" or task.done(), 10, "the XM lost")
+        await wait_for(lambda: svc.devices["xm"].state == "streaming" or task.done(), 30, "the XM back")
+        back = svc.counters.poses
+        await wait_for(lambda: svc.counters.poses > back + 300 or task.done(), 30, "300 poses after")
+        svc.request_stop("test")
+        return await asyncio.wait_for(task, 10)
 
     assert asyncio.run(main()) == 0
     assert svc.devices["xm"].reconnects >= 1
@@ -153,9 +159,16 @@ def test_live_run_through_an_xm_disconnect_replays_bit_for_bit(tmp_path):
 def test_a_recording_that_cannot_be_written_does_not_stop_the_tracking(tmp_path):
     cfg = _sim_config(tmp_path)
     live = []
-    svc = Service(cfg, record_path=DEV_FULL, duration_s=2.5, on_pose=live.append)
-    assert asyncio.run(svc.run()) == 0
-    assert len(live) > 100
+    svc = Service(cfg, record_path=DEV_FULL, on_pose=live.append)
+
+    async def main():
+        task = asyncio.create_task(svc.run())
+        await wait_for(lambda: len(live) > 200 or task.done(), 30, "200 poses")
+        svc.request_stop("test")
+        return await asyncio.wait_for(task, 10)
+
+    assert asyncio.run(main()) == 0
+    assert len(live) > 200
     assert svc.status().recording.startswith("stopped: disk full")
 
 
