@@ -243,7 +243,13 @@ def test_loop_jacobian_matches_the_central_difference():
 
 def test_one_point_path_equals_the_array_path():
     """A single point is evaluated on Python floats (the solver's and the tight update's case); it does
-    the array path's arithmetic in the same order, so the results are the same numbers."""
+    the array path's arithmetic in the same order, so the results agree to rounding: bit for bit where
+    numpy's power is the C library's, to an ulp or two where numpy has its own SIMD one (AVX-512).
+    Each path alone is deterministic, so the same bytes still give the same poses on one machine."""
+
+    def same(a, b):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-14 * np.abs(b).max())
+
     axes = np.linalg.qr(np.random.default_rng(19).normal(size=(3, 3)))[0]
     coils = CoilSet(gain=(1.02, 0.97, 1.0), axes=axes)
     cur = np.array([1.5, 1.2, 0.9])
@@ -254,14 +260,14 @@ def test_one_point_path_equals_the_array_path():
     np.testing.assert_array_equal(ds_all, coils.field_matrix_jacobian_T_per_m(r, cur))
     for p, s_ref, ds_ref in zip(r, s_all, ds_all, strict=True):
         s, ds = coils.field_matrix_and_jacobian_T(p, cur)
-        np.testing.assert_array_equal(s, s_ref)
-        np.testing.assert_array_equal(ds, ds_ref)
-        np.testing.assert_array_equal(coils.field_matrix_T(p, cur), s_ref)
-        np.testing.assert_array_equal(coils.field_matrix_jacobian_T_per_m(p, cur), ds_ref)
+        same(s, s_ref)
+        same(ds, ds_ref)
+        same(coils.field_matrix_T(p, cur), s_ref)
+        same(coils.field_matrix_jacobian_T_per_m(p, cur), ds_ref)
         for k in range(3):
             b, jac = coils.field_and_jacobian_T(p, k, cur[k])
-            np.testing.assert_array_equal(b, s_ref[:, k])
-            np.testing.assert_array_equal(jac, ds_ref[:, k, :])
+            same(b, s_ref[:, k])
+            same(jac, ds_ref[:, k, :])
             np.testing.assert_allclose(coils.field_T(p, k, cur[k]), b, rtol=1e-14, atol=1e-20)
 
 

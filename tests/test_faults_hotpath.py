@@ -67,7 +67,10 @@ def test_small_cholesky_inverse_matches_numpy_and_refuses_what_is_not_positive_d
             a = rng.normal(size=(m, m))
             S = (a @ a.T + 0.1 * np.eye(m)) * scale
             L_inv = _cholesky_inverse(S)
-            np.testing.assert_allclose(L_inv, np.linalg.inv(np.linalg.cholesky(S)), rtol=1e-10, atol=0)
+            ref = np.linalg.inv(np.linalg.cholesky(S))
+            # LAPACK's inverse leaves rounding noise (1e-17 of the largest entry, on AVX-512 machines) in
+            # the upper triangle that is exactly 0 here: absolute tolerance on the matrix's scale
+            np.testing.assert_allclose(L_inv, ref, rtol=1e-10, atol=1e-14 * np.abs(ref).max())
             np.testing.assert_allclose(L_inv.T @ L_inv, np.linalg.inv(S), rtol=1e-9)
     assert _cholesky_inverse(np.diag([1.0, -1.0, 1.0])) is None
     assert _cholesky_inverse(np.diag([1.0, 0.0, 1.0])) is None
