@@ -2,6 +2,7 @@
 
 import asyncio
 import json
+import math
 import subprocess
 import sys
 
@@ -192,3 +193,16 @@ def test_bench_decode_part_writes_its_figures(tmp_path, capsys):
     assert figures["decode_MBps"] > 0 and figures["decode_frames_per_s"] > 0
     assert "decode_MBps" in capsys.readouterr().out
     assert cli_main(["bench", "--only", "nope"]) == 2
+
+
+def test_bench_publish_part_puts_every_pose_to_a_subscriber_process(tmp_path):
+    """The publish part's figures come from poses that really went out: the subscriber process got
+    every one of them (spaced and burst), on the daemon's own publisher."""
+    out = tmp_path / "bench.json"
+    assert cli_main(["bench", "--only", "publish", "--quick", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())["publish"]
+    assert figures["publish_poses_per_sample"] == 7  # six segments and the source
+    assert figures["publish_sent"] == 2 * 120 * 7 and figures["publish_received"] == figures["publish_sent"]
+    for key in ("publish_process_us_per_pose_spaced", "publish_main_thread_us_per_pose_spaced",
+                "publish_process_us_per_pose_burst", "publish_cpu_percent_7mtx"):
+        assert math.isfinite(figures[key]), key
