@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_support import wait_for
+from faults_support import started, stop, wait_for
 
 from drivers.recording import RecordingReader, RecordingWriter
 from tracker.bench.daemon import free_port
@@ -131,15 +131,14 @@ def test_live_run_through_an_xm_disconnect_replays_bit_for_bit(tmp_path):
 
     async def main():
         # stopped on what happened, not after a fixed wall time (a busy machine starts up slowly)
-        task = asyncio.create_task(svc.run())
+        task = await started(svc, 30)
         await wait_for(lambda: svc.counters.poses >= 200 or task.done(), 30, "200 poses")
         svc.rig.xm.disconnect(reconnect_after_s=0.4)
         await wait_for(lambda: svc.devices["xm"].state != "streaming" or task.done(), 10, "the XM lost")
         await wait_for(lambda: svc.devices["xm"].state == "streaming" or task.done(), 30, "the XM back")
         back = svc.counters.poses
         await wait_for(lambda: svc.counters.poses > back + 300 or task.done(), 30, "300 poses after")
-        svc.request_stop("test")
-        return await asyncio.wait_for(task, 10)
+        return await stop(svc, task)
 
     assert asyncio.run(main()) == 0
     assert svc.devices["xm"].reconnects >= 1
@@ -162,10 +161,9 @@ def test_a_recording_that_cannot_be_written_does_not_stop_the_tracking(tmp_path)
     svc = Service(cfg, record_path=DEV_FULL, on_pose=live.append)
 
     async def main():
-        task = asyncio.create_task(svc.run())
+        task = await started(svc, 30)
         await wait_for(lambda: len(live) > 200 or task.done(), 30, "200 poses")
-        svc.request_stop("test")
-        return await asyncio.wait_for(task, 10)
+        return await stop(svc, task)
 
     assert asyncio.run(main()) == 0
     assert len(live) > 200

@@ -20,6 +20,7 @@ process, the baseline subtracted), ``publish_main_thread_us_per_pose_spaced`` (t
 
 from __future__ import annotations
 
+import json
 import statistics
 import tempfile
 import time
@@ -83,7 +84,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     n_samples = 120 if quick else 600
     segments = list(SEGMENT_NAMES)
     poses = _poses([*segments, SOURCE_SEGMENT])
-    n_sent = repeats * 2 * n_samples * len(poses)  # spaced and burst
+    n_sent = repeats * sum(p != "none" for p in PATTERNS) * n_samples * len(poses)
     port_sub, port_pub = free_port(), free_port()
     out = Path(tempfile.mkdtemp(prefix="bench-publish-")) / "sub.json"
     sub = start_subscriber(f"tcp/127.0.0.1:{port_sub}", out, n_sent, 120.0, base="wearable/bench")
@@ -101,9 +102,7 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
     finally:
         pub.close()  # the subscriber ends when the publisher's liveliness token goes
         sub.wait(timeout=60)
-    import json
-
-    received = sum(1 for key, *_ in json.loads(out.read_text())["poses"] if "/bench/" in key)
+    received = len(json.loads(out.read_text())["poses"])  # the subscriber keeps only .../pose samples
     n_poses = n_samples * len(poses)
 
     def per_pose_us(pattern: str, which: int) -> float:
