@@ -394,30 +394,37 @@ def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
     assert not np.array_equal(wider.covariance, applied.covariance)
 
 
-def test_the_cycles_xi_heading_is_trusted_less_while_vqf_does_not_know_its_gyro_bias(sim):
-    """tight-walk-tilt: VQF's heading errs by 0.8-1.2 deg RMS on the body rows (1.5 deg assumed), but
-    it drifts while its gyro bias is unknown (the bench's hand): 3 deg then; the smoother is handed the
-    sigma with the measurement, so it applies the same covariance."""
+def test_the_cycles_xi_is_left_out_while_vqf_does_not_know_its_gyro_bias(sim):
+    """tight-walk-tilt (xi_skip_unsure): a cycle's Xi only from a VQF whose gyro-bias sigma is within
+    the limit; NaN (no estimate) is not known. Other methods apply it after every accepted cycle."""
     p = _pipeline(sim, "tight-walk-tilt")
     limit = p.options.xi_every_max_bias_sigma_radps
-    sure, unsure = p.xi_covariance(0.5 * limit), p.xi_covariance(1.5 * limit)
-    assert sure[2, 2] == pytest.approx(math.radians(1.5) ** 2)
-    assert unsure[2, 2] == pytest.approx(math.radians(3.0) ** 2)
-    assert np.array_equal(p.xi_covariance(math.nan), unsure)  # no estimate: not known
-    assert np.array_equal(p.xi_covariance(), sure)  # the loose fix's Xi: as configured
-    assert np.array_equal(sure[:2, :2], unsure[:2, :2])
+    assert p.cycle_xi_applies(0.5 * limit) and p.cycle_xi_applies(limit)
+    assert not p.cycle_xi_applies(1.5 * limit)
+    assert not p.cycle_xi_applies(math.nan) and not p.cycle_xi_applies(None)
+    assert np.diag(p.xi_covariance()) == pytest.approx(np.radians([0.5, 0.5, 1.5]) ** 2)
+    walk = _pipeline(sim, "tight-walk")
+    assert walk.cycle_xi_applies(1.5 * limit) and walk.cycle_xi_applies(math.nan)
+    p.options = replace(p.options, xi_update=False)
+    assert not p.cycle_xi_applies(0.0)
 
 
-def test_tilt_at_ten_hertz_leaves_the_bench_alone_whose_vqf_never_learns_its_bias():
-    """The bench's hand never rests: its VQF's gyro-bias sigma stays above 0.3 deg/s, so no periodic
-    Xi is applied and tight-walk-tilt is tight-walk there, bit for bit (seed 1 diverged to 2351 mm
-    with the periodic Xi applied regardless, tight-walk 127 mm)."""
+def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without_that_vqf():
+    """The bench's hand never rests: its VQF's gyro-bias sigma stays above 0.3 deg/s, its tilt errs by
+    1-6 deg and its heading drifts (no earth-field reference). tight-walk-tilt then applies no Xi
+    at all, neither every 12 samples (seed 1 diverged to 2351 mm with it) nor after the cycles (with
+    it, as tight-walk does, seed 1's orientation was 12 deg RMS, 5-8 deg at 15 cm): measured 1.12 deg
+    and 42.5 mm."""
     walk = options_for_profile(method_options("tight-walk"), "paper")
     tilt = options_for_profile(method_options("tight-walk-tilt"), "paper")
     (a,) = run_scenario("bench", 1, "paper", walk)
     (b,) = run_scenario("bench", 1, "paper", tilt)
-    assert b.position_rms_mm == a.position_rms_mm < 200.0
-    assert b.orientation_rms_deg == a.orientation_rms_deg
+    # the cycle's Xi back, with tight-walk's heading noise: no periodic Xi applied either
+    back = replace(tilt, xi_skip_unsure=False, xi_heading_noise_rad=walk.xi_heading_noise_rad)
+    (c,) = run_scenario("bench", 1, "paper", back)
+    assert a.orientation_rms_deg > 8.0 and a.position_rms_mm > 100.0
+    assert b.orientation_rms_deg < 2.0 and b.position_rms_mm < 0.5 * a.position_rms_mm
+    assert (c.position_rms_mm, c.orientation_rms_deg) == (a.position_rms_mm, a.orientation_rms_deg)
 
 
 def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(sim):

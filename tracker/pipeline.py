@@ -106,10 +106,14 @@ class PipelineOptions:
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
-    # ... and the cycle's Xi heading noise while its VQF does not know its gyro bias (bias sigma above
-    # xi_every_max_bias_sigma_radps): its heading drifts then (the bench's hand never rests). None:
-    # xi_heading_noise_rad always. Tight coupling (the cycle's Xi); the loose fix's Xi keeps the other.
-    xi_heading_noise_unsure_rad: float | None = None
+    # Tight coupling: leave the cycle's Xi out while its VQF does not know its gyro bias (bias sigma
+    # above xi_every_max_bias_sigma_radps, or none; the bench's hand never rests). Such a VQF's tilt
+    # errs by about its bias error times tau_acc (the bench, seed 1: 1-6 deg) and, with no earth-field
+    # reference, its heading drifts (14 deg in 20 s), both slowly: applied once a cycle as white noise
+    # they pulled the filter after them, even with 3 deg of heading noise (the bench's orientation
+    # 5.2 deg RMS over seeds 0-9, seed 1 12 deg at 15 cm, where the pulses alone hold it to a
+    # fraction of a degree). The loose fix's Xi (Eq. 21) is always applied.
+    xi_skip_unsure: bool = False
     # Xi also every this many samples, with this heading noise (None: Xi's own), in the live filter,
     # its re-propagation and the smoother alike; None: only after each cycle (the paper's rate). Why:
     # between cycles the filter's tilt follows the gyroscope, and 1 deg of relative tilt leaks
@@ -231,12 +235,13 @@ METHODS: dict[str, dict] = {
     # walking gain; tau 10 s: the thigh's orientation 1.50 -> 2.20 deg).
     # The cycle's Xi heading at 1.5 deg (VQF's heading errs by 0.8-1.2 deg RMS on the body rows; 3 deg
     # let the pulses pull the T1 rows' heading: latero-flexion 1.17 deg against the paper's method's
-    # 0.96), 3 deg while VQF does not know its gyro bias: 10 runs per row, orientation 0.67-0.93 of
-    # the paper's method's on every row (T1 latero-flexion 1.17 -> 0.89, rotation 1.07 -> 0.83), the
-    # bench unchanged, positions within 0.2 mm.
+    # 0.96): 10 runs per row, orientation 0.67-0.93 of the paper's method's on every row (T1
+    # latero-flexion 1.17 -> 0.89, rotation 1.07 -> 0.83), positions within 0.2 mm. The cycle's Xi
+    # left out while VQF does not know its gyro bias (xi_skip_unsure; until 2026-12-21 it was applied
+    # with 3 deg of heading noise): the bench, 10 runs, 61.5 -> 37.7 mm and 5.20 -> 1.13 deg.
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
-                            xi_heading_noise_unsure_rad=math.radians(3.0),
+                            xi_skip_unsure=True,
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                             xi_every_max_bias_sigma_radps=math.radians(0.3),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
@@ -771,8 +776,9 @@ class Pipeline:
                 noise_scale = sum(scaled) / chi2_gate(sum(dofs))
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
                 applied = True
-            if applied and o.xi_update:
-                apply_xi(filt, log[i].quat_xi, self.xi_covariance(log[i].xi_bias_sigma_radps))
+            cycle_xi = applied and self.cycle_xi_applies(log[i].xi_bias_sigma_radps)
+            if cycle_xi:
+                apply_xi(filt, log[i].quat_xi, self.xi_covariance())
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
             seg.stats.filter_errors += 1
@@ -788,8 +794,8 @@ class Pipeline:
             if self.capture is not None:
                 for f in usable:
                     self.capture("pulse", seg.name, f.index, (f, noise_scale))
-                if o.xi_update:
-                    self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, log[i].xi_bias_sigma_radps))
+                if cycle_xi:
+                    self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
@@ -856,16 +862,23 @@ class Pipeline:
             return o.tight
         return replace(o.tight, relative_field_std=rel)
 
-    def xi_covariance(self, bias_sigma_radps: float | None = None) -> np.ndarray:
-        """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading);
-        bias_sigma_radps: its VQF's gyro-bias sigma then, if known (xi_heading_noise_unsure_rad)."""
+    def _bias_known(self, bias_sigma_radps: float | None) -> bool:
+        """Whether a VQF with this gyro-bias sigma (rad/s; None: not known) knows its bias well enough
+        for its Xi to be trusted as configured (xi_every_max_bias_sigma_radps; None: always)."""
+        limit = self.options.xi_every_max_bias_sigma_radps
+        return limit is None or (bias_sigma_radps is not None and bias_sigma_radps <= limit)
+
+    def cycle_xi_applies(self, bias_sigma_radps: float | None) -> bool:
+        """Whether a cycle's Xi is applied after its pulses (tight coupling), its VQF's gyro-bias sigma
+        then (rad/s) given: xi_update, and not left out by xi_skip_unsure."""
+        o = self.options
+        return o.xi_update and not (o.xi_skip_unsure and not self._bias_known(bias_sigma_radps))
+
+    def xi_covariance(self) -> np.ndarray:
+        """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""
         o = self.options
         tilt = o.filter.xi_noise if o.xi_tilt_noise_rad is None else o.xi_tilt_noise_rad
         heading = o.filter.xi_noise if o.xi_heading_noise_rad is None else o.xi_heading_noise_rad
-        limit = o.xi_every_max_bias_sigma_radps
-        if (bias_sigma_radps is not None and o.xi_heading_noise_unsure_rad is not None and limit is not None
-                and not bias_sigma_radps <= limit):
-            heading = o.xi_heading_noise_unsure_rad
         return np.diag([tilt**2, tilt**2, heading**2])
 
     def _judged(self, seg: _Segment, accepted: bool, nis: float) -> None:
@@ -903,8 +916,7 @@ class Pipeline:
         k = o.xi_every_samples
         if not k or index % k:
             return None
-        limit = o.xi_every_max_bias_sigma_radps
-        if limit is not None and not xi_bias_sigma_radps <= limit:
+        if not self._bias_known(xi_bias_sigma_radps):
             return False
         cov = self.xi_covariance()
         if o.xi_every_tilt_noise_rad is not None:

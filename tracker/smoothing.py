@@ -158,8 +158,7 @@ class SmoothedRun:
                                 pulse_current_a(field, o.magnetic), self.pipeline.tight_options(seg.filt),
                                 noise_scale=noise_scale)
                 elif kind == "xi":
-                    quat_xi, bias_sigma_radps = data
-                    apply_xi(seg.filt, quat_xi, self.pipeline.xi_covariance(bias_sigma_radps))
+                    apply_xi(seg.filt, data, cov_xi)
             except FilterInputError:
                 pass
         seg.measurements = keep
