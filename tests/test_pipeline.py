@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from drivers.samples import BusSample
 from tracker.evaluation.table import options_for_profile, records_of, run_scenario
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
@@ -394,23 +395,40 @@ def test_periodic_xi_waits_for_vqf_to_know_its_gyro_bias(sim):
     assert not np.array_equal(wider.covariance, applied.covariance)
 
 
-def test_the_cycles_xi_is_left_out_while_vqf_does_not_know_its_gyro_bias(sim):
-    """tight-walk-tilt (xi_skip_unsure): a cycle's Xi only from a VQF whose gyro-bias sigma is within
-    the limit; NaN (no estimate) is not known. Other methods apply it after every accepted cycle."""
+def test_the_cycles_xi_waits_until_vqf_first_knows_its_gyro_bias(sim):
+    """tight-walk-tilt (xi_wait_for_bias): no cycle's Xi from a VQF whose gyro-bias sigma has never
+    been within the limit; once it was, Xi stays even when the sigma grows past it again. The flag is
+    logged per sample, so a late cycle and the smoother (handed the covariance) decide alike."""
     p = _pipeline(sim, "tight-walk-tilt")
     limit = p.options.xi_every_max_bias_sigma_radps
-    assert p.cycle_xi_applies(0.5 * limit) and p.cycle_xi_applies(limit)
-    assert not p.cycle_xi_applies(1.5 * limit)
-    assert not p.cycle_xi_applies(math.nan) and not p.cycle_xi_applies(None)
-    assert np.diag(p.xi_covariance()) == pytest.approx(np.radians([0.5, 0.5, 1.5]) ** 2)
-    walk = _pipeline(sim, "tight-walk")
-    assert walk.cycle_xi_applies(1.5 * limit) and walk.cycle_xi_applies(math.nan)
+    seen = []
+    decoder = InputDecoder()
+    for ch, t, data in records_of(sim):
+        for item in decoder.feed(ch, data, t):
+            p.feed(item)
+            if isinstance(item, BusSample) and p._segments:
+                seg = p._segments[0]
+                seen.append((seg.log[-1].xi_bias_sigma_radps, seg.log[-1].xi_bias_learned))
+        if len(seen) > 600:
+            break
+    first = next(k for k, (sigma, _) in enumerate(seen) if sigma <= limit)
+    assert first > 0  # VQF starts unsure (sigma 0.5 deg/s), its static start pins the bias down
+    assert not any(learned for _, learned in seen[:first]) and all(learned for _, learned in seen[first:])
+    e = copy.copy(seg.log[-1])
+    assert np.diag(p.cycle_xi_covariance(e)) == pytest.approx(np.radians([0.5, 0.5, 1.5]) ** 2)
+    e.xi_bias_sigma_radps = 2.0 * limit  # sigma past the limit again: Xi still applied, as configured
+    assert np.array_equal(p.cycle_xi_covariance(e), p.xi_covariance())
+    e.xi_bias_learned = False
+    assert p.cycle_xi_covariance(e) is None
+    walk = _pipeline(sim, "tight-walk")  # other methods: after every accepted cycle
+    assert np.array_equal(walk.cycle_xi_covariance(e), walk.xi_covariance())
     p.options = replace(p.options, xi_update=False)
-    assert not p.cycle_xi_applies(0.0)
+    e.xi_bias_learned = True
+    assert p.cycle_xi_covariance(e) is None
 
 
 def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without_that_vqf():
-    """The bench's hand never rests: its VQF's gyro-bias sigma stays above 0.3 deg/s, its tilt errs by
+    """The bench's hand never rests: its VQF's gyro-bias sigma never gets within 0.3 deg/s, its tilt errs by
     1-6 deg and its heading drifts (no earth-field reference). tight-walk-tilt then applies no Xi
     at all, neither every 12 samples (seed 1 diverged to 2351 mm with it) nor after the cycles (with
     it, as tight-walk does, seed 1's orientation was 12 deg RMS, 5-8 deg at 15 cm): measured 1.12 deg
@@ -420,7 +438,7 @@ def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without
     (a,) = run_scenario("bench", 1, "paper", walk)
     (b,) = run_scenario("bench", 1, "paper", tilt)
     # the cycle's Xi back, with tight-walk's heading noise: no periodic Xi applied either
-    back = replace(tilt, xi_skip_unsure=False, xi_heading_noise_rad=walk.xi_heading_noise_rad)
+    back = replace(tilt, xi_wait_for_bias=False, xi_heading_noise_rad=walk.xi_heading_noise_rad)
     (c,) = run_scenario("bench", 1, "paper", back)
     assert a.orientation_rms_deg > 8.0 and a.position_rms_mm > 100.0
     assert b.orientation_rms_deg < 2.0 and b.position_rms_mm < 0.5 * a.position_rms_mm

@@ -106,14 +106,18 @@ class PipelineOptions:
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
     xi_tilt_noise_rad: float | None = None  # per horizontal axis of G
     xi_heading_noise_rad: float | None = None  # about G's vertical
-    # Tight coupling: leave the cycle's Xi out while its VQF does not know its gyro bias (bias sigma
-    # above xi_every_max_bias_sigma_radps, or none; the bench's hand never rests). Such a VQF's tilt
-    # errs by about its bias error times tau_acc (the bench, seed 1: 1-6 deg) and, with no earth-field
-    # reference, its heading drifts (14 deg in 20 s), both slowly: applied once a cycle as white noise
-    # they pulled the filter after them, even with 3 deg of heading noise (the bench's orientation
-    # 5.2 deg RMS over seeds 0-9, seed 1 12 deg at 15 cm, where the pulses alone hold it to a
-    # fraction of a degree). The loose fix's Xi (Eq. 21) is always applied.
-    xi_skip_unsure: bool = False
+    # Tight coupling: leave the cycle's Xi out until the segment's VQF first knows its gyro bias (its
+    # bias sigma at or below xi_every_max_bias_sigma_radps at some sample; the bench's hand never
+    # rests, so its VQF never does). Such a VQF's bias estimate is its initial zero while the MTx's
+    # bias is about 1 deg/s: its tilt errs by about that times tau_acc (the bench, seed 1: 1-6 deg)
+    # and, with no earth-field reference, its heading drifts (14 deg in 20 s), both slowly. Applied
+    # once a cycle as white noise, even with 3 deg of heading noise, they pulled the filter after them
+    # (the bench's orientation 5.2 deg RMS over seeds 0-9, seed 1 12 deg at 15 cm, where the pulses
+    # alone hold it to a fraction of a degree). A VQF that knew its bias once keeps its estimate,
+    # whose sigma then grows faster than the bias walks: its Xi stays (left out once the sigma passed
+    # the limit, a 16-minute walk's minutes 12-16 went from 3.2 to 6.2 deg, seeds 0-1). The loose
+    # fix's Xi (Eq. 21) is always applied.
+    xi_wait_for_bias: bool = False
     # Xi also every this many samples, with this heading noise (None: Xi's own), in the live filter,
     # its re-propagation and the smoother alike; None: only after each cycle (the paper's rate). Why:
     # between cycles the filter's tilt follows the gyroscope, and 1 deg of relative tilt leaks
@@ -237,11 +241,13 @@ METHODS: dict[str, dict] = {
     # let the pulses pull the T1 rows' heading: latero-flexion 1.17 deg against the paper's method's
     # 0.96): 10 runs per row, orientation 0.67-0.93 of the paper's method's on every row (T1
     # latero-flexion 1.17 -> 0.89, rotation 1.07 -> 0.83), positions within 0.2 mm. The cycle's Xi
-    # left out while VQF does not know its gyro bias (xi_skip_unsure; until 2026-12-21 it was applied
-    # with 3 deg of heading noise): the bench, 10 runs, 61.5 -> 37.7 mm and 5.20 -> 1.13 deg.
+    # left out until VQF first knows its gyro bias (xi_wait_for_bias; until 2026-12-21 it was applied
+    # with 3 deg of heading noise while VQF's bias sigma was above the limit): the bench, 10 runs, 61.5
+    # -> 37.7 mm and 5.20 -> 1.13 deg; a 16-minute walk, minutes 12-16 (VQF's sigma past the limit),
+    # seeds 0-1, 27.1 -> 24.4 mm and 3.18 -> 1.94 deg.
     "tight-walk-tilt": dict(coupling="tight", gate=True, xi_update=True,
                             xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
-                            xi_skip_unsure=True,
+                            xi_wait_for_bias=True,
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                             xi_every_max_bias_sigma_radps=math.radians(0.3),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
@@ -261,6 +267,7 @@ class _Logged:
     R_global_source: np.ndarray
     quat_xi: np.ndarray  # the segment MTx's own fused orientation at k
     xi_bias_sigma_radps: float  # its VQF's gyro-bias sigma at k (rad/s): periodic_xi's condition
+    xi_bias_learned: bool  # whether that sigma was within the limit at k or before (xi_wait_for_bias)
     snapshot: FusionFilter | None  # the filter after its predict to k
 
 
@@ -284,6 +291,7 @@ class _Segment:
     def __init__(self, name: str, row: int, opts: PipelineOptions, coils: CoilSet) -> None:
         self.name, self.row = name, row
         self.orientation = OrientationEstimator(opts.rate_hz, opts.orientation)
+        self.bias_learned = False  # its VQF's gyro-bias sigma has been within the limit (_Logged)
         self.demod = PulseDemodulator(opts.magnetic)
         self.filter: FusionFilter | None = None
         # Trimmed by hand to log_max, and not while a fix of this segment is in progress: the fix
@@ -546,8 +554,10 @@ class Pipeline:
                         seg.stats.periodic_xi_skipped += not applied
                 except FilterInputError:
                     seg.stats.filter_errors += 1
+        if not seg.bias_learned and self._bias_known(xi_bias_sigma):
+            seg.bias_learned = True
         entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_bias_sigma,
-                        copy.copy(seg.filter) if seg.filter is not None else None)
+                        seg.bias_learned, copy.copy(seg.filter) if seg.filter is not None else None)
         log = seg.log
         log.append(entry)
         if len(log) > seg.log_max and not seg.fix_in_progress:
@@ -776,9 +786,9 @@ class Pipeline:
                 noise_scale = sum(scaled) / chi2_gate(sum(dofs))
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
                 applied = True
-            cycle_xi = applied and self.cycle_xi_applies(log[i].xi_bias_sigma_radps)
-            if cycle_xi:
-                apply_xi(filt, log[i].quat_xi, self.xi_covariance())
+            cov_xi = self.cycle_xi_covariance(log[i]) if applied else None
+            if cov_xi is not None:
+                apply_xi(filt, log[i].quat_xi, cov_xi)
                 snapshots[i] = copy.copy(filt)
         except FilterInputError:
             seg.stats.filter_errors += 1
@@ -794,8 +804,8 @@ class Pipeline:
             if self.capture is not None:
                 for f in usable:
                     self.capture("pulse", seg.name, f.index, (f, noise_scale))
-                if cycle_xi:
-                    self.capture("xi", seg.name, log[i].index, log[i].quat_xi)
+                if cov_xi is not None:
+                    self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, cov_xi))
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
@@ -868,11 +878,13 @@ class Pipeline:
         limit = self.options.xi_every_max_bias_sigma_radps
         return limit is None or (bias_sigma_radps is not None and bias_sigma_radps <= limit)
 
-    def cycle_xi_applies(self, bias_sigma_radps: float | None) -> bool:
-        """Whether a cycle's Xi is applied after its pulses (tight coupling), its VQF's gyro-bias sigma
-        then (rad/s) given: xi_update, and not left out by xi_skip_unsure."""
+    def cycle_xi_covariance(self, entry: _Logged) -> np.ndarray | None:
+        """The covariance of a cycle's Xi after its pulses (tight coupling), from what its VQF logged
+        at the cycle's sample; None: not applied (xi_update off, or left out by xi_wait_for_bias)."""
         o = self.options
-        return o.xi_update and not (o.xi_skip_unsure and not self._bias_known(bias_sigma_radps))
+        if not o.xi_update or (o.xi_wait_for_bias and not entry.xi_bias_learned):
+            return None
+        return self.xi_covariance()
 
     def xi_covariance(self) -> np.ndarray:
         """Covariance of Xi's error as a global rotation vector (x, y horizontal: tilt; z: heading)."""

@@ -158,7 +158,8 @@ class SmoothedRun:
                                 pulse_current_a(field, o.magnetic), self.pipeline.tight_options(seg.filt),
                                 noise_scale=noise_scale)
                 elif kind == "xi":
-                    apply_xi(seg.filt, data, cov_xi)
+                    quat_xi, cov = data
+                    apply_xi(seg.filt, quat_xi, cov)
             except FilterInputError:
                 pass
         seg.measurements = keep
