@@ -206,3 +206,17 @@ def test_bench_publish_part_puts_every_pose_to_a_subscriber_process(tmp_path):
     for key in ("publish_process_us_per_pose_spaced", "publish_main_thread_us_per_pose_spaced",
                 "publish_process_us_per_pose_burst", "publish_cpu_percent_7mtx"):
         assert math.isfinite(figures[key]), key
+
+
+def test_bench_daemon_run_times_every_pose_of_every_segment_from_the_pty_to_a_subscriber():
+    """One short run of the daemon bench's measurement (a `tracker run` process, the rig's ptys, a
+    subscriber process): poses of both segments arrive and are timed, split by the segment's place in
+    the sample (the segments of a sample are computed one after the other)."""
+    from tracker.bench.daemon import measure
+
+    r = measure(n_segments=2, stream_s=3.0, warmup_s=1.0)
+    assert r["poses"] > 2 * 120  # two segments, over a second's worth of samples each
+    for key in ("p50", "p99", "max", "p50_first_segment", "p50_last_segment", "read_p50"):
+        assert math.isfinite(r[key]) and r[key] > 0, key
+    assert r["p50_first_segment"] != r["p50_last_segment"]  # two segments, timed apart
+    assert 0 < r["cpu_percent"] and r["rss_mb"] > 10

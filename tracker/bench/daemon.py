@@ -265,6 +265,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
 
     r = asyncio.run(main())
     lat, read = [], []
+    by_segment: dict[str, list[float]] = {}
     for key, t_ns, payload, _enc in r["data"]["poses"]:
         if "/source/" in key or not r["t0"] <= t_ns <= r["t1"]:
             continue
@@ -272,10 +273,16 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
         if d["index"] in write_ns:
             lat.append((t_ns - write_ns[d["index"]]) / 1e6)
             read.append((d["host_time_ns"] - write_ns[d["index"]]) / 1e6)
+            by_segment.setdefault(d["segment"], []).append(lat[-1])
     lat, read = np.asarray(lat), np.asarray(read)
     if lat.size == 0:
         raise RuntimeError(f"no poses measured; daemon said:\n{r['stderr'][-2000:]}")
+    # the segments of a sample are computed one after the other, in the configured order: the first
+    # one's latency is the floor the others add to
+    order = [n for n in SEGMENT_NAMES if n in by_segment]
     return {
+        "p50_first_segment": float(np.percentile(by_segment[order[0]], 50)),
+        "p50_last_segment": float(np.percentile(by_segment[order[-1]], 50)),
         "poses": int(lat.size),
         "cpu_percent": 100 * r["cpu"],
         "rss_mb": r["rss"],
@@ -313,6 +320,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "latency_p50_ms": med(runs7, "p50"),
         "latency_p99_ms": med(runs7, "p99"),
         "latency_max_ms": med(runs7, "max"),
+        "latency_p50_first_segment_ms": med(runs7, "p50_first_segment"),
+        "latency_p50_last_segment_ms": med(runs7, "p50_last_segment"),
         "pty_to_daemon_read_p50_ms": med(runs7, "read_p50"),
         "pty_to_daemon_read_p99_ms": med(runs7, "read_p99"),
         "sample_period_ms": round(1000 / 120.0, 3),
