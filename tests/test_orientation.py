@@ -265,10 +265,76 @@ def test_a_moving_start_leaves_the_earth_field_to_vqf():
     assert est.mag_reference == plain.mag_reference
 
 
+@pytest.fixture(scope="module")
+def walk_started_in_motion():
+    """The simulated arm walk (seed 1) from 3 s on, the source MTx's rows: it never holds still."""
+    from tracker.simulation.generate import generate
+
+    res = generate("arm_walking", seed=1, profile="paper", keep_internal=False)
+    on = np.zeros(len(res.index), dtype=bool)
+    for p in res.pulses:
+        on[p.start_index - int(res.index[0]) : p.end_index - int(res.index[0]) + 1] = True
+    k0 = int(3.0 * RATE_HZ)
+    return (res.gyr_radps[k0:, 0], res.acc_mps2[k0:, 0], res.mag_norm[k0:, 0], ~on[k0:],
+            res.truth["source"].rotation[k0:])
+
+
+def test_an_mtx_started_in_motion_takes_the_earth_field_it_sees(walk_started_in_motion):
+    """motion_field_after_s (6 s under the coils): a source MTx started mid-walk gets no still start,
+    so VQF alone never has an earth-field reference (it calls every sample disturbed) and its heading
+    drifts. With it, VQF takes the field of the start's 3-6 s, its dip against VQF's own inclination,
+    and corrects its heading (measured: 13.2 -> 10.0 deg RMS in the last 3 s; the rest is the gyro's
+    bias about the vertical, which VQF cannot estimate in motion). Streaming and batch alike."""
+    from dataclasses import replace
+
+    from tracker.orientation import UNDER_COILS
+
+    gyr, acc, mag, valid, truth = walk_started_in_motion
+    assert UNDER_COILS.motion_field_after_s == 6.0
+    without = replace(UNDER_COILS, motion_field_after_s=0.0)
+    errors, states = {}, {}
+    for name, opts in (("field", UNDER_COILS), ("without", without)):
+        est = OrientationEstimator(RATE_HZ, opts)
+        q = np.array([est.update(gyr[k], acc[k], mag[k], bool(valid[k])) for k in range(len(gyr))])
+        err = np.degrees((Rotation.from_quat(q, scalar_first=True) * truth.inv()).magnitude())
+        errors[name] = float(np.sqrt(np.mean(err[-int(3 * RATE_HZ):] ** 2)))
+        states[name] = est.mag_reference, est.mag_disturbed
+        if name == "field":
+            assert np.array_equal(estimate(gyr, acc, mag, RATE_HZ, mag_valid=valid, options=opts), q)
+    assert states["without"] == ((0.0, 0.0), True)
+    (norm, dip), disturbed = states["field"]
+    assert norm == pytest.approx(1.0, abs=0.02) and dip == pytest.approx(DIP_DEG, abs=2.0) and not disturbed
+    assert errors["field"] < errors["without"] - 2.0
+
+
+def test_a_still_start_or_a_given_field_leaves_the_motion_field_idle():
+    """After a still start (static_field) VQF has its reference, and a configured one wins: the
+    motion field changes nothing then."""
+    from dataclasses import replace
+
+    n = 1500
+    rng = np.random.default_rng(5)
+    gyr, acc, mag, on = coil_schedule_inputs(n)
+    gyr = gyr + rng.normal(0.0, 0.011, (n, 3))
+    acc = acc + rng.normal(0.0, 0.011, (n, 3))
+    mag = mag + rng.normal(0.0, 0.002, (n, 3))
+    for base in (OrientationOptions(static_field=True),
+                 OrientationOptions(earth_field_norm=1.0, earth_field_dip_deg=DIP_DEG)):
+        aided = replace(base, motion_field_after_s=6.0)
+        assert np.array_equal(estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=aided),
+                              estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=base))
+
+
+def test_the_motion_field_refuses_a_negative_time():
+    with pytest.raises(ValueError, match="motion_field_after_s"):
+        OrientationOptions(motion_field_after_s=-1.0).validate()
+
+
 def test_broad_with_the_trackers_settings_under_the_coils(broad_dir, tmp_path):
     """`--gate-paper-schedule --tracker-settings`: UNDER_COILS on the real trials, gated as under the
     coils. Not held to plain VQF (exit 0, the check does not apply), but a working estimator still:
-    its mean within 0.2 deg of VQF's own settings gated alike (measured 1.88 against 1.80 deg)."""
+    its mean no more than 0.2 deg above VQF's own settings gated alike (measured 1.39 against 1.80
+    deg since the motion field: 1.88 before; the attached magnet's trial 3.75 -> 1.56)."""
     import json
 
     from tracker.cli import main
@@ -281,4 +347,4 @@ def test_broad_with_the_trackers_settings_under_the_coils(broad_dir, tmp_path):
         runs[bool(extra)] = json.loads(out.read_text())
     assert runs[True]["tracker_settings"] and not runs[False]["tracker_settings"]
     ours, vqf_gated = runs[True]["mean_total_deg"]["ours"], runs[False]["mean_total_deg"]["ours"]
-    assert ours != vqf_gated and abs(ours - vqf_gated) < 0.2
+    assert ours != vqf_gated and ours < vqf_gated + 0.2

@@ -69,6 +69,12 @@ class OrientationOptions:
     # 14 deg in heading (UNDER_COILS turns this on; off, VQF as published).
     static_field: bool = False
     static_field_min_samples: int = 10
+    # Beyond VQF, for an MTx that did not start still (a daemon restarted while its wearer walks):
+    # motion_field_after_s > 0: if VQF has no earth-field reference this long after the start (and
+    # none is configured), the field's mean norm and dip over the usable samples of the second half
+    # of that time become one, the dip measured against VQF's own inclination (which has converged by
+    # then). Without it such a source VQF never has a reference and its heading drifts without bound.
+    motion_field_after_s: float = 0.0
 
     def validate(self) -> None:
         if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
@@ -92,6 +98,9 @@ class OrientationOptions:
         if not (isinstance(self.static_field_min_samples, int) and self.static_field_min_samples >= 1):
             raise ValueError("orientation options: static_field_min_samples must be an integer >= 1, "
                              f"got {self.static_field_min_samples!r}")
+        if not (math.isfinite(self.motion_field_after_s) and self.motion_field_after_s >= 0):
+            raise ValueError("orientation options: motion_field_after_s must be >= 0 s (0: off), "
+                             f"got {self.motion_field_after_s}")
         for name, value in (("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
@@ -126,7 +135,7 @@ _C = math.sqrt(0.5)
 # both; without it 48-81 mm / 7.8-8.6 deg); Table I (10 runs per row) within 0.1 mm and 0.01-0.03 deg
 # lower, but the bench +1.4 mm / +0.12 deg; on BROAD, gated as under the coils, 1.80 -> 1.88 deg (the
 # real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)).
-UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5)
+UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -241,6 +250,11 @@ def estimate(
         if valid.shape != (n,):
             raise ValueError(f"orientation.estimate: mag_valid must have shape ({n},), got {valid.shape}")
         use &= usable_mag_mask(valid, holdoff_samples(rate_hz, options.mag_holdoff_s))
+    if options.motion_field_after_s > 0 and options.earth_field_norm is None:
+        # the motion field is taken between VQF's updates: sample by sample, as the streaming estimator
+        est = OrientationEstimator(rate_hz, options)
+        flags = [True] * n if mag_valid is None else valid.tolist()
+        return np.array([est.update(gyr_a[i], acc_a[i], mag_a[i], flags[i]) for i in range(n)])
     mag_a[~use] = 0.0  # VQF's own "no magnetometer sample" marker
     if 0 < k < n:
         first = vqf.updateBatch(gyr_a[:k], acc_a[:k], mag_a[:k])["quat9D"]
@@ -284,6 +298,42 @@ def _apply_static_start(vqf: VQF, gyr_start: np.ndarray, acc_start: np.ndarray, 
     return True
 
 
+def _up_in_sensor(q_enu_sensor) -> tuple[float, float, float]:
+    """ENU's up axis in the sensor frame: the third row of R(q), q = (w, x, y, z) sensor-to-ENU."""
+    w, x, y, z = q_enu_sensor
+    return 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+
+
+class _MotionField:
+    """OrientationOptions.motion_field_after_s, run after each VQF update until it has decided."""
+
+    def __init__(self, vqf: VQF, rate_hz: float, options: OrientationOptions) -> None:
+        self.vqf = vqf
+        self.min_samples = options.static_field_min_samples
+        self.n = 0
+        self.at = max(2, int(round(options.motion_field_after_s * rate_hz)))
+        self.norms: list[float] = []
+        self.ups: list[float] = []  # the field's component along VQF's up, over its norm
+
+    def step(self, mag: np.ndarray, used: bool) -> bool:
+        """One sample's usable magnetometer row (or not); True once done (the caller drops it)."""
+        self.n += 1
+        vqf = self.vqf
+        if used and 2 * self.n > self.at:
+            m0, m1, m2 = mag.tolist()
+            norm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+            if norm > 0:
+                u0, u1, u2 = _up_in_sensor(vqf.getQuat6D().tolist())
+                self.norms.append(norm)
+                self.ups.append((u0 * m0 + u1 * m1 + u2 * m2) / norm)
+        if self.n < self.at:
+            return False
+        if vqf.getMagRefNorm() == 0.0 and len(self.norms) >= self.min_samples:
+            up = min(1.0, max(-1.0, math.fsum(self.ups) / len(self.ups)))
+            vqf.setMagRef(math.fsum(self.norms) / len(self.norms), -math.asin(up))
+        return True
+
+
 class OrientationEstimator:
     """Streaming form of :func:`estimate` for the daemon: one :meth:`update` per IMU sample.
 
@@ -303,6 +353,9 @@ class OrientationEstimator:
         self._static_gyr: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._static_acc: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._static_mag: list[np.ndarray] | None = [] if self._static_n > 0 else None
+        o = self.options
+        self._motion_field = (_MotionField(self._vqf, self.rate_hz, o)
+                              if o.motion_field_after_s > 0 and o.earth_field_norm is None else None)
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
@@ -330,6 +383,8 @@ class OrientationEstimator:
         self._mag_used = use
         m_used = m if use else self._zero
         self._vqf.update(g, a, m_used)
+        if self._motion_field is not None and self._motion_field.step(m_used, use):
+            self._motion_field = None
         if self._static_gyr is not None:
             self._static_gyr.append(g.copy())
             self._static_acc.append(a.copy())
