@@ -134,7 +134,9 @@ _C = math.sqrt(0.5)
 # 17-23 mm / 1.7-2.7 deg instead of 29-42 mm / 3.6-5.4 deg at 9 s (seeds 0-1, static_field on in
 # both; without it 48-81 mm / 7.8-8.6 deg); Table I (10 runs per row) within 0.1 mm and 0.01-0.03 deg
 # lower, but the bench +1.4 mm / +0.12 deg; on BROAD, gated as under the coils, 1.80 -> 1.88 deg (the
-# real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)).
+# real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)). The motion
+# field at 6 s (2026-12-21; README "Started in motion"): a source started mid-walk 13.2 -> 10.0 deg in
+# its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged.
 UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0)
 
 
