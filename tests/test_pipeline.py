@@ -440,7 +440,7 @@ def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without
     # the cycle's Xi back, with tight-walk's heading noise: no periodic Xi applied either
     back = replace(tilt, xi_wait_for_bias=False, xi_heading_noise_rad=walk.xi_heading_noise_rad)
     (c,) = run_scenario("bench", 1, "paper", back)
-    assert a.orientation_rms_deg > 8.0 and a.position_rms_mm > 100.0
+    assert a.orientation_rms_deg > 8.0 and 100.0 < a.position_rms_mm < 200.0
     assert b.orientation_rms_deg < 2.0 and b.position_rms_mm < 0.5 * a.position_rms_mm
     assert (c.position_rms_mm, c.orientation_rms_deg) == (a.position_rms_mm, a.orientation_rms_deg)
 

@@ -76,6 +76,11 @@ class OrientationOptions:
     # then). Without it such a source VQF never has a reference and its heading drifts without bound.
     motion_field_after_s: float = 0.0
 
+    @property
+    def takes_motion_field(self) -> bool:
+        """Whether motion_field_after_s applies (on, and no earth field configured)."""
+        return self.motion_field_after_s > 0 and self.earth_field_norm is None
+
     def validate(self) -> None:
         if not self.mag_holdoff_s >= 0 or not math.isfinite(self.mag_holdoff_s):
             raise ValueError(f"orientation options: mag_holdoff_s must be >= 0 s, got {self.mag_holdoff_s}")
@@ -252,7 +257,7 @@ def estimate(
         if valid.shape != (n,):
             raise ValueError(f"orientation.estimate: mag_valid must have shape ({n},), got {valid.shape}")
         use &= usable_mag_mask(valid, holdoff_samples(rate_hz, options.mag_holdoff_s))
-    if options.motion_field_after_s > 0 and options.earth_field_norm is None:
+    if options.takes_motion_field:
         # the motion field is taken between VQF's updates: sample by sample, as the streaming estimator
         est = OrientationEstimator(rate_hz, options)
         flags = [True] * n if mag_valid is None else valid.tolist()
@@ -355,9 +360,8 @@ class OrientationEstimator:
         self._static_gyr: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._static_acc: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._static_mag: list[np.ndarray] | None = [] if self._static_n > 0 else None
-        o = self.options
-        self._motion_field = (_MotionField(self._vqf, self.rate_hz, o)
-                              if o.motion_field_after_s > 0 and o.earth_field_norm is None else None)
+        self._motion_field = (_MotionField(self._vqf, self.rate_hz, self.options)
+                              if self.options.takes_motion_field else None)
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
