@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import math
 import random
 import sys
 import time
@@ -235,8 +236,9 @@ def test_dropped_and_duplicated_samples_and_a_counter_wrap_in_the_daemon(tmp_pat
 @pytest.mark.parametrize("method", ["paper", "tight"])
 def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwards(method, monkeypatch):
     """Sample removal (gaps of 1..50), duplicates and a stale sample, fed to the pipeline: the filter's
-    step count follows the sample index exactly (index - step constant), predict is called with the
-    gap + 1 steps, and a duplicate or older sample changes nothing."""
+    step count follows the sample index exactly (index - step constant), the gap is bridged in one
+    call of gap + 1 steps (predict, held inputs; past PipelineOptions.gap_unknown_after_s,
+    predict_unknown_motion), and a duplicate or older sample changes nothing."""
     from tracker.bench.pipeline import make_pipeline, simulated_records
     from tracker.fusion.filter import FusionFilter
     from tracker.replay import InputDecoder
@@ -265,8 +267,17 @@ def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwa
         calls.append(steps)
         return real_predict(self, *a, steps=steps)
 
+    real_unknown = FusionFilter.predict_unknown_motion
+    unknown: list[int] = []
+
+    def predict_unknown_motion(self, steps, *a):
+        unknown.append(steps)
+        return real_unknown(self, steps, *a)
+
     monkeypatch.setattr(FusionFilter, "predict", predict)
+    monkeypatch.setattr(FusionFilter, "predict_unknown_motion", predict_unknown_motion)
     p = make_pipeline(method, dids, names, hints)
+    long_gap = p.options.gap_unknown_after_s * p.options.rate_hz
     offset = None
     reinit = 0
     last_index = -1
@@ -294,7 +305,66 @@ def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwa
     assert checked > 2000
     assert all(s >= 1 for s in calls)
     for g in gap_at.values():
-        assert g + 1 in calls  # the gap bridged in one predict of gap + 1 steps
+        assert g + 1 in (unknown if g > long_gap else calls)  # the gap bridged in one call of gap + 1 steps
+    assert 1 <= long_gap < 50 and 50 + 1 not in calls  # both ways taken
+
+
+def _arm_walk_with_a_gap(options, seed: int, t_gap_s: float, gap_s: float):
+    """The simulated arm walk through the byte path with every sample and pulse of [t, t + gap)
+    withheld (a link lost while the wearer walks); (time s, position error m, orientation error deg,
+    segment stats) of the upper arm's poses."""
+    from dataclasses import replace
+
+    from tracker.evaluation.table import angle_error_deg, records_of
+    from tracker.pipeline import Pipeline
+    from tracker.replay import pipeline_inputs
+    from tracker.simulation.generate import generate
+
+    res = generate("arm_walking", seed=seed, profile="paper", keep_internal=False)
+    names = res.imu_names
+    segments = {d: n for d, n in zip(res.dids, names, strict=True) if n != names[0]}
+    options = replace(options, source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
+                      magnetic=replace(options.magnetic, hemisphere=res.hemisphere))
+    p = Pipeline(res.dids[0], segments, options)
+    k0 = int(res.index[0])
+    lo, hi = k0 + int(t_gap_s * res.rate_hz), k0 + int((t_gap_s + gap_s) * res.rate_hz)
+    poses = []
+    for item in pipeline_inputs(records_of(res)):
+        index = item.index if isinstance(item, BusSample) else getattr(item, "start_index", None)
+        if type(item).__name__ != "ScheduleArmed" and index is not None and lo <= index < hi:
+            continue
+        poses += p.feed(item)
+    P = [q for q in poses if q.segment == "upper_arm"]
+    ks = np.array([q.index for q in P]) - k0
+    e = np.linalg.norm(np.array([q.position_m for q in P]) - res.relative_position_m("upper_arm")[ks], axis=1)
+    eo = angle_error_deg([q.quat_global_sensor for q in P], res.truth["upper_arm"].rotation[ks])
+    return ks / res.rate_hz, e, eo, p.segment_stats()["upper_arm"]
+
+
+def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
+    """A link lost for 2 s while the wearer walks (arm walking, seed 0, samples and pulses of 10-12 s
+    withheld). Bridged with the inputs held (the old way, gap_unknown_after_s and relevel_after_gap_s
+    off), the source's VQF turned by 40 deg it never turned, the arm went metres off and restarted
+    again and again. As unknown motion (the defaults) it is back near its error before the gap within
+    seconds, without a restart. Measured over 15-25 s (3 s after the gap to the end): 26 mm / 1.2 deg
+    against 406 mm / 34 deg (seeds 1, 2: 32 and 30 mm against 667 and 268)."""
+    from dataclasses import replace
+
+    from tracker.evaluation.table import options_for_profile
+    from tracker.pipeline import method_options
+
+    new = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    old = replace(new, gap_unknown_after_s=math.inf,
+                  orientation=replace(new.orientation, relevel_after_gap_s=math.inf))
+    rms = {}
+    for name, options in (("unknown", new), ("held", old)):
+        t, e, eo, stats = _arm_walk_with_a_gap(options, 0, 10.0, 2.0)
+        before, after = t < 10.0, t >= 15.0
+        rms[name] = (float(np.sqrt(np.mean(e[before] ** 2))), float(np.sqrt(np.mean(e[after] ** 2))),
+                     float(np.sqrt(np.mean(eo[after] ** 2))), stats.reinitialisations)
+    pos_before, pos_after, ori_after, restarts = rms["unknown"]
+    assert pos_after < 3 * pos_before and pos_after < 0.05 and ori_after < 3.0 and restarts == 0, rms
+    assert rms["held"][1] > 5 * pos_after and rms["held"][2] > 10.0, rms
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -140,6 +140,44 @@ def test_transition_matches_numerical_jacobian():
     assert np.abs(A[6:9, 12:15]).max() > 0.005
 
 
+def test_a_gap_of_unknown_motion_forgets_the_velocity_and_widens_position_and_orientation():
+    """predict_unknown_motion: one step counted as the gap's, the nominal velocity zero and its error
+    uncorrelated with the rest (the motion in the gap is unknown), position and orientation widened
+    by the given variances; its stored step is the transition G A that a smoother runs through."""
+    from tracker.fusion.filter import N_CORE, P_IDX, TH_IDX, V_IDX
+
+    opts = FilterOptions(store_history=True)
+    u = (np.array([0.3, -0.2, 9.7]), np.array([0.4, 0.1, -0.3]), np.array([0.1, 0.0, 9.8]))
+    start = ([0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0])
+    f = FusionFilter(RATE_HZ, *start, options=opts, velocity_mps=[0.2, 0.1, 0])
+    for _ in range(5):
+        f.predict(*u)
+    ref = FusionFilter(RATE_HZ, *start, options=opts, velocity_mps=[0.2, 0.1, 0])
+    for _ in range(6):
+        ref.predict(*u)  # one step of the same inputs, before the forgetting
+    p_before = ref.position_m
+    f.predict_unknown_motion(50, *u, 0.01, 0.25, 0.03)
+    assert f.step == 5 + 50
+    assert np.array_equal(f.velocity_mps, np.zeros(3))
+    assert np.array_equal(f.position_m, p_before)
+    P, Pr = f.core_covariance, ref.core_covariance
+    assert np.allclose(P[V_IDX, V_IDX], 0.25 * np.eye(3))
+    mask = np.ones(N_CORE, dtype=bool)
+    mask[V_IDX] = False
+    assert np.all(P[V_IDX][:, mask] == 0.0)  # the velocity error knows nothing of the rest
+    assert np.allclose(np.diag(P)[P_IDX], np.diag(Pr)[P_IDX] + 0.01)
+    assert np.allclose(np.diag(P)[TH_IDX], np.diag(Pr)[TH_IDX] + 0.03)
+    rec = f.history[-1]
+    G = np.eye(N_CORE)
+    G[V_IDX, V_IDX] = 0.0
+    assert rec.step == f.step and np.array_equal(rec.P_prior, P)
+    assert np.allclose(rec.transition, G @ ref.history[-1].transition)
+    with pytest.raises(FilterInputError, match="variances"):
+        f.predict_unknown_motion(2, *u, -1.0, 0.0, 0.0)
+    with pytest.raises(FilterInputError, match="steps"):
+        f.predict_unknown_motion(0, *u, 0.0, 0.0, 0.0)
+
+
 def test_gap_bridging_equals_single_steps():
     opts = FilterOptions()
     u = (np.array([0.3, -0.2, 9.7]), np.array([0.4, 0.1, -0.3]), np.array([0.1, 0.0, 9.8]))

@@ -268,15 +268,19 @@ def test_a_moving_start_leaves_the_earth_field_to_vqf():
 @pytest.fixture(scope="module")
 def walk_started_in_motion():
     """The simulated arm walk (seed 1) from 3 s on, the source MTx's rows: it never holds still."""
+    return _simulated_rows("arm_walking", 1, 0, "source", int(3.0 * RATE_HZ))
+
+
+def _simulated_rows(scenario: str, seed: int, row: int, body: str, k0: int = 0):
+    """One MTx's gyr, acc, mag, usable-magnetometer mask and true orientation from sample k0 on."""
     from tracker.simulation.generate import generate
 
-    res = generate("arm_walking", seed=1, profile="paper", keep_internal=False)
+    res = generate(scenario, seed=seed, profile="paper", keep_internal=False)
     on = np.zeros(len(res.index), dtype=bool)
     for p in res.pulses:
         on[p.start_index - int(res.index[0]) : p.end_index - int(res.index[0]) + 1] = True
-    k0 = int(3.0 * RATE_HZ)
-    return (res.gyr_radps[k0:, 0], res.acc_mps2[k0:, 0], res.mag_norm[k0:, 0], ~on[k0:],
-            res.truth["source"].rotation[k0:])
+    return (res.gyr_radps[k0:, row], res.acc_mps2[k0:, row], res.mag_norm[k0:, row], ~on[k0:],
+            res.truth[body].rotation[k0:])
 
 
 def test_an_mtx_started_in_motion_takes_the_earth_field_it_sees(walk_started_in_motion):
@@ -348,3 +352,62 @@ def test_broad_with_the_trackers_settings_under_the_coils(broad_dir, tmp_path):
     assert runs[True]["tracker_settings"] and not runs[False]["tracker_settings"]
     ours, vqf_gated = runs[True]["mean_total_deg"]["ours"], runs[False]["mean_total_deg"]["ours"]
     assert ours != vqf_gated and ours < vqf_gated + 0.2
+
+
+@pytest.fixture(scope="module")
+def arm_walk_from_the_start():
+    """The simulated arm walk (seed 0), the upper arm's MTx rows (row 1) from its still start on."""
+    return _simulated_rows("arm_walking", 0, 1, "upper_arm")
+
+
+def test_a_gap_of_unknown_motion_restarts_vqfs_corrections_not_holding_the_rate(arm_walk_from_the_start):
+    """relevel_after_gap_s (0.25 s under the coils): 2 s of a walking arm's samples lost at 10 s. Held
+    at the rate after the gap (the old way), VQF turned the MTx by what that rate gives over 2 s;
+    measured 3-6 s after the gap: tens of degrees off. Restarted, its inclination and heading follow
+    the accelerometer and the magnetometer again within about tau_acc: a few degrees, its gyro bias
+    kept. A gap within the limit is the held loop, bit for bit."""
+    from dataclasses import replace
+
+    from tracker.orientation import UNDER_COILS
+
+    gyr, acc, mag, valid, truth = arm_walk_from_the_start
+    assert UNDER_COILS.relevel_after_gap_s == 0.25
+    a, b = int(10 * RATE_HZ), int(12 * RATE_HZ)
+    keep = np.r_[0:a, b:len(gyr)]
+    after = (keep >= b + 3 * RATE_HZ) & (keep < b + 6 * RATE_HZ)
+    errors, biases = {}, {}
+    held = replace(UNDER_COILS, relevel_after_gap_s=math.inf)
+    for name, opts in (("relevel", UNDER_COILS), ("held", held)):
+        est = OrientationEstimator(RATE_HZ, opts)
+        q, last = [], None
+        for k in keep:
+            steps = 1 if last is None else int(k - last)
+            if k == b:
+                biases[name] = est.gyr_bias_radps.copy()
+            q.append(est.update_steps(steps, gyr[k], acc[k], mag[k], bool(valid[k]), max_held=600))
+            if k == b and name == "relevel":  # the restart keeps the bias VQF learnt at the still start
+                assert np.abs(est.gyr_bias_radps - biases[name]).max() < math.radians(0.01)
+                assert np.linalg.norm(biases[name]) > math.radians(0.3)
+            last = k
+        rot = Rotation.from_quat(np.array(q), scalar_first=True)
+        err = np.degrees((rot * truth[keep].inv()).magnitude())
+        errors[name] = float(np.sqrt(np.mean(err[after] ** 2)))
+    # measured: 0.96 against 34.9 deg
+    assert errors["relevel"] < 3.0 and errors["held"] > 10 * errors["relevel"], errors
+    assert np.array_equal(biases["relevel"], biases["held"])  # the same VQF up to the gap
+
+    # within the limit: the held loop, bit for bit
+    short = replace(UNDER_COILS, relevel_after_gap_s=1.0)
+    e1, e2 = OrientationEstimator(RATE_HZ, short), OrientationEstimator(RATE_HZ, short)
+    for k in range(200):
+        e1.update(gyr[k], acc[k], mag[k], bool(valid[k]))
+        e2.update(gyr[k], acc[k], mag[k], bool(valid[k]))
+    q1 = e1.update_steps(30, gyr[230], acc[230], mag[230], bool(valid[230]))
+    for _ in range(30):
+        q2 = e2.update(gyr[230], acc[230], mag[230], bool(valid[230]))
+    assert np.array_equal(q1, q2)
+
+
+def test_relevel_after_gap_refuses_a_negative_time():
+    with pytest.raises(ValueError, match="relevel_after_gap_s"):
+        OrientationOptions(relevel_after_gap_s=-1.0).validate()

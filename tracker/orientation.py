@@ -75,6 +75,15 @@ class OrientationOptions:
     # of that time become one, the dip measured against VQF's own inclination (which has converged by
     # then). Without it such a source VQF never has a reference and its heading drifts without bound.
     motion_field_after_s: float = 0.0
+    # Beyond VQF, across a gap in the samples (a link lost and back, a Bluetooth drop-out): up to
+    # relevel_after_gap_s the motion in it is taken as the rate after it, held (VQF integrates that
+    # sample once per sampling instant). Longer, the motion is unknown: held, a walking MTx's rate
+    # turned it by tens of degrees it never turned (arm walking, a 2 s gap: the source 42 deg off and
+    # the position metres). Then the sample after the gap is integrated once and VQF starts its
+    # inclination and heading corrections afresh, as at its start (its averaging start of the
+    # accelerometer's low-pass, its fast first heading gains), keeping its gyro bias, bias sigma and
+    # earth-field reference. inf: always held.
+    relevel_after_gap_s: float = math.inf
 
     @property
     def takes_motion_field(self) -> bool:
@@ -106,6 +115,9 @@ class OrientationOptions:
         if not (math.isfinite(self.motion_field_after_s) and self.motion_field_after_s >= 0):
             raise ValueError("orientation options: motion_field_after_s must be >= 0 s (0: off), "
                              f"got {self.motion_field_after_s}")
+        if not self.relevel_after_gap_s >= 0:
+            raise ValueError("orientation options: relevel_after_gap_s must be >= 0 s (inf: off), "
+                             f"got {self.relevel_after_gap_s}")
         for name, value in (("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
@@ -142,7 +154,8 @@ _C = math.sqrt(0.5)
 # real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)). The motion
 # field at 6 s (2026-12-21; README "Started in motion"): a source started mid-walk 13.2 -> 10.0 deg in
 # its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged.
-UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0)
+UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0,
+                                 relevel_after_gap_s=0.25)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -400,6 +413,38 @@ class OrientationEstimator:
                                     np.array(self._static_mag), self.options)
                 self._static_gyr = self._static_acc = self._static_mag = None
         return self.quat_global_sensor
+
+    def update_steps(
+        self, steps: int, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None,
+        mag_valid: bool = True, max_held: int | None = None,
+    ) -> np.ndarray:
+        """The sample ``steps`` sampling instants after the last one (1: the next), across the gap's
+        missing samples as OrientationOptions.relevel_after_gap_s says: held at this sample's rate
+        (``steps`` updates, at most ``max_held``), or, longer, one update after VQF's corrections
+        start afresh."""
+        missing = steps - 1
+        if missing > 0 and missing > self.options.relevel_after_gap_s * self.rate_hz:
+            values = np.asarray(gyr, dtype=float).tolist() + np.asarray(acc, dtype=float).tolist()
+            if math.isfinite(sum(values)):
+                self._restart_corrections()  # else update raises, the state untouched
+            return self.update(gyr, acc, mag, mag_valid)
+        n = steps if max_held is None else min(steps, max_held)
+        for _ in range(n - 1):
+            self.update(gyr, acc, mag, mag_valid)
+        return self.update(gyr, acc, mag, mag_valid)
+
+    def _restart_corrections(self) -> None:
+        """After a gap of unknown motion: VQF's accelerometer low-pass (in its gyro-integrated frame,
+        where the gap's rotation is missing) and the motion bias estimator's low-passes start again
+        with their averaging start, so the inclination follows the accelerometer within tau_acc
+        instead of unlearning the old one over it; the heading correction's gain starts at 1 and
+        falls as 1/N for tau_mag (kMagInit, VQF's start). Bias, bias sigma, rest detection and the
+        earth-field reference stay."""
+        state = self._vqf.state
+        for key in ("accLpState", "motionBiasEstRLpState", "motionBiasEstBiasLpState"):
+            state[key] = [math.nan] * len(state[key])
+        state["kMagInit"] = 1.0
+        self._vqf.state = state
 
     @property
     def quat_global_sensor(self) -> np.ndarray:

@@ -166,6 +166,16 @@ class PipelineOptions:
     gyr_lag_s: float = 1.0 / (2.0 * math.pi * 40.0)
     stale_after_s: float = 1.5  # since the last accepted fix longer than this -> PREDICTION_ONLY
     history_s: float = 1.5  # how far back a late fix may still be applied (filter snapshots kept)
+    # A longer gap's motion is unknown (the held inputs stand for it up to here): the filter takes
+    # one step and forgets the relative velocity, its position and orientation widened by the gap's
+    # unknown acceleration and rate (capped: a segment stays near its joint), FusionFilter.
+    # predict_unknown_motion; its orientation's VQF restarts its corrections alike
+    # (OrientationOptions.relevel_after_gap_s).
+    gap_unknown_after_s: float = 0.25
+    gap_position_max_std_m: float = 0.15
+    gap_velocity_max_std_mps: float = 0.5
+    gap_rate_std_radps: float = 1.0
+    gap_orientation_max_std_rad: float = math.radians(10.0)
     max_gap_samples: int = 600  # a longer gap re-initialises the segment instead of predicting across
     # A reported pulse whose field strength is below silent_field_ratio of the predicted one, where
     # the prediction stands silent_min_snr pulse-noise sigmas above zero, while another coil of the
@@ -484,8 +494,7 @@ class Pipeline:
         f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
         source_ok = math.isfinite(sum(f_m.tolist()) + sum(w_m.tolist()))  # one NaN makes the sum NaN
         if source_ok:
-            for _ in range(min(steps, o.max_gap_samples)):
-                q_gm = self._source_orientation.update(w_m, f_m, mag_m, mag_valid)
+            q_gm = self._source_orientation.update_steps(steps, w_m, f_m, mag_m, mag_valid, o.max_gap_samples)
             R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
@@ -529,8 +538,7 @@ class Pipeline:
         seg.flags &= ~_SENSOR_LOST
         seg_steps = steps if seg.last_index is None else s.index - seg.last_index
         seg.last_index = s.index
-        for _ in range(min(seg_steps, o.max_gap_samples)):
-            q_xi = seg.orientation.update(w_s, f_s, mag_s, mag_valid)
+        q_xi = seg.orientation.update_steps(seg_steps, w_s, f_s, mag_s, mag_valid, o.max_gap_samples)
         xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
         if not source_ok:
             seg.flags |= _SOURCE_LOST
@@ -939,10 +947,21 @@ class Pipeline:
         return True
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
-        """One sample's predict; across a gap the held inputs are not the motion, so P widens by an
-        unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v)."""
-        filt.predict(f_s, w_s, f_mG, steps=steps)
+        """One sample's predict. Across a gap the held inputs are not the motion, so P widens by an
+        unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v); past
+        ``gap_unknown_after_s`` the gap's motion is taken as unknown (FusionFilter.
+        predict_unknown_motion): arm walking with a 2 s gap, held inputs put the arm metres off and it
+        restarted 8 times; now it is back to its error before the gap within seconds (README)."""
         o = self.options
+        gap_s = (steps - 1) / o.rate_hz
+        if gap_s > o.gap_unknown_after_s:
+            sigma_a = o.gap_accel_std_mps2
+            filt.predict_unknown_motion(
+                steps, f_s, w_s, f_mG, min(0.5 * sigma_a * gap_s**2, o.gap_position_max_std_m) ** 2,
+                min(sigma_a * gap_s, o.gap_velocity_max_std_mps) ** 2,
+                min(o.gap_rate_std_radps * gap_s, o.gap_orientation_max_std_rad) ** 2)
+            return
+        filt.predict(f_s, w_s, f_mG, steps=steps)
         since = filt.steps_since_update
         if o.hold_tau_s is not None and since is not None and since > o.hold_after_s * o.rate_hz:
             filt.damp_velocity(math.exp(-steps / (o.hold_tau_s * o.rate_hz)))

@@ -446,6 +446,36 @@ class FusionFilter:
         P[V_IDX, V_IDX] += np.eye(3) * velocity_var_m2ps2
         self._P = P
 
+    def predict_unknown_motion(self, steps: int, acc_sensor_mps2, gyr_sensor_radps, f_source_global_mps2,
+                               position_var_m2: float, velocity_var_m2ps2: float,
+                               orientation_var_rad2: float) -> None:
+        """Bridge ``steps`` samples whose motion is unknown (a gap too long for held inputs to stand
+        for it): one step with this sample's inputs, counted as ``steps``; then the relative velocity
+        is forgotten (nominal zero: two points on one body move relative to each other by bounded
+        amounts and back) and the position and orientation errors widen by the given per-axis
+        variances. As a transition that is x' = G A x + w with G zeroing the velocity rows, so the
+        stored step stays one a smoother can run backwards through."""
+        if not (isinstance(steps, int) and steps >= 1):
+            raise FilterInputError(f"steps must be a positive integer, got {steps!r}")
+        if not (position_var_m2 >= 0 and velocity_var_m2ps2 >= 0 and orientation_var_rad2 >= 0):
+            raise FilterInputError("predict_unknown_motion: variances must be >= 0")
+        self.predict(acc_sensor_mps2, gyr_sensor_radps, f_source_global_mps2)
+        self._step += steps - 1
+        if self._steps_since_update is not None:
+            self._steps_since_update += steps - 1
+        G = np.eye(N_CORE)
+        G[V_IDX, V_IDX] = 0.0
+        P = G @ self._P @ G.T
+        P[P_IDX, P_IDX] += np.eye(3) * position_var_m2
+        P[V_IDX, V_IDX] += np.eye(3) * velocity_var_m2ps2
+        P[TH_IDX, TH_IDX] += np.eye(3) * orientation_var_rad2
+        self._P = P
+        self._v = (0.0, 0.0, 0.0)
+        if self._history is not None:
+            nominal = self.nominal
+            rec = self._history[-1]
+            rec[0], rec[1], rec[2], rec[3], rec[4], rec[5] = self._step, G @ rec[1], nominal, P, nominal, P
+
     # ------------------------------------------------------------------------------------------------
     # Measurement update
     # ------------------------------------------------------------------------------------------------
