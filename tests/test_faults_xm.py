@@ -309,10 +309,11 @@ def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwa
     assert 1 <= long_gap < 50 and 50 + 1 not in calls  # both ways taken
 
 
-def _arm_walk_with_a_gap(options, seed: int, t_gap_s: float, gap_s: float):
+def _arm_walk_with_a_gap(options, seed: int, t_gap_s: float, gap_s: float, row: int | None = None):
     """The simulated arm walk through the byte path with every sample and pulse of [t, t + gap)
-    withheld (a link lost while the wearer walks); (time s, position error m, orientation error deg,
-    segment stats) of the upper arm's poses."""
+    withheld (a link lost while the wearer walks), or, with ``row``, that MTx's values NaN (off the
+    bus while the others deliver); (time s, position error m, orientation error deg, segment stats,
+    poses) of the upper arm."""
     from dataclasses import replace
 
     from tracker.evaluation.table import angle_error_deg, records_of
@@ -331,14 +332,20 @@ def _arm_walk_with_a_gap(options, seed: int, t_gap_s: float, gap_s: float):
     poses = []
     for item in pipeline_inputs(records_of(res)):
         index = item.index if isinstance(item, BusSample) else getattr(item, "start_index", None)
-        if type(item).__name__ != "ScheduleArmed" and index is not None and lo <= index < hi:
+        if row is not None:
+            if isinstance(item, BusSample) and lo <= index < hi:
+                values = [v.copy() for v in (item.acc_mps2, item.gyr_radps, item.mag_norm)]
+                for v in values:
+                    v[row] = np.nan
+                item = BusSample(item.index, item.counter, item.dids, *values, item.host_time_ns, item.gap)
+        elif type(item).__name__ != "ScheduleArmed" and index is not None and lo <= index < hi:
             continue
         poses += p.feed(item)
     P = [q for q in poses if q.segment == "upper_arm"]
     ks = np.array([q.index for q in P]) - k0
     e = np.linalg.norm(np.array([q.position_m for q in P]) - res.relative_position_m("upper_arm")[ks], axis=1)
     eo = angle_error_deg([q.quat_global_sensor for q in P], res.truth["upper_arm"].rotation[ks])
-    return ks / res.rate_hz, e, eo, p.segment_stats()["upper_arm"]
+    return ks / res.rate_hz, e, eo, p.segment_stats()["upper_arm"], P
 
 
 def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
@@ -358,13 +365,35 @@ def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
                   orientation=replace(new.orientation, relevel_after_gap_s=math.inf))
     rms = {}
     for name, options in (("unknown", new), ("held", old)):
-        t, e, eo, stats = _arm_walk_with_a_gap(options, 0, 10.0, 2.0)
+        t, e, eo, stats, _ = _arm_walk_with_a_gap(options, 0, 10.0, 2.0)
         before, after = t < 10.0, t >= 15.0
         rms[name] = (float(np.sqrt(np.mean(e[before] ** 2))), float(np.sqrt(np.mean(e[after] ** 2))),
                      float(np.sqrt(np.mean(eo[after] ** 2))), stats.reinitialisations)
     pos_before, pos_after, ori_after, restarts = rms["unknown"]
     assert pos_after < 3 * pos_before and pos_after < 0.05 and ori_after < 3.0 and restarts == 0, rms
     assert rms["held"][1] > 5 * pos_after and rms["held"][2] > 10.0, rms
+
+
+def test_the_source_mtx_off_the_bus_for_two_seconds_is_a_gap_of_the_filter_too():
+    """The source MTx's values NaN for 2 s (arm walking, seed 1) while the arm's keep coming: the
+    segment's filter, which cannot predict without the source, bridges those 2 s when the source is
+    back (before, it took one step for them: its step count fell behind the index and its covariance
+    never widened) and flags the pose after as GAP; the source's VQF bridges them as unknown motion.
+    Measured over 15-25 s: 14.0 mm (before the gap 19.0); before the fix 31.1 mm."""
+    from tracker.evaluation.table import options_for_profile
+    from tracker.pipeline import method_options
+
+    options = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    t, e, eo, stats, poses = _arm_walk_with_a_gap(options, 1, 10.0, 2.0, row=0)
+    index = np.array([q.index for q in poses])
+    back = int(np.flatnonzero(index >= 1440)[0])
+    assert index[back] - index[back - 1] == 241 and poses[back].flags & PoseFlags.GAP
+    assert not poses[back + 1].flags & PoseFlags.GAP
+    before, after = t < 10.0, t >= 15.0
+    pos_before, pos_after = (float(np.sqrt(np.mean(e[m] ** 2))) for m in (before, after))
+    ori_after = float(np.sqrt(np.mean(eo[after] ** 2)))
+    assert pos_after < 2 * pos_before and ori_after < 3.0, (pos_before, pos_after, ori_after)
+    assert stats.reinitialisations == 0
 
 
 # ---------------------------------------------------------------------------------------------------

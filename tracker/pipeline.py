@@ -342,6 +342,7 @@ class Pipeline:
         self._dids: tuple[int, ...] | None = None
         self._source_row = -1
         self._source_orientation = OrientationEstimator(o.rate_hz, o.orientation)
+        self._source_last_index: int | None = None  # the source MTx's last finite sample
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
@@ -494,7 +495,11 @@ class Pipeline:
         f_m, w_m, mag_m = s.acc_mps2[src], s.gyr_radps[src], s.mag_norm[src]
         source_ok = math.isfinite(sum(f_m.tolist()) + sum(w_m.tolist()))  # one NaN makes the sum NaN
         if source_ok:
-            q_gm = self._source_orientation.update_steps(steps, w_m, f_m, mag_m, mag_valid, o.max_gap_samples)
+            # across the source's own gaps too (an MTx off the bus while the others deliver)
+            src_steps = steps if self._source_last_index is None else s.index - self._source_last_index
+            self._source_last_index = s.index
+            q_gm = self._source_orientation.update_steps(src_steps, w_m, f_m, mag_m, mag_valid,
+                                                         o.max_gap_samples)
             R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
@@ -531,7 +536,6 @@ class Pipeline:
         f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
         f_st, w_st = tuple(f_s.tolist()), tuple(w_s.tolist())
         sensor_ok = math.isfinite(sum(f_st) + sum(w_st))
-        flags = _GAP if s.gap or steps > 1 else 0
         if not sensor_ok:
             seg.flags |= _SENSOR_LOST
             return None
@@ -544,6 +548,11 @@ class Pipeline:
             seg.flags |= _SOURCE_LOST
             return None
         seg.flags &= ~_SOURCE_LOST
+        # The filter's own steps: since the last sample both MTx delivered (its log's last), so a
+        # gap of either one is bridged, in the live filter and its re-propagation alike.
+        if seg.log:
+            seg_steps = s.index - seg.log[-1].index
+        flags = _GAP if s.gap or steps > 1 or seg_steps > 1 else 0
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
             a_net = (matrix_from_quat(q_xi) @ f_s - np.array(f_mG)).tolist()
