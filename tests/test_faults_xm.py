@@ -352,9 +352,9 @@ def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
     """A link lost for 2 s while the wearer walks (arm walking, seed 0, samples and pulses of 10-12 s
     withheld). Bridged with the inputs held (the old way, gap_unknown_after_s and relevel_after_gap_s
     off), the source's VQF turned by 40 deg it never turned, the arm went metres off and restarted
-    again and again. As unknown motion (the defaults) it is back near its error before the gap within
-    seconds, without a restart. Measured over 15-25 s (3 s after the gap to the end): 26 mm / 1.2 deg
-    against 406 mm / 34 deg (seeds 1, 2: 32 and 30 mm against 667 and 268)."""
+    again and again. As unknown motion (the defaults) it is back at its error before the gap within
+    seconds, without a restart. Measured over 15-25 s (3 s after the gap to the end): 14.7 mm (before
+    the gap 14.4) against 406 mm / 34 deg held."""
     from dataclasses import replace
 
     from tracker.evaluation.table import options_for_profile
@@ -370,8 +370,35 @@ def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
         rms[name] = (float(np.sqrt(np.mean(e[before] ** 2))), float(np.sqrt(np.mean(e[after] ** 2))),
                      float(np.sqrt(np.mean(eo[after] ** 2))), stats.reinitialisations)
     pos_before, pos_after, ori_after, restarts = rms["unknown"]
-    assert pos_after < 3 * pos_before and pos_after < 0.05 and ori_after < 3.0 and restarts == 0, rms
-    assert rms["held"][1] > 5 * pos_after and rms["held"][2] > 10.0, rms
+    assert pos_after < 1.5 * pos_before and ori_after < 2.0 and restarts == 0, rms
+    assert rms["held"][1] > 10 * pos_after and rms["held"][2] > 10.0, rms
+
+
+def test_an_mtx_off_the_bus_for_two_seconds_while_walking_comes_back_without_a_cascade_of_restarts():
+    """The arm's MTx NaN for 2 s (arm walking, seed 1) while the source's keeps coming. Its VQF
+    restarts; until it has re-levelled (settling, OrientationOptions.relevel_settle_s) its Xi is left
+    out, and a restart after rejected cycles starts from a prior for a moving segment
+    (PipelineOptions.restart_*). Before both, the first cycles after the gap were rejected and each
+    restart from a walking fix (~0.1 m off) with a still start's prior failed again: 8 restarts and
+    192 mm over 15-25 s. Measured now: 19.0 mm (before the gap 19.0), no restart."""
+    from dataclasses import replace
+
+    from tracker.evaluation.table import options_for_profile
+    from tracker.pipeline import method_options
+
+    new = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    still_prior = replace(new, restart_position_std_m=0.0, restart_velocity_std_mps=0.0,
+                          restart_orientation_std_rad=0.0,
+                          orientation=replace(new.orientation, relevel_settle_s=0.0))
+    out = {}
+    for name, options in (("now", new), ("before", still_prior)):
+        t, e, eo, stats, _ = _arm_walk_with_a_gap(options, 1, 10.0, 2.0, row=1)
+        before, after = t < 10.0, t >= 15.0
+        out[name] = (float(np.sqrt(np.mean(e[before] ** 2))), float(np.sqrt(np.mean(e[after] ** 2))),
+                     stats.reinitialisations)
+    pos_before, pos_after, restarts = out["now"]
+    assert pos_after < 1.5 * pos_before and restarts <= 1, out
+    assert out["before"][2] >= 3 and out["before"][1] > 3 * pos_after, out
 
 
 def test_the_source_mtx_off_the_bus_for_two_seconds_is_a_gap_of_the_filter_too():

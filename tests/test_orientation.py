@@ -411,3 +411,35 @@ def test_a_gap_of_unknown_motion_restarts_vqfs_corrections_not_holding_the_rate(
 def test_relevel_after_gap_refuses_a_negative_time():
     with pytest.raises(ValueError, match="relevel_after_gap_s"):
         OrientationOptions(relevel_after_gap_s=-1.0).validate()
+
+
+def test_after_a_restart_vqf_is_settling_until_seen_calm_or_for_its_time(arm_walk_from_the_start):
+    """relevel_settle_s (1 s): after a restart in motion (the walking arm, 2 s lost at 10 s) VQF is
+    settling for that long, its inclination still the mean of a short stretch of walking; a still
+    MTx is seen calm after 0.1 s and is settled then. Never settling without a restart."""
+    from tracker.orientation import UNDER_COILS
+
+    gyr, acc, mag, valid, _ = arm_walk_from_the_start
+    est = OrientationEstimator(RATE_HZ, UNDER_COILS)
+    for k in range(1200):
+        est.update(gyr[k], acc[k], mag[k], bool(valid[k]))
+        assert not est.settling
+    flags = []
+    est.update_steps(241, gyr[1440], acc[1440], mag[1440], bool(valid[1440]))
+    for k in range(1441, 1700):
+        flags.append(est.settling)
+        est.update(gyr[k], acc[k], mag[k], bool(valid[k]))
+    first_settled = flags.index(False)
+    assert 115 <= first_settled <= 121 and not any(flags[first_settled:])  # 1 s after the restart
+
+    still = OrientationEstimator(RATE_HZ, UNDER_COILS)
+    rng = np.random.default_rng(3)
+    g, a, m = np.zeros(3), np.array([0.0, 0.0, 9.81]), np.array([0.3, 0.0, -0.9])
+    for _ in range(300):
+        still.update(g + rng.normal(0, 0.01, 3), a + rng.normal(0, 0.01, 3), m)
+    still.update_steps(100, g, a, m)
+    flags = []
+    for _ in range(60):
+        flags.append(still.settling)
+        still.update(g + rng.normal(0, 0.01, 3), a + rng.normal(0, 0.01, 3), m)
+    assert all(flags[:10]) and not any(flags[13:])  # calm: settled after 12 samples

@@ -84,6 +84,12 @@ class OrientationOptions:
     # accelerometer's low-pass, its fast first heading gains), keeping its gyro bias, bias sigma and
     # earth-field reference. inf: always held.
     relevel_after_gap_s: float = math.inf
+    # ... after such a restart VQF's inclination is the mean of the accelerometer since it: in motion
+    # (its spread above relevel_calm_acc_std_mps2 over the first 0.1 s and on) 20 deg off in the first
+    # 0.25 s of a walking arm, 6 deg at 0.5 s, 4 at 1 s. Until relevel_settle_s has passed, or the MTx
+    # is seen calm, VQF is "settling" and its users (the pipeline's Xi) leave it out.
+    relevel_settle_s: float = 1.0
+    relevel_calm_acc_std_mps2: float = 0.5
 
     @property
     def takes_motion_field(self) -> bool:
@@ -118,6 +124,10 @@ class OrientationOptions:
         if not self.relevel_after_gap_s >= 0:
             raise ValueError("orientation options: relevel_after_gap_s must be >= 0 s (inf: off), "
                              f"got {self.relevel_after_gap_s}")
+        for name, value in (("relevel_settle_s", self.relevel_settle_s),
+                            ("relevel_calm_acc_std_mps2", self.relevel_calm_acc_std_mps2)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"orientation options: {name} must be >= 0, got {value}")
         for name, value in (("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
@@ -142,6 +152,7 @@ class OrientationOptions:
 # (the test checks it against scipy). Elementwise, so one row and a batch round identically, and the
 # per-sample cost stays at a few additions (the daemon runs one per MTx per sample).
 _C = math.sqrt(0.5)
+_CALM_S = 0.1
 
 
 # The tracker's settings (tracker.pipeline's default, the daemon's [orientation]): under the coils only
@@ -375,6 +386,9 @@ class OrientationEstimator:
         self._static_mag: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._motion_field = (_MotionField(self._vqf, self.rate_hz, self.options)
                               if self.options.takes_motion_field else None)
+        self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
+        self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
+        self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))
 
     def update(
         self, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None, mag_valid: bool = True
@@ -402,6 +416,16 @@ class OrientationEstimator:
         self._mag_used = use
         m_used = m if use else self._zero
         self._vqf.update(g, a, m_used)
+        if self._since_restart is not None:
+            self._since_restart += 1
+            acc_sums = self._restart_acc
+            if acc_sums is not None:
+                a0, a1, a2 = a.tolist()
+                acc_sums[0] += 1.0
+                acc_sums[1] += a0
+                acc_sums[2] += a1
+                acc_sums[3] += a2
+                acc_sums[4] += a0 * a0 + a1 * a1 + a2 * a2
         if self._motion_field is not None and self._motion_field.step(m_used, use):
             self._motion_field = None
         if self._static_gyr is not None:
@@ -445,6 +469,32 @@ class OrientationEstimator:
             state[key] = [math.nan] * len(state[key])
         state["kMagInit"] = 1.0
         self._vqf.state = state
+        self._since_restart = 0
+        self._restart_acc = [0.0] * 5
+
+    @property
+    def since_restart_s(self) -> float:
+        """Time since the corrections last started afresh after a gap (inf: never)."""
+        return math.inf if self._since_restart is None else self._since_restart / self.rate_hz
+
+    @property
+    def settling(self) -> bool:
+        """Whether VQF's corrections restarted (after a gap) less than relevel_settle_s ago and the
+        MTx has not been seen calm since (OrientationOptions.relevel_settle_s)."""
+        acc_sums = self._restart_acc
+        if acc_sums is None:
+            return False
+        n = acc_sums[0]
+        if self._since_restart / self.rate_hz >= self.options.relevel_settle_s:
+            self._restart_acc = None
+            return False
+        if n < self._calm_n:
+            return True
+        var = (acc_sums[4] - (acc_sums[1] ** 2 + acc_sums[2] ** 2 + acc_sums[3] ** 2) / n) / n
+        if var < self.options.relevel_calm_acc_std_mps2**2:
+            self._restart_acc = None
+            return False
+        return True
 
     @property
     def quat_global_sensor(self) -> np.ndarray:

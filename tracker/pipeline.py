@@ -134,6 +134,13 @@ class PipelineOptions:
     tight: TightOptions = field(default_factory=TightOptions)
     motion_noise: bool = True  # tight: a pulse's noise grows with the relative speed during it
     reinit_after_rejections: int = 3  # gated cycles rejected in a row before restarting from a fix
+    # ... and that restart's prior: the fix of a moving segment is off by the motion within its
+    # cycle (~0.1 m while walking) and the segment moves; the filter's initial_* (a still start's
+    # 10 mm, 0.05 m/s, 3 deg) made the next cycles fail and the restarts cascade (arm walking with
+    # an MTx 2 s off the bus, seeds 0-2: 10 restarts, 88 mm after; with these 1, 20.5 mm).
+    restart_position_std_m: float = 0.05
+    restart_velocity_std_mps: float = 0.3
+    restart_orientation_std_rad: float = math.radians(5.0)
     # The coils' field is the same at p and -p, so a fix cannot tell which side of the source the
     # sensor is on: the configured hemisphere decides at each (re)start, and one wrong for a segment
     # (a thigh below the source with "up" configured) mirrors it for good (arm abduction 0.9 m RMS,
@@ -544,6 +551,10 @@ class Pipeline:
         seg.last_index = s.index
         q_xi = seg.orientation.update_steps(seg_steps, w_s, f_s, mag_s, mag_valid, o.max_gap_samples)
         xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
+        # Xi is left out while the segment's VQF re-levels after a gap in motion (its inclination the
+        # mean of a walking MTx's accelerometer since the restart: 20 deg off at first), in the live
+        # filter, its re-propagation and the smoother alike (logged as an unknown bias)
+        settling = seg.orientation.settling
         if not source_ok:
             seg.flags |= _SOURCE_LOST
             return None
@@ -565,7 +576,8 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_st, w_st, f_mG, seg_steps)
-                    applied = self.periodic_xi(seg.filter, s.index, q_xi, xi_bias_sigma)
+                    applied = self.periodic_xi(seg.filter, s.index, q_xi,
+                                               math.inf if settling else xi_bias_sigma)
                     if applied is not None:  # counted live only (the re-propagation repeats it)
                         seg.stats.periodic_xi_applied += applied
                         seg.stats.periodic_xi_skipped += not applied
@@ -573,8 +585,10 @@ class Pipeline:
                     seg.stats.filter_errors += 1
         if not seg.bias_learned and self._bias_known(xi_bias_sigma):
             seg.bias_learned = True
-        entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_bias_sigma,
-                        seg.bias_learned, copy.copy(seg.filter) if seg.filter is not None else None)
+        xi_sigma = math.inf if settling else xi_bias_sigma
+        snapshot = copy.copy(seg.filter) if seg.filter is not None else None
+        entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_sigma,
+                        seg.bias_learned and not settling, snapshot)
         log = seg.log
         log.append(entry)
         if len(log) > seg.log_max and not seg.fix_in_progress:
@@ -730,7 +744,7 @@ class Pipeline:
         if initialise or entry.snapshot is None:
             if initialise or seg.filter is None:
                 seg.stats.reinitialisations += int(restart)
-                yield from self._start(seg, i, position_meas)
+                yield from self._start(seg, i, position_meas, restart=restart)
                 if seg.vote is not None and seg.vote.listening:
                     # the speed from the state it replaces; none: taken as fast (the vote's sigma large)
                     snap = entry.snapshot
@@ -827,11 +841,19 @@ class Pipeline:
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
 
-    def _start(self, seg: _Segment, i: int, position_m: np.ndarray, flipped: bool = False) -> Iterator[int]:
+    def _start(self, seg: _Segment, i: int, position_m: np.ndarray, flipped: bool = False,
+               restart: bool = False) -> Iterator[int]:
         """A new filter at log position i, at this relative position and the segment's own Xi
         (``flipped``: on the side the hemisphere vote chose)."""
         entry = seg.log[i]
-        filt = FusionFilter(self.options.rate_hz, position_m, entry.quat_xi, options=self.options.filter)
+        o = self.options
+        fo = o.filter
+        if restart:
+            fo = replace(
+                fo, initial_position_std=max(fo.initial_position_std, o.restart_position_std_m),
+                initial_velocity_std=max(fo.initial_velocity_std, o.restart_velocity_std_mps),
+                initial_orientation_std=max(fo.initial_orientation_std, o.restart_orientation_std_rad))
+        filt = FusionFilter(self.options.rate_hz, position_m, entry.quat_xi, options=fo)
         if seg.vote is not None:
             seg.vote.flipped() if flipped else seg.vote.restart()
         if self.capture is not None:
