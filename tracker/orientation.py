@@ -388,6 +388,7 @@ class OrientationEstimator:
                               if self.options.takes_motion_field else None)
         self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
         self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
+        self._settling = False
         self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))
 
     def update(
@@ -426,6 +427,7 @@ class OrientationEstimator:
                 acc_sums[2] += a1
                 acc_sums[3] += a2
                 acc_sums[4] += a0 * a0 + a1 * a1 + a2 * a2
+                self._settling = self._still_settling(acc_sums)
         if self._motion_field is not None and self._motion_field.step(m_used, use):
             self._motion_field = None
         if self._static_gyr is not None:
@@ -471,6 +473,7 @@ class OrientationEstimator:
         self._vqf.state = state
         self._since_restart = 0
         self._restart_acc = [0.0] * 5
+        self._settling = self.options.relevel_settle_s > 0
 
     @property
     def since_restart_s(self) -> float:
@@ -481,20 +484,18 @@ class OrientationEstimator:
     def settling(self) -> bool:
         """Whether VQF's corrections restarted (after a gap) less than relevel_settle_s ago and the
         MTx has not been seen calm since (OrientationOptions.relevel_settle_s)."""
-        acc_sums = self._restart_acc
-        if acc_sums is None:
-            return False
+        return self._settling
+
+    def _still_settling(self, acc_sums: list[float]) -> bool:
+        """After this sample; once settled, the sums are no longer kept."""
         n = acc_sums[0]
-        if self._since_restart / self.rate_hz >= self.options.relevel_settle_s:
+        settled = self._since_restart >= self.options.relevel_settle_s * self.rate_hz
+        if not settled and n >= self._calm_n:
+            var = (acc_sums[4] - (acc_sums[1] ** 2 + acc_sums[2] ** 2 + acc_sums[3] ** 2) / n) / n
+            settled = var < self.options.relevel_calm_acc_std_mps2**2
+        if settled:
             self._restart_acc = None
-            return False
-        if n < self._calm_n:
-            return True
-        var = (acc_sums[4] - (acc_sums[1] ** 2 + acc_sums[2] ** 2 + acc_sums[3] ** 2) / n) / n
-        if var < self.options.relevel_calm_acc_std_mps2**2:
-            self._restart_acc = None
-            return False
-        return True
+        return not settled
 
     @property
     def quat_global_sensor(self) -> np.ndarray:

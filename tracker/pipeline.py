@@ -284,7 +284,9 @@ class _Logged:
     R_global_source: np.ndarray
     quat_xi: np.ndarray  # the segment MTx's own fused orientation at k
     xi_bias_sigma_radps: float  # its VQF's gyro-bias sigma at k (rad/s): periodic_xi's condition
-    xi_bias_learned: bool  # whether that sigma was within the limit at k or before (xi_wait_for_bias)
+    # (inf while that VQF settles after a gap, OrientationEstimator.settling)
+    xi_bias_learned: bool  # whether that sigma was within the limit at k or before (xi_wait_for_bias),
+    # and the VQF not settling
     snapshot: FusionFilter | None  # the filter after its predict to k
 
 
@@ -553,7 +555,7 @@ class Pipeline:
         xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
         # Xi is left out while the segment's VQF re-levels after a gap in motion (its inclination the
         # mean of a walking MTx's accelerometer since the restart: 20 deg off at first), in the live
-        # filter, its re-propagation and the smoother alike (logged as an unknown bias)
+        # filter, its re-propagation and the smoother alike (logged as a bias not known)
         settling = seg.orientation.settling
         if not source_ok:
             seg.flags |= _SOURCE_LOST
