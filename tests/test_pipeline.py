@@ -478,3 +478,63 @@ def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(si
     stats = p.segment_stats()[sim.imu_names[1]]
     assert stats.periodic_xi_applied > 100  # counted once per sample, live
     assert stats.periodic_xi_applied + stats.periodic_xi_skipped <= len(seen) // 12 + 1
+
+
+def _poses_from(scenario: str, seed: int, options: PipelineOptions, start_s: float = 0.0):
+    """Causal poses of a simulated run whose samples and pulses before ``start_s`` are withheld (a
+    daemon started then), with the run's truth."""
+    from tracker.replay import pipeline_inputs
+
+    res = generate(scenario, seed=seed, profile="paper", keep_internal=False)
+    names = res.imu_names
+    segments = {d: n for d, n in zip(res.dids, names, strict=True) if n != names[0]}
+    options = replace(options, source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
+                      magnetic=replace(options.magnetic, hemisphere=res.hemisphere))
+    p = Pipeline(res.dids[0], segments, options)
+    first = int(res.index[0]) + int(start_s * res.rate_hz)
+    poses = []
+    for item in pipeline_inputs(records_of(res)):
+        index = item.index if isinstance(item, BusSample) else getattr(item, "start_index", None)
+        if type(item).__name__ != "ScheduleArmed" and index is not None and index < first:
+            continue
+        poses += p.feed(item)
+    return p, poses, res
+
+
+def _pose_nees(poses, res, name: str, after_index: int) -> tuple[float, float]:
+    """Mean NEES of the published position and orientation covariance blocks (3 each: consistent)."""
+    P = [q for q in poses if q.segment == name and q.index >= after_index]
+    ks = np.array([q.index for q in P]) - int(res.index[0])
+    e_p = np.array([q.position_m for q in P]) - res.relative_position_m(name)[ks]
+    rot = Rotation.from_quat(np.array([q.quat_global_sensor for q in P]), scalar_first=True)
+    e_o = (rot * res.truth[name].rotation[ks].inv()).as_rotvec()  # a global rotation vector
+    C = np.array([q.covariance for q in P])
+    nees_p = np.einsum("ni,nij,nj->n", e_p, np.linalg.inv(C[:, :3, :3]), e_p)
+    nees_o = np.einsum("ni,nij,nj->n", e_o, np.linalg.inv(C[:, 3:, 3:]), e_o)
+    return float(nees_p.mean()), float(nees_o.mean())
+
+
+def test_the_published_orientation_covariance_means_what_it_says():
+    """Pipeline.published_covariance: the filter takes each Xi as white and the source's orientation
+    as exact, so its orientation covariance alone was overconfident (arm walking, seed 0, after 5 s:
+    mean NEES 28.8 against 3 for a consistent one). With the 0.5 deg floor per axis: 4.1. Started in
+    motion (from 3 s), the source's VQF never knows its gyro bias and its heading lags by ~9 deg; the
+    heading term (its bias sigma times its heading time constant, 5.6 deg here, about the vertical,
+    on the orientation and the position about the source) gives NEES 4.0 (position) and 5.8
+    (orientation) from 8 s on (without it, seeds 0-1: 10 and 40). After a still start it is zero."""
+    base = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    no_floor = replace(base, pose_orientation_floor_std_rad=0.0)
+    p, poses, res = _poses_from("arm_walking", 0, base)
+    assert p._source_heading_std_rad == 0.0
+    nees_p, nees_o = _pose_nees(poses, res, "upper_arm", 600)
+    _, poses0, _ = _poses_from("arm_walking", 0, no_floor)
+    _, nees_o_without = _pose_nees(poses0, res, "upper_arm", 600)
+    assert 1.0 < nees_o < 6.0 and nees_o_without > 12.0, (nees_o, nees_o_without)
+    assert nees_p < 6.0
+    # the same positions and orientations, only the covariance differs
+    assert all(np.array_equal(a.position_m, b.position_m) for a, b in zip(poses, poses0, strict=True))
+
+    p, poses, res = _poses_from("arm_walking", 0, base, start_s=3.0)
+    assert math.radians(3.0) < p._source_heading_std_rad < math.radians(30.0)
+    nees_p, nees_o = _pose_nees(poses, res, "upper_arm", 8 * 120)
+    assert nees_p < 6.0 and nees_o < 8.0, (nees_p, nees_o)

@@ -389,6 +389,8 @@ class OrientationEstimator:
         self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
         self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
         self._settling = False
+        self._n_updates = 0
+        self._n_mag_used = 0
         self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))
 
     def update(
@@ -415,6 +417,8 @@ class OrientationEstimator:
                 raise ValueError(f"OrientationEstimator.update: mag must be (3,), got {m.shape}")
             use = self._since_invalid > self._holdoff and math.isfinite(sum(m.tolist()))
         self._mag_used = use
+        self._n_updates += 1
+        self._n_mag_used += use
         m_used = m if use else self._zero
         self._vqf.update(g, a, m_used)
         if self._since_restart is not None:
@@ -506,6 +510,12 @@ class OrientationEstimator:
     def mag_used(self) -> bool:
         """Whether the last sample's magnetometer reached the heading correction."""
         return self._mag_used
+
+    @property
+    def mag_used_fraction(self) -> float:
+        """The share of the samples so far whose magnetometer reached the heading correction (under
+        the coils about 0.4): VQF's heading time constant acts as tau_mag_s divided by it."""
+        return self._n_mag_used / self._n_updates if self._n_updates else 0.0
 
     @property
     def gyr_bias_radps(self) -> np.ndarray:

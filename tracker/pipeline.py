@@ -141,6 +141,10 @@ class PipelineOptions:
     restart_position_std_m: float = 0.05
     restart_velocity_std_mps: float = 0.3
     restart_orientation_std_rad: float = math.radians(5.0)
+    # added to the published orientation variance per axis (Pipeline.published_covariance): VQF's
+    # slow errors the filter takes as white, and the source's; 0.5 deg made the orientation NEES
+    # 1.6-3.4 on the abduction and the walking rows (without: 7.5-24; consistent: 3)
+    pose_orientation_floor_std_rad: float = math.radians(0.5)
     # The coils' field is the same at p and -p, so a fix cannot tell which side of the source the
     # sensor is on: the configured hemisphere decides at each (re)start, and one wrong for a segment
     # (a thigh below the source with "up" configured) mirrors it for good (arm abduction 0.9 m RMS,
@@ -306,6 +310,9 @@ class SegmentStats:
     last_fix: MagneticFix | None = None
 
 
+_MAX_HEADING_STD_RAD = math.radians(30.0)  # published_covariance's heading term, at most
+
+
 class _Segment:
     def __init__(self, name: str, row: int, opts: PipelineOptions, coils: CoilSet) -> None:
         self.name, self.row = name, row
@@ -352,6 +359,10 @@ class Pipeline:
         self._source_row = -1
         self._source_orientation = OrientationEstimator(o.rate_hz, o.orientation)
         self._source_last_index: int | None = None  # the source MTx's last finite sample
+        self._source_bias_learned = False  # its VQF's gyro-bias sigma has been within the limit
+        self._source_heading_std_rad = 0.0  # published_covariance's heading term
+        floor = o.pose_orientation_floor_std_rad
+        self._orientation_floor_var = np.eye(3) * floor**2 if floor else None
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
@@ -513,7 +524,12 @@ class Pipeline:
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
             self._f_mG = tuple((R_gm @ f_m).tolist())
-            self._source_bias_sigma = self._source_orientation.gyr_bias_sigma_radps
+            self._source_bias_sigma = sigma = self._source_orientation.gyr_bias_sigma_radps
+            if not self._source_bias_learned:
+                self._source_bias_learned = self._bias_known(sigma)
+                fraction = self._source_orientation.mag_used_fraction
+                self._source_heading_std_rad = 0.0 if self._source_bias_learned else min(
+                    _MAX_HEADING_STD_RAD, sigma * o.orientation.tau_mag_s / max(fraction, 1e-3))
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
         for seg in self._segments:
             pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
@@ -596,7 +612,7 @@ class Pipeline:
         if len(log) > seg.log_max and not seg.fix_in_progress:
             log.popleft()
         if self.capture is not None:
-            self.capture("sample", seg.name, entry, (self._q_gm, self._w_m))
+            self.capture("sample", seg.name, entry, (self._q_gm, self._w_m, self._source_heading_std_rad))
         # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
         seg.owed_demod.append((s.index, w_s - seg.orientation.gyr_bias_radps, mag_s))
@@ -1045,12 +1061,34 @@ class Pipeline:
             velocity_mps=v,
             quat_global_sensor=filt.quat_global_sensor,
             quat_global_source=self._q_gm.copy(),
-            covariance=filt.pose_covariance,
+            covariance=self.published_covariance(filt.pose_covariance, p, self._source_heading_std_rad),
             since_magnetic_s=float(since),
             innovation_nis=seg.last_nis,
             flags=PoseFlags(flags),
             host_time_ns=s.host_time_ns,
         )
+
+    def published_covariance(self, pose_cov: np.ndarray, position_m: np.ndarray,
+                             source_heading_std_rad: float) -> np.ndarray:
+        """The filter's 6x6 pose covariance (a copy, changed in place) with what it cannot see:
+
+        - ``pose_orientation_floor_std_rad`` per axis on the orientation: the filter takes each Xi as
+          white, but VQF's errors are slow (a low-passed accelerometer and magnetometer), and the
+          source's orientation, which the pulses tie the sensor to, is taken as exact. Without it the
+          orientation NEES was 7.5 (arm abduction) to 24 (arm and T1 walking) against 3.
+        - ``source_heading_std_rad`` (the pipeline's at that sample): while the source's VQF has never
+          known its gyro bias (a start in motion), its heading lags by the unknown vertical bias times
+          its heading time constant (tau_mag over the share of samples its magnetometer reaches):
+          that sigma about the vertical turns the sensor's orientation and its position about the
+          source (u = z x p), correlated."""
+        if self._orientation_floor_var is not None:
+            pose_cov[3:, 3:] += self._orientation_floor_var
+        s_h = source_heading_std_rad
+        if s_h:
+            px, py, _ = position_m.tolist()
+            j = np.array([-py, px, 0.0, 0.0, 0.0, 1.0])  # d(position, orientation) / d heading
+            pose_cov += np.outer(j, j) * s_h**2
+        return pose_cov
 
     # ---- helpers -------------------------------------------------------------------------------------
     def _bind(self, dids: tuple[int, ...]) -> None:

@@ -43,6 +43,7 @@ class _Sample:
     xi_bias_sigma_radps: float
     quat_global_source: np.ndarray
     w_source: np.ndarray
+    source_heading_std_rad: float  # for Pipeline.published_covariance
 
 
 @dataclass
@@ -74,9 +75,10 @@ class SmoothedRun:
         seg = self._segments.setdefault(name, _Segment())
         if kind == "sample":
             e = a
-            q_gm, w_m = b
+            q_gm, w_m, heading_std = b
             seg.samples.append(_Sample(e.index, e.steps, e.f_sensor, e.w_sensor, e.f_source_G,
-                                       e.R_global_source, e.quat_xi, e.xi_bias_sigma_radps, q_gm, w_m))
+                                       e.R_global_source, e.quat_xi, e.xi_bias_sigma_radps, q_gm, w_m,
+                                       heading_std))
         else:
             seg.measurements.append((kind, int(a), b))
 
@@ -186,7 +188,9 @@ class SmoothedRun:
                 segment=name, index=s.index, time_s=s.index / self.rate_hz, position_m=p,
                 position_source_m=R_gm.T @ p, velocity_mps=v, quat_global_sensor=q,
                 quat_global_source=np.asarray(s.quat_global_source, dtype=float).copy(),
-                covariance=st.pose_covariance, flags=PoseFlags.SMOOTHED,
+                covariance=self.pipeline.published_covariance(st.pose_covariance.copy(), p,
+                                                              s.source_heading_std_rad),
+                flags=PoseFlags.SMOOTHED,
             ))
         return out
 
