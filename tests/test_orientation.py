@@ -443,3 +443,43 @@ def test_after_a_restart_vqf_is_settling_until_seen_calm_or_for_its_time(arm_wal
         flags.append(still.settling)
         still.update(g + rng.normal(0, 0.01, 3), a + rng.normal(0, 0.01, 3), m)
     assert all(flags[:10]) and not any(flags[13:])  # calm: settled after 12 samples
+
+
+def test_a_vqf_that_never_rested_takes_its_vertical_bias_from_its_heading_corrections(walk_started_in_motion):
+    """heading_bias_window_s (1.5 s under the coils): the source MTx started mid-walk never rests, so
+    VQF never estimates its gyro bias about the vertical, and its heading lags by that bias times its
+    heading time constant. The slope of VQF's heading correction over each clean window is that bias
+    (measured, last 3 s: 9.9 -> 2.1 deg). Streaming and batch alike."""
+    from dataclasses import replace
+
+    from tracker.orientation import UNDER_COILS
+
+    gyr, acc, mag, valid, truth = walk_started_in_motion
+    assert UNDER_COILS.heading_bias_window_s == 1.5
+    errors = {}
+    for name, opts in (("on", UNDER_COILS), ("off", replace(UNDER_COILS, heading_bias_window_s=0.0))):
+        est = OrientationEstimator(RATE_HZ, opts)
+        q = np.array([est.update(gyr[k], acc[k], mag[k], bool(valid[k])) for k in range(len(gyr))])
+        err = np.degrees((Rotation.from_quat(q, scalar_first=True) * truth.inv()).magnitude())
+        errors[name] = float(np.sqrt(np.mean(err[-int(3 * RATE_HZ):] ** 2)))
+        if name == "on":
+            assert np.array_equal(estimate(gyr, acc, mag, RATE_HZ, mag_valid=valid, options=opts), q)
+    assert errors["on"] < 4.0 and errors["on"] < 0.4 * errors["off"], errors
+
+
+def test_the_heading_bias_is_idle_after_a_still_start():
+    """A VQF that learnt its bias at rest (the still start) never takes a bias from its heading."""
+    from dataclasses import replace
+
+    n = 1500
+    rng = np.random.default_rng(6)
+    gyr, acc, mag, on = coil_schedule_inputs(n)
+    gyr = gyr + rng.normal(0.0, 0.011, (n, 3)) + np.radians([0.5, -0.3, 0.8])
+    acc = acc + rng.normal(0.0, 0.011, (n, 3))
+    mag = mag + rng.normal(0.0, 0.002, (n, 3))
+    base = OrientationOptions(static_field=True)
+    assert np.array_equal(
+        estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=replace(base, heading_bias_window_s=1.5)),
+        estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=base))
+    with pytest.raises(ValueError, match="heading_bias_gain"):
+        replace(base, heading_bias_gain=0.0).validate()

@@ -90,6 +90,23 @@ class OrientationOptions:
     # is seen calm, VQF is "settling" and its users (the pipeline's Xi) leave it out.
     relevel_settle_s: float = 1.0
     relevel_calm_acc_std_mps2: float = 0.5
+    # Beyond VQF, for an MTx that has never been at rest (its bias sigma never within
+    # heading_bias_known_sigma_radps): VQF cannot estimate the gyro bias about the vertical in
+    # motion, and its heading then lags by that bias times its heading time constant (a source
+    # started mid-walk: ~9 deg). heading_bias_window_s > 0: over each such window with an earth-field
+    # reference and no disturbance, the slope of VQF's heading correction is that bias, and
+    # heading_bias_gain of it is taken out of VQF's bias estimate if it exceeds heading_bias_min_radps
+    # (a slope that small is as likely VQF's heading noise: on BROAD trials started mid-way, 0.2 deg/s
+    # cost the fast rotation 2.8 -> 5.0 deg). Idle once VQF knows its bias.
+    heading_bias_window_s: float = 0.0
+    heading_bias_gain: float = 1.0
+    heading_bias_min_radps: float = math.radians(0.4)
+    heading_bias_known_sigma_radps: float = math.radians(0.3)
+
+    @property
+    def per_sample_only(self) -> bool:
+        """Whether something runs between VQF's updates (the batch estimate then goes sample by sample)."""
+        return self.takes_motion_field or self.heading_bias_window_s > 0
 
     @property
     def takes_motion_field(self) -> bool:
@@ -125,9 +142,17 @@ class OrientationOptions:
             raise ValueError("orientation options: relevel_after_gap_s must be >= 0 s (inf: off), "
                              f"got {self.relevel_after_gap_s}")
         for name, value in (("relevel_settle_s", self.relevel_settle_s),
-                            ("relevel_calm_acc_std_mps2", self.relevel_calm_acc_std_mps2)):
+                            ("relevel_calm_acc_std_mps2", self.relevel_calm_acc_std_mps2),
+                            ("heading_bias_window_s", self.heading_bias_window_s),
+                            ("heading_bias_min_radps", self.heading_bias_min_radps)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"orientation options: {name} must be >= 0, got {value}")
+        if not 0.0 < self.heading_bias_gain <= 2.0:
+            raise ValueError("orientation options: heading_bias_gain must lie in (0, 2], "
+                             f"got {self.heading_bias_gain}")
+        if not self.heading_bias_known_sigma_radps > 0:
+            raise ValueError("orientation options: heading_bias_known_sigma_radps must be > 0, "
+                             f"got {self.heading_bias_known_sigma_radps}")
         for name, value in (("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
@@ -164,9 +189,10 @@ _CALM_S = 0.1
 # lower, but the bench +1.4 mm / +0.12 deg; on BROAD, gated as under the coils, 1.80 -> 1.88 deg (the
 # real gyros of its short trials drift less than the simulated MTx's 0.01 deg/s/sqrt(s)). The motion
 # field at 6 s (2026-12-21; README "Started in motion"): a source started mid-walk 13.2 -> 10.0 deg in
-# its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged.
+# its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged. The heading
+# bias at 1.5 s (README "Started in motion"): that source 9.9 -> 1.8 deg; idle after a still start.
 UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0,
-                                 relevel_after_gap_s=0.25)
+                                 relevel_after_gap_s=0.25, heading_bias_window_s=1.5)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -281,8 +307,9 @@ def estimate(
         if valid.shape != (n,):
             raise ValueError(f"orientation.estimate: mag_valid must have shape ({n},), got {valid.shape}")
         use &= usable_mag_mask(valid, holdoff_samples(rate_hz, options.mag_holdoff_s))
-    if options.takes_motion_field:
-        # the motion field is taken between VQF's updates: sample by sample, as the streaming estimator
+    if options.per_sample_only:
+        # the motion field or the heading bias act between VQF's updates: sample by sample, as the
+        # streaming estimator
         est = OrientationEstimator(rate_hz, options)
         flags = [True] * n if mag_valid is None else valid.tolist()
         return np.array([est.update(gyr_a[i], acc_a[i], mag_a[i], flags[i]) for i in range(n)])
@@ -333,6 +360,53 @@ def _up_in_sensor(q_enu_sensor) -> tuple[float, float, float]:
     """ENU's up axis in the sensor frame: the third row of R(q), q = (w, x, y, z) sensor-to-ENU."""
     w, x, y, z = q_enu_sensor
     return 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+
+
+class _HeadingBias:
+    """OrientationOptions.heading_bias_window_s, run after each VQF update until VQF knows its bias."""
+
+    def __init__(self, vqf: VQF, rate_hz: float, options: OrientationOptions) -> None:
+        self.vqf = vqf
+        self.window = max(2, int(round(options.heading_bias_window_s * rate_hz)))
+        self.window_s = self.window / rate_hz
+        self.gain = options.heading_bias_gain
+        self.known = options.heading_bias_known_sigma_radps
+        self.min_rate = options.heading_bias_min_radps
+        self.n = 0
+        self.delta0: float | None = None
+        self.clean = False
+
+    def step(self) -> bool:
+        """True once VQF knows its bias (the caller drops it)."""
+        vqf = self.vqf
+        bias, sigma = vqf.getBiasEstimate()
+        if sigma <= self.known:
+            return True
+        if self.delta0 is None:
+            self._start()
+            return False
+        self.clean = self.clean and not vqf.getMagDistDetected()
+        self.n += 1
+        if self.n < self.window:
+            return False
+        if self.clean and vqf.getMagRefNorm() > 0:
+            # VQF's heading correction delta follows the 6D heading's drift: its slope is minus the
+            # bias about the vertical (ENU up), which goes into the sensor-frame bias along up
+            d = vqf.getDelta() - self.delta0
+            d = (d + math.pi) % (2.0 * math.pi) - math.pi
+            b_up = -self.gain * d / self.window_s
+            u0, u1, u2 = _up_in_sensor(vqf.getQuat6D().tolist())
+            if abs(b_up) > self.min_rate:
+                vqf.setBiasEstimate(np.array([bias[0] + b_up * u0, bias[1] + b_up * u1, bias[2] + b_up * u2]),
+                                    -1.0)
+        self._start()
+        return False
+
+    def _start(self) -> None:
+        vqf = self.vqf
+        self.n = 0
+        self.delta0 = float(vqf.getDelta())
+        self.clean = vqf.getMagRefNorm() > 0 and not vqf.getMagDistDetected() and vqf.state["kMagInit"] == 0.0
 
 
 class _MotionField:
@@ -386,6 +460,8 @@ class OrientationEstimator:
         self._static_mag: list[np.ndarray] | None = [] if self._static_n > 0 else None
         self._motion_field = (_MotionField(self._vqf, self.rate_hz, self.options)
                               if self.options.takes_motion_field else None)
+        self._heading_bias = (_HeadingBias(self._vqf, self.rate_hz, self.options)
+                              if self.options.heading_bias_window_s > 0 else None)
         self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
         self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
         self._settling = False
@@ -434,6 +510,8 @@ class OrientationEstimator:
                 self._settling = self._still_settling(acc_sums)
         if self._motion_field is not None and self._motion_field.step(m_used, use):
             self._motion_field = None
+        if self._heading_bias is not None and self._heading_bias.step():
+            self._heading_bias = None
         if self._static_gyr is not None:
             self._static_gyr.append(g.copy())
             self._static_acc.append(a.copy())
