@@ -520,8 +520,9 @@ def test_the_published_orientation_covariance_means_what_it_says():
     mean NEES 28.8 against 3 for a consistent one). With the 0.5 deg floor per axis: 4.1. Started in
     motion (from 3 s), the source's VQF never knows its gyro bias and its heading lags by ~9 deg; the
     heading term (its bias sigma times its heading time constant, 5.6 deg here, about the vertical,
-    on the orientation and the position about the source) gives NEES 4.0 (position) and 5.8
-    (orientation) from 8 s on (without it, seeds 0-1: 10 and 40). After a still start it is zero."""
+    on the orientation and the position about the source) gives NEES 2.5 (position) and 4.9
+    (orientation) from 8 s on (without it and the heading bias, seeds 0-1: 10 and 40). After a still
+    start it is zero."""
     base = options_for_profile(method_options("tight-walk-tilt"), "paper")
     no_floor = replace(base, pose_orientation_floor_std_rad=0.0)
     p, poses, res = _poses_from("arm_walking", 0, base)
