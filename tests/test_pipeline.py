@@ -432,7 +432,8 @@ def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without
     1-6 deg and its heading drifts (no earth-field reference). tight-walk-tilt then applies no Xi
     at all, neither every 12 samples (seed 1 diverged to 2351 mm with it) nor after the cycles (with
     it, as tight-walk does, seed 1's orientation was 12 deg RMS, 5-8 deg at 15 cm): measured 1.12 deg
-    and 42.5 mm."""
+    and 41.2 mm, tight-walk 8.27 deg and 85.2 mm (without the hand's VQF taking its vertical bias from
+    its heading corrections, OrientationOptions.heading_bias_window_s: 11.0 deg and 122.9 mm)."""
     walk = options_for_profile(method_options("tight-walk"), "paper")
     tilt = options_for_profile(method_options("tight-walk-tilt"), "paper")
     (a,) = run_scenario("bench", 1, "paper", walk)
@@ -440,8 +441,8 @@ def test_the_bench_whose_vqf_never_learns_its_bias_keeps_its_orientation_without
     # the cycle's Xi back, with tight-walk's heading noise: no periodic Xi applied either
     back = replace(tilt, xi_wait_for_bias=False, xi_heading_noise_rad=walk.xi_heading_noise_rad)
     (c,) = run_scenario("bench", 1, "paper", back)
-    assert a.orientation_rms_deg > 8.0 and 100.0 < a.position_rms_mm < 200.0
-    assert b.orientation_rms_deg < 2.0 and b.position_rms_mm < 0.5 * a.position_rms_mm
+    assert a.orientation_rms_deg > 6.0 and 60.0 < a.position_rms_mm < 200.0
+    assert b.orientation_rms_deg < 2.0 and b.position_rms_mm < 0.6 * a.position_rms_mm
     assert (c.position_rms_mm, c.orientation_rms_deg) == (a.position_rms_mm, a.orientation_rms_deg)
 
 
