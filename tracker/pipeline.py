@@ -362,7 +362,10 @@ class Pipeline:
         self._source_bias_learned = False  # its VQF's gyro-bias sigma has been within the limit
         self._source_heading_std_rad = 0.0  # published_covariance's heading term
         floor = o.pose_orientation_floor_std_rad
-        self._orientation_floor_var = np.eye(3) * floor**2 if floor else None
+        self._orientation_floor_var: np.ndarray | None = None  # 6x6, on the orientation block
+        if floor:
+            self._orientation_floor_var = np.zeros((6, 6))
+            self._orientation_floor_var[3:, 3:] = np.eye(3) * floor**2
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
@@ -1082,7 +1085,7 @@ class Pipeline:
           that sigma about the vertical turns the sensor's orientation and its position about the
           source (u = z x p), correlated."""
         if self._orientation_floor_var is not None:
-            pose_cov[3:, 3:] += self._orientation_floor_var
+            pose_cov += self._orientation_floor_var
         s_h = source_heading_std_rad
         if s_h:
             px, py, _ = position_m.tolist()
