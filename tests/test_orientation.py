@@ -416,14 +416,20 @@ def test_relevel_after_gap_refuses_a_negative_time():
 def test_after_a_restart_vqf_is_settling_until_seen_calm_or_for_its_time(arm_walk_from_the_start):
     """relevel_settle_s (1 s): after a restart in motion (the walking arm, 2 s lost at 10 s) VQF is
     settling for that long, its inclination still the mean of a short stretch of walking; a still
-    MTx is seen calm after 0.1 s and is settled then. Never settling without a restart."""
+    MTx is seen calm after 0.1 s and is settled then. At VQF's own start alike (settle_at_start)."""
+    from dataclasses import replace
+
     from tracker.orientation import UNDER_COILS
 
     gyr, acc, mag, valid, _ = arm_walk_from_the_start
     est = OrientationEstimator(RATE_HZ, UNDER_COILS)
+    flags = []
     for k in range(1200):
         est.update(gyr[k], acc[k], mag[k], bool(valid[k]))
-        assert not est.settling
+        flags.append(est.settling)
+    # settle_at_start: VQF's own start settles alike; the arm starts still, so 0.1 s of it
+    assert all(flags[:11]) and not any(flags[12:])
+    assert not OrientationEstimator(RATE_HZ, replace(UNDER_COILS, settle_at_start=False)).settling
     flags = []
     est.update_steps(241, gyr[1440], acc[1440], mag[1440], bool(valid[1440]))
     for k in range(1441, 1700):

@@ -540,3 +540,25 @@ def test_the_published_orientation_covariance_means_what_it_says():
     assert math.radians(3.0) < p._source_heading_std_rad < math.radians(30.0)
     nees_p, nees_o = _pose_nees(poses, res, "upper_arm", 8 * 120)
     assert nees_p < 6.0 and nees_o < 8.0, (nees_p, nees_o)
+
+
+def test_a_start_in_motion_waits_until_the_vqfs_have_settled():
+    """hold_start_while_settling: started mid-walk (thigh walking, seed 1, from 3 s), the VQFs'
+    inclination is at first the mean of a short stretch of walking (settle_at_start), and a filter
+    started on the first fix leaked its 20 deg of tilt error as gravity into a_net: 1528 mm RMS in the
+    first 5 s. Held until both have settled (the first pose 0.6 s later): 148 mm. A still start is
+    seen calm at once: Table I is unchanged."""
+    base = options_for_profile(method_options("tight-walk-tilt"), "paper")
+    rms = {}
+    for name, options in (("held", base), ("not held", replace(base, hold_start_while_settling=False))):
+        p, poses, res = _poses_from("thigh_walking", 1, options, start_s=3.0)
+        P = [q for q in poses if q.segment == "thigh"]
+        ks = np.array([q.index for q in P]) - int(res.index[0])
+        e = np.linalg.norm(np.array([q.position_m for q in P]) - res.relative_position_m("thigh")[ks], axis=1)
+        held = p.segment_stats()["thigh"].starts_held
+        rms[name] = (float(np.sqrt(np.mean(e[ks < 8 * 120] ** 2))), ks[0], held)
+    assert rms["held"][0] < 0.4 and rms["not held"][0] > 1.0, rms
+    assert rms["held"][2] >= 1 and rms["not held"][2] == 0 and rms["held"][1] > rms["not held"][1]
+
+    p, _, _ = _poses_from("arm_abduction", 0, base)  # a still start
+    assert p.segment_stats()["upper_arm"].starts_held == 0

@@ -90,6 +90,7 @@ class OrientationOptions:
     # is seen calm, VQF is "settling" and its users (the pipeline's Xi) leave it out.
     relevel_settle_s: float = 1.0
     relevel_calm_acc_std_mps2: float = 0.5
+    settle_at_start: bool = False  # ... and VQF's own start, the same averaging start, settles alike
     # Beyond VQF, for an MTx that has never been at rest (its bias sigma never within
     # heading_bias_known_sigma_radps): VQF cannot estimate the gyro bias about the vertical in
     # motion, and its heading then lags by that bias times its heading time constant (a source
@@ -192,7 +193,7 @@ _CALM_S = 0.1
 # its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged. The heading
 # bias at 1.5 s (README "Started in motion"): that source 9.9 -> 1.8 deg; idle after a still start.
 UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0,
-                                 relevel_after_gap_s=0.25, heading_bias_window_s=1.5)
+                                 relevel_after_gap_s=0.25, heading_bias_window_s=1.5, settle_at_start=True)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -465,6 +466,10 @@ class OrientationEstimator:
         self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
         self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
         self._settling = False
+        if self.options.settle_at_start:  # VQF's own start: its averaging start, as after a gap
+            self._since_restart = 0
+            self._restart_acc = [0.0] * 5
+            self._settling = self.options.relevel_settle_s > 0
         self._n_updates = 0
         self._n_mag_used = 0
         self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))

@@ -141,6 +141,11 @@ class PipelineOptions:
     restart_position_std_m: float = 0.05
     restart_velocity_std_mps: float = 0.3
     restart_orientation_std_rad: float = math.radians(5.0)
+    # A segment's filter (re)starts from a fix only once neither its VQF nor the source's is settling
+    # (OrientationEstimator.settling: in motion, their inclination still the mean of a short stretch
+    # of walking, 20 deg off at first, which leaks 3 m/s^2 of gravity into a_net). Started mid-walk
+    # (arm, thigh and T1 walking from 3 s, seeds 0-2), the first 5 s: 680, 981, 325 -> 455, 147, 265 mm.
+    hold_start_while_settling: bool = True
     # added to the published orientation variance per axis (Pipeline.published_covariance): VQF's
     # slow errors the filter takes as white, and the source's; 0.5 deg made the orientation NEES
     # 1.6-3.4 on the abduction and the walking rows (without: 7.5-24; consistent: 3)
@@ -303,6 +308,7 @@ class SegmentStats:
     late_fixes: int = 0  # referred to a sample older than history_s: dropped
     filter_errors: int = 0
     reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
+    starts_held: int = 0  # cycles not used to (re)start while a VQF settled (hold_start_while_settling)
     hemisphere_flips: int = 0  # restarts on the other side of the source (PipelineOptions.hemisphere_vote)
     hemisphere_sign: int = 1  # +1: the configured hemisphere; -1: its mirror, learnt from the motion
     periodic_xi_applied: int = 0  # live: periodic Xi updates applied (PipelineOptions.xi_every_samples)
@@ -656,6 +662,10 @@ class Pipeline:
         spent. While it waits, the segment's live filter goes on predicting; the correction reaches
         the poses when the re-propagated filter replaces it (_commit)."""
         if seg.filter is None:
+            if self.options.hold_start_while_settling and (
+                    self._source_orientation.settling or seg.orientation.settling):
+                seg.stats.starts_held += 1
+                return
             yield from self._apply_loose(seg, fields, initialise=True)
             return
         fields = self._screen_silent(seg, fields)
