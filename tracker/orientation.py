@@ -563,14 +563,9 @@ class OrientationEstimator:
         self._settling = self.options.relevel_settle_s > 0
 
     @property
-    def since_restart_s(self) -> float:
-        """Time since the corrections last started afresh after a gap (inf: never)."""
-        return math.inf if self._since_restart is None else self._since_restart / self.rate_hz
-
-    @property
     def settling(self) -> bool:
-        """Whether VQF's corrections restarted (after a gap) less than relevel_settle_s ago and the
-        MTx has not been seen calm since (OrientationOptions.relevel_settle_s)."""
+        """Whether VQF's corrections (re)started, after a gap or at its start (settle_at_start), less
+        than relevel_settle_s ago and the MTx has not been seen calm since."""
         return self._settling
 
     def _still_settling(self, acc_sums: list[float]) -> bool:

@@ -137,7 +137,8 @@ class PipelineOptions:
     # ... and that restart's prior: the fix of a moving segment is off by the motion within its
     # cycle (~0.1 m while walking) and the segment moves; the filter's initial_* (a still start's
     # 10 mm, 0.05 m/s, 3 deg) made the next cycles fail and the restarts cascade (arm walking with
-    # an MTx 2 s off the bus, seeds 0-2: 10 restarts, 88 mm after; with these 1, 20.5 mm).
+    # an MTx 2 s off the bus, seeds 0-2: 10 restarts, 88 mm after; with these and the settling of
+    # its VQF, OrientationEstimator.settling, 1 restart, 20.5 mm).
     restart_position_std_m: float = 0.05
     restart_velocity_std_mps: float = 0.3
     restart_orientation_std_rad: float = math.radians(5.0)
