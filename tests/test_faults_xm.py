@@ -314,19 +314,13 @@ def _arm_walk_with_a_gap(options, seed: int, t_gap_s: float, gap_s: float, row: 
     withheld (a link lost while the wearer walks), or, with ``row``, that MTx's values NaN (off the
     bus while the others deliver); (time s, position error m, orientation error deg, segment stats,
     poses) of the upper arm."""
-    from dataclasses import replace
 
-    from tracker.evaluation.table import angle_error_deg, records_of
-    from tracker.pipeline import Pipeline
+    from tracker.evaluation.table import angle_error_deg, pipeline_for_sim, records_of
     from tracker.replay import pipeline_inputs
     from tracker.simulation.generate import generate
 
     res = generate("arm_walking", seed=seed, profile="paper", keep_internal=False)
-    names = res.imu_names
-    segments = {d: n for d, n in zip(res.dids, names, strict=True) if n != names[0]}
-    options = replace(options, source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-                      magnetic=replace(options.magnetic, hemisphere=res.hemisphere))
-    p = Pipeline(res.dids[0], segments, options)
+    p = pipeline_for_sim(res, options)
     k0 = int(res.index[0])
     lo, hi = k0 + int(t_gap_s * res.rate_hz), k0 + int((t_gap_s + gap_s) * res.rate_hz)
     poses = []

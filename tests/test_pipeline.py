@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample
-from tracker.evaluation.table import options_for_profile, records_of, run_scenario
+from tracker.evaluation.table import options_for_profile, pipeline_for_sim, records_of, run_scenario
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import Pipeline, PipelineOptions, method_options
@@ -487,11 +487,7 @@ def _poses_from(scenario: str, seed: int, options: PipelineOptions, start_s: flo
     from tracker.replay import pipeline_inputs
 
     res = generate(scenario, seed=seed, profile="paper", keep_internal=False)
-    names = res.imu_names
-    segments = {d: n for d, n in zip(res.dids, names, strict=True) if n != names[0]}
-    options = replace(options, source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-                      magnetic=replace(options.magnetic, hemisphere=res.hemisphere))
-    p = Pipeline(res.dids[0], segments, options)
+    p = pipeline_for_sim(res, options)
     first = int(res.index[0]) + int(start_s * res.rate_hz)
     poses = []
     for item in pipeline_inputs(records_of(res)):

@@ -463,13 +463,11 @@ class OrientationEstimator:
                               if self.options.takes_motion_field else None)
         self._heading_bias = (_HeadingBias(self._vqf, self.rate_hz, self.options)
                               if self.options.heading_bias_window_s > 0 else None)
-        self._since_restart: int | None = None  # samples since _restart_corrections (None: never)
-        self._restart_acc: list[float] | None = None  # n, sum and sum of squares of acc since it
+        # while settling: samples since the corrections (re)started, the sum and sum of squares of acc
+        self._restart_acc: list[float] | None = None
         self._settling = False
         if self.options.settle_at_start:  # VQF's own start: its averaging start, as after a gap
-            self._since_restart = 0
-            self._restart_acc = [0.0] * 5
-            self._settling = self.options.relevel_settle_s > 0
+            self._begin_settling()
         self._n_updates = 0
         self._n_mag_used = 0
         self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))
@@ -502,17 +500,15 @@ class OrientationEstimator:
         self._n_mag_used += use
         m_used = m if use else self._zero
         self._vqf.update(g, a, m_used)
-        if self._since_restart is not None:
-            self._since_restart += 1
-            acc_sums = self._restart_acc
-            if acc_sums is not None:
-                a0, a1, a2 = a.tolist()
-                acc_sums[0] += 1.0
-                acc_sums[1] += a0
-                acc_sums[2] += a1
-                acc_sums[3] += a2
-                acc_sums[4] += a0 * a0 + a1 * a1 + a2 * a2
-                self._settling = self._still_settling(acc_sums)
+        acc_sums = self._restart_acc
+        if acc_sums is not None:
+            a0, a1, a2 = a.tolist()
+            acc_sums[0] += 1.0
+            acc_sums[1] += a0
+            acc_sums[2] += a1
+            acc_sums[3] += a2
+            acc_sums[4] += a0 * a0 + a1 * a1 + a2 * a2
+            self._settling = self._still_settling(acc_sums)
         if self._motion_field is not None and self._motion_field.step(m_used, use):
             self._motion_field = None
         if self._heading_bias is not None and self._heading_bias.step():
@@ -558,9 +554,12 @@ class OrientationEstimator:
             state[key] = [math.nan] * len(state[key])
         state["kMagInit"] = 1.0
         self._vqf.state = state
-        self._since_restart = 0
-        self._restart_acc = [0.0] * 5
+        self._begin_settling()
+
+    def _begin_settling(self) -> None:
+        """VQF's corrections (re)start now: settling, unless relevel_settle_s is 0."""
         self._settling = self.options.relevel_settle_s > 0
+        self._restart_acc = [0.0] * 5 if self._settling else None
 
     @property
     def settling(self) -> bool:
@@ -571,7 +570,7 @@ class OrientationEstimator:
     def _still_settling(self, acc_sums: list[float]) -> bool:
         """After this sample; once settled, the sums are no longer kept."""
         n = acc_sums[0]
-        settled = self._since_restart >= self.options.relevel_settle_s * self.rate_hz
+        settled = n >= self.options.relevel_settle_s * self.rate_hz
         if not settled and n >= self._calm_n:
             var = (acc_sums[4] - (acc_sums[1] ** 2 + acc_sums[2] ** 2 + acc_sums[3] ** 2) / n) / n
             settled = var < self.options.relevel_calm_acc_std_mps2**2

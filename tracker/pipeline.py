@@ -583,6 +583,7 @@ class Pipeline:
         # mean of a walking MTx's accelerometer since the restart: 20 deg off at first), in the live
         # filter, its re-propagation and the smoother alike (logged as a bias not known)
         settling = seg.orientation.settling
+        xi_sigma = math.inf if settling else xi_bias_sigma
         if not source_ok:
             seg.flags |= _SOURCE_LOST
             return None
@@ -604,8 +605,7 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_st, w_st, f_mG, seg_steps)
-                    applied = self.periodic_xi(seg.filter, s.index, q_xi,
-                                               math.inf if settling else xi_bias_sigma)
+                    applied = self.periodic_xi(seg.filter, s.index, q_xi, xi_sigma)
                     if applied is not None:  # counted live only (the re-propagation repeats it)
                         seg.stats.periodic_xi_applied += applied
                         seg.stats.periodic_xi_skipped += not applied
@@ -613,7 +613,6 @@ class Pipeline:
                     seg.stats.filter_errors += 1
         if not seg.bias_learned and self._bias_known(xi_bias_sigma):
             seg.bias_learned = True
-        xi_sigma = math.inf if settling else xi_bias_sigma
         snapshot = copy.copy(seg.filter) if seg.filter is not None else None
         entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_sigma,
                         seg.bias_learned and not settling, snapshot)
@@ -885,7 +884,7 @@ class Pipeline:
                 fo, initial_position_std=max(fo.initial_position_std, o.restart_position_std_m),
                 initial_velocity_std=max(fo.initial_velocity_std, o.restart_velocity_std_mps),
                 initial_orientation_std=max(fo.initial_orientation_std, o.restart_orientation_std_rad))
-        filt = FusionFilter(self.options.rate_hz, position_m, entry.quat_xi, options=fo)
+        filt = FusionFilter(o.rate_hz, position_m, entry.quat_xi, options=fo)
         if seg.vote is not None:
             seg.vote.flipped() if flipped else seg.vote.restart()
         if self.capture is not None:

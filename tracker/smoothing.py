@@ -188,7 +188,7 @@ class SmoothedRun:
                 segment=name, index=s.index, time_s=s.index / self.rate_hz, position_m=p,
                 position_source_m=R_gm.T @ p, velocity_mps=v, quat_global_sensor=q,
                 quat_global_source=np.asarray(s.quat_global_source, dtype=float).copy(),
-                covariance=self.pipeline.published_covariance(st.pose_covariance.copy(), p,
+                covariance=self.pipeline.published_covariance(st.pose_covariance, p,
                                                               s.source_heading_std_rad),
                 flags=PoseFlags.SMOOTHED,
             ))

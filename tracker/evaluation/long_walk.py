@@ -14,9 +14,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from tracker.evaluation.table import angle_error_deg, options_for_profile, records_of
+from tracker.evaluation.table import angle_error_deg, options_for_profile, pipeline_for_sim, records_of
 from tracker.orientation import OrientationOptions
-from tracker.pipeline import Pipeline, method_options
+from tracker.pipeline import method_options
 from tracker.replay import pipeline_inputs
 from tracker.simulation.generate import generate
 from tracker.simulation.scenario import stretched_walk
@@ -39,15 +39,11 @@ def run_long_walk(duration_s: float, seed: int, method: str, profile: str = "pap
                   orientation: OrientationOptions | None = None) -> LongRun:
     """One stretched walk through the whole byte path (as Table I's runs), scored per minute."""
     res = generate(stretched_walk(duration_s), seed=seed, profile=profile, keep_internal=False, oversample=2)
-    names = res.imu_names
-    segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != names[0]}
     o = options_for_profile(method_options(method), profile)
-    o = replace(o, source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-                magnetic=replace(o.magnetic, hemisphere=res.hemisphere))
     if orientation is not None:
         o = replace(o, orientation=orientation)
-    pipeline = Pipeline(res.dids[0], segments, o)
-    name = next(iter(segments.values()))
+    pipeline = pipeline_for_sim(res, o)
+    name = next(iter(pipeline.segment_names.values()))
     poses = [p for item in pipeline_inputs(records_of(res)) for p in pipeline.feed(item) if p.segment == name]
     ks = np.array([p.index for p in poses], dtype=int) - int(res.index[0])
     est_m = np.array([p.position_m for p in poses])

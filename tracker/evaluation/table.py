@@ -84,6 +84,19 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if len(x) else math.nan
 
 
+def pipeline_for_sim(res: SimResult, options: PipelineOptions) -> Pipeline:
+    """The pipeline a simulated run calls for: its first MTx the source, the others segments, the
+    source MTx's offset and the hemisphere its mounting implies taken from the scenario."""
+    names = res.imu_names
+    segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != names[0]}
+    options = replace(
+        options,
+        source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
+        magnetic=replace(options.magnetic, hemisphere=res.hemisphere),
+    )
+    return Pipeline(res.dids[0], segments, options)
+
+
 def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOptions,
                  keep_series: bool = False, smooth: bool = False, gate=None) -> list[RunResult]:
     """One repetition of a scenario through the whole byte path, scored against its truth.
@@ -93,15 +106,8 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     the pipeline (the adaptive-actuation emulation withholds a skipped cycle's pulse events).
     """
     res = generate(scenario, seed=seed, profile=profile, keep_internal=False)
-    names = res.imu_names
-    source_name = names[0]
-    segments = {did: n for did, n in zip(res.dids, names, strict=True) if n != source_name}
-    options = replace(
-        options,
-        source_imu_offset_m=tuple(float(v) for v in res.scenario.source.imu_offset_m),
-        magnetic=replace(options.magnetic, hemisphere=res.hemisphere),
-    )
-    pipeline = Pipeline(res.dids[0], segments, options)
+    pipeline = pipeline_for_sim(res, options)
+    segments = pipeline.segment_names
     pipeline.keep_fixes = True
     smoother = SmoothedRun(pipeline) if smooth else None
     poses = []
