@@ -40,6 +40,32 @@ def test_the_filter_reports_scipys_quaternion_and_covariance_block():
     assert np.array_equal(f.pose_covariance, f.covariance[np.ix_(idx, idx)])
 
 
+def test_rotation_from_matrix_is_scipys_bit_for_bit():
+    """A fix's rotation and the source's at a fix: Rotation.from_matrix's quaternion and matrix exactly,
+    on rotations, on matrices a rounding away from orthonormal (the solver's Exp(x) R0), at the edges."""
+    from tracker.so3 import rotation_from_matrix
+
+    rng = np.random.default_rng(5)
+    M = np.concatenate([Rotation.random(3000, random_state=8).as_matrix(), np.array(_edges())])
+    M = np.concatenate([M, M[:3000] + rng.normal(size=(3000, 3, 3)) * 1e-13])
+    for m in M:
+        ref, mine = Rotation.from_matrix(m), rotation_from_matrix(m)
+        assert np.array_equal(mine.as_quat(), ref.as_quat())
+        assert np.array_equal(mine.as_matrix(), ref.as_matrix())
+
+
+def test_np_dot_is_matmul_for_the_hot_paths_shapes():
+    """The filter and the pipeline multiply with np.dot where @ costs more (tracker/fusion/filter.py):
+    the same numbers for the shapes they use (3x3 by 3, 3x3 by 3x3, 15x15 products, m x 15)."""
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        R, v = rng.normal(size=(3, 3)), rng.normal(size=3)
+        A, P, H = rng.normal(size=(15, 15)), rng.normal(size=(15, 15)), rng.normal(size=(6, 15))
+        assert np.array_equal(np.dot(R, v), R @ v) and np.array_equal(np.dot(R.T, R), R.T @ R)
+        assert np.array_equal(np.dot(np.dot(A, P), A.T), A @ P @ A.T)
+        assert np.array_equal(np.dot(H, P), H @ P) and np.array_equal(np.dot(P, H.T), P @ H.T)
+
+
 def test_log_so3_equals_scipys_rotvec():
     """Xi's and the fix's orientation innovation: scipy's as_rotvec to rounding, small angles, random ones,
     and near a half turn (where the axis' sign is free: either answer is the same rotation)."""

@@ -521,7 +521,8 @@ class OrientationEstimator:
                 _apply_static_start(self._vqf, np.array(self._static_gyr), np.array(self._static_acc),
                                     np.array(self._static_mag), self.options)
                 self._static_gyr = self._static_acc = self._static_mag = None
-        return self.quat_global_sensor
+        w, x, y, z = self._vqf.getQuat9D().tolist()  # quat_global_sensor, without its array checks
+        return np.array((_C * (w + z), _C * (x + y), _C * (y - x), _C * (z - w)))
 
     def update_steps(
         self, steps: int, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray | None,

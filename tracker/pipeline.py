@@ -32,7 +32,6 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
@@ -47,7 +46,7 @@ from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import cross3, log_so3, matrix_from_quat
+from tracker.so3 import cross3, log_so3, matrix_from_quat, rotation_from_matrix
 
 # VQF with its own defaults plus the static start (OrientationOptions.static_init_s): the MTx's gyro
 # bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated
@@ -533,7 +532,7 @@ class Pipeline:
             R_gm = matrix_from_quat(q_gm)
             self._R_gm, self._q_gm, self._w_m = R_gm, q_gm, w_m
             # shared by every segment of this sample: the source's acceleration in G and its lever arm
-            self._f_mG = tuple((R_gm @ f_m).tolist())
+            self._f_mG = tuple(np.dot(R_gm, f_m).tolist())
             self._source_bias_sigma = sigma = self._source_orientation.gyr_bias_sigma_radps
             if not self._source_bias_learned:
                 self._source_bias_learned = self._bias_known(sigma)
@@ -768,7 +767,7 @@ class Pipeline:
             return
         R_gm = entry.R_global_source
         lever_G = R_gm @ self._r_lever
-        q_G, R_gs_mag, cov_G = fix_to_global(fix, Rotation.from_matrix(R_gm))
+        q_G, R_gs_mag, cov_G = fix_to_global(fix, rotation_from_matrix(R_gm))
         if self.keep_fixes:
             self.fix_log.append((seg.name, ref, q_G))
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
@@ -908,7 +907,7 @@ class Pipeline:
             return  # no fix, or fields that fit no pose (metal): no evidence either way
         R_gm = entry.R_global_source
         lever_G = R_gm @ self._r_lever
-        q_G, _, _ = fix_to_global(fix, Rotation.from_matrix(R_gm))
+        q_G, _, _ = fix_to_global(fix, rotation_from_matrix(R_gm))
         yield from self._voted(seg, entry.index, q_G, lever_G, speed_mps, fix)
 
     def _voted(self, seg: _Segment, index: int, q_G: np.ndarray, lever_G: np.ndarray,
@@ -1023,7 +1022,7 @@ class Pipeline:
                 min(sigma_a * gap_s, o.gap_velocity_max_std_mps) ** 2,
                 min(o.gap_rate_std_radps * gap_s, o.gap_orientation_max_std_rad) ** 2)
             return
-        filt.predict(f_s, w_s, f_mG, steps=steps)
+        filt.predict_prechecked(f_s, w_s, f_mG, steps)  # the logged tuples, checked when logged
         since = filt.steps_since_update
         if o.hold_tau_s is not None and since is not None and since > o.hold_after_s * o.rate_hz:
             filt.damp_velocity(math.exp(-steps / (o.hold_tau_s * o.rate_hz)))
@@ -1070,7 +1069,7 @@ class Pipeline:
             index=s.index,
             time_s=s.index / o.rate_hz,
             position_m=p,
-            position_source_m=R_gm.T @ p,
+            position_source_m=np.dot(R_gm.T, p),
             velocity_mps=v,
             quat_global_sensor=filt.quat_global_sensor,
             quat_global_source=self._q_gm.copy(),
@@ -1162,14 +1161,14 @@ def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_
 
 def coil_centre_offset(R_global_source, w_source_radps, r_lever_m):
     """What relative_to_coil_centre adds to p' and v': R_GM r and w_G x (R_GM r)."""
-    lever_G = R_global_source @ r_lever_m
-    return lever_G, cross3(R_global_source @ w_source_radps, lever_G)
+    lever_G = np.dot(R_global_source, r_lever_m)  # np.dot: as @, cheaper (tracker.fusion.filter)
+    return lever_G, cross3(np.dot(R_global_source, w_source_radps), lever_G)
 
 
 def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):
     """Correct the filter's orientation with an MTx's own fused orientation Xi (an orientation-only
     measurement: z = Log(Xi R^T) = dtheta + Xi's error, a global rotation vector)."""
-    z = log_so3(matrix_from_quat(quat_xi_wxyz) @ filt.R_global_sensor.T)
+    z = log_so3(np.dot(matrix_from_quat(quat_xi_wxyz), filt.R_global_sensor.T))
     return filt.update_linear(z, _H_XI, cov_xi)
 
 

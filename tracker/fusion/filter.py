@@ -55,12 +55,16 @@ PSI_IDX = slice(18, 21)
 XI_IDX = slice(21, 24)
 N_CORE = 15  # states with dynamics; the magnetic ones (15:) are white from sample to sample
 POSE_INDICES = np.r_[0:3, 6:9]  # (position, orientation) of the published 6x6 covariance
-_POSE_IX = np.ix_(POSE_INDICES, POSE_INDICES)  # built once: np.ix_ per pose cost more than the copy
+# the pose block's flat positions in the core's 15x15 P, built once: take() of these costs half of
+# P[np.ix_(...)] (the pose reads it once per sample)
+_POSE_FLAT = (np.asarray(POSE_INDICES)[:, None] * N_CORE + np.asarray(POSE_INDICES)[None, :]).ravel()
 
 # Flat indices (into the 15x15 A) of its two blocks that change every step: A[V, TH], A[TH, BW].
 _A_VARYING = np.array([r * N_CORE + c for r in range(3, 6) for c in range(6, 9)]
                       + [r * N_CORE + c for r in range(6, 9) for c in range(12, 15)])
 _RENORM_STEPS = 256  # re-orthonormalise R every this many predicts (rounding drift ~1e-16 per step)
+# The per-sample path multiplies with np.dot, not @: for 1- and 2-D float64 arrays the same numbers
+# (tested), at 1.1 us a call where matmul's dispatch costs 1.6-1.9 us at these sizes.
 _SMALL = 6  # measurement dimensions up to this are factored on Python floats (numpy's linalg: ~13 us a call)
 
 
@@ -342,6 +346,13 @@ class FusionFilter:
         for _ in range(steps):
             self._predict_one(f_s, w_s, f_m)
 
+    def predict_prechecked(self, f_s: _F3, w_s: _F3, f_m: _F3, steps: int = 1) -> None:
+        """:meth:`predict` for a caller whose inputs are already 3-tuples of finite Python floats and
+        whose ``steps`` is a positive int: the pipeline checks each sample once and its re-propagation
+        replays the same tuples, so :meth:`predict`'s three checks (about a tenth of a step) would repeat it."""
+        for _ in range(steps):
+            self._predict_one(f_s, w_s, f_m)
+
     def _predict_one(self, f_s: _F3, w_s: _F3, f_m: _F3) -> None:
         # The nominal state is a handful of 3-vectors and one 3x3 matrix: on Python floats it costs a
         # third of the same arithmetic in numpy, whose ~1 us per call dominates at this size (and the
@@ -399,8 +410,14 @@ class FusionFilter:
             -h * (r20 + n20), -h * (r21 + n21), -h * (r22 + n22),
         )  # fmt: skip
         A = self._A_core
-        core = A @ self._P @ A.T + self._Q_core
-        self._P = P_new = 0.5 * (core + core.T)  # exactly symmetric despite rounding
+        # np.dot rather than @, the transpose copied before the symmetrising sum, in place: the same
+        # numbers as 0.5 * (A P A^T + Q + its transpose) at 4 us instead of 7 (numpy's matmul and a
+        # strided add cost more than the arithmetic at 15 x 15)
+        core = np.dot(np.dot(A, self._P), A.T)
+        core += self._Q_core
+        core += core.T.copy()
+        core *= 0.5  # exactly symmetric despite rounding
+        self._P = P_new = core
 
         self._R = ((n00, n01, n02), (n10, n11, n12), (n20, n21, n22))
         self._p = (q0, q1, q2)
@@ -580,8 +597,8 @@ class FusionFilter:
     ) -> UpdateResult:
         """The update on P over the core (15) or over core and magnetic states (n): H (m, len(P))."""
         dof = z.size
-        PHt = P @ H.T
-        S = H @ PHt
+        PHt = np.dot(P, H.T)
+        S = np.dot(H, PHt)
         if R is not None:
             S = S + R
         S = 0.5 * (S + S.T)
@@ -589,8 +606,8 @@ class FusionFilter:
         if L_inv is None:
             raise FilterInputError("innovation covariance S is not positive definite")
         # NIS = z^T S^-1 z via the Cholesky factor: |L^-1 z|^2.
-        y = L_inv @ z
-        nis = float(y @ y)
+        y = np.dot(L_inv, z)
+        nis = float(np.dot(y, y))
         self._last_nis = nis
         gate = self.options.gate_chi2
         if gate is not None and nis > gate:
@@ -598,15 +615,15 @@ class FusionFilter:
             self._rejected += 1
             return UpdateResult(False, nis, dof, f"chi-square gate: NIS {nis:.3g} > {gate:g}")
 
-        K = PHt @ (L_inv.T @ L_inv)  # P H^T S^-1
-        dx = K @ z
+        K = np.dot(PHt, np.dot(L_inv.T, L_inv))  # P H^T S^-1
+        dx = np.dot(K, z)
         # Joseph form, kept symmetric: P+ = (I - K H) P (I - K H)^T + K R K^T (R of Eq. 6 is zero for
         # the magnetic fix, whose noise lives in the white states; update_linear passes its own R).
         # Only the core's posterior is kept (the magnetic states' is redrawn at the next measurement).
-        IKH = np.eye(P.shape[0]) - K @ H
-        P_post = (IKH @ P @ IKH.T)[:N_CORE, :N_CORE]
+        IKH = np.eye(P.shape[0]) - np.dot(K, H)
+        P_post = np.dot(np.dot(IKH, P), IKH.T)[:N_CORE, :N_CORE]
         if R is not None:
-            P_post += K @ R @ K.T
+            P_post += np.dot(np.dot(K, R), K.T)
 
         # Injection into the nominal state, then reset of the error mean to zero.
         c = dx[:N_CORE].tolist()
@@ -614,14 +631,14 @@ class FusionFilter:
         self._p = (p[0] + c[0], p[1] + c[1], p[2] + c[2])
         self._v = (v[0] + c[3], v[1] + c[4], v[2] + c[5])
         dth = dx[TH_IDX]
-        self._R = _rows(exp_so3(dth) @ np.array(self._R))
+        self._R = _rows(np.dot(exp_so3(dth), np.array(self._R)))
         self._ba = (ba[0] + c[9], ba[1] + c[10], ba[2] + c[11])
         self._bw = (bw[0] + c[12], bw[1] + c[13], bw[2] + c[14])
         # Reset: the other states reset with identity, the orientation with reset_jacobian J, so
         # P <- G P G^T with G = I but for its orientation block: J applied to those rows and columns.
         J = reset_jacobian(dth)
-        P_post[TH_IDX, :] = J @ P_post[TH_IDX, :]
-        P_post[:, TH_IDX] = P_post[:, TH_IDX] @ J.T
+        P_post[TH_IDX, :] = np.dot(J, P_post[TH_IDX, :])
+        P_post[:, TH_IDX] = np.dot(P_post[:, TH_IDX], J.T)
         self._P = 0.5 * (P_post + P_post.T)
 
         self._last_accepted = True
@@ -687,7 +704,7 @@ class FusionFilter:
     @property
     def pose_covariance(self) -> np.ndarray:
         """6x6 over (position m, orientation error rad as a global rotation vector): the Pose's."""
-        return self._P[_POSE_IX]
+        return self._P.take(_POSE_FLAT).reshape(6, 6)
 
     def pose(
         self,

@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from tracker.coil_model import MU0_T_M_PER_A, CoilSet
 from tracker.magnetic.options import MagneticOptions
-from tracker.so3 import exp_so3, quat_from_matrix
+from tracker.so3 import exp_so3, quat_from_matrix, rotation_from_matrix
 
 
 class MagneticFlags(IntFlag):
@@ -415,7 +415,7 @@ def solve_matrix(
             r.x[:3], problem.rotation(r.x), prediction, options))
         x = res.x
         q = x[:3].copy()
-        rot = Rotation.from_matrix(problem.rotation(x))
+        rot = rotation_from_matrix(problem.rotation(x))
         j_final = problem.jacobian(x, left=False)
         cov6 = np.linalg.inv(j_final.T @ j_final)
         cov6 = 0.5 * (cov6 + cov6.T)
