@@ -114,6 +114,8 @@ def test_actuation_two_thresholds(tmp_path, short_run):
     (["--actuation", "-3"], ["non-negative"]),
     (["--repetitions", "0"], ["--repetitions"]),
     (["--jobs", "0"], ["--jobs"]),
+    (["--schedule", "hourly"], ["--schedule", "hourly", "paper", "fast"]),
+    (["--schedule", "fast", "--actuation", "0,5"], ["--schedule", "--actuation"]),
 ])
 def test_bad_arguments_exit_2(tmp_path, capsys, argv, words):
     rc = cli_main(["eval", "--no-figures", "--out", str(tmp_path / "x"), *argv])

@@ -261,7 +261,7 @@ def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwa
         else:
             fed.append(it)
     calls: list[int] = []
-    real_predict = FusionFilter.predict
+    real_predict = FusionFilter.predict_prechecked  # the pipeline's predict (its inputs checked once)
 
     def predict(self, *a, steps: int = 1):
         calls.append(steps)
@@ -274,7 +274,7 @@ def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwa
         unknown.append(steps)
         return real_unknown(self, steps, *a)
 
-    monkeypatch.setattr(FusionFilter, "predict", predict)
+    monkeypatch.setattr(FusionFilter, "predict_prechecked", predict)
     monkeypatch.setattr(FusionFilter, "predict_unknown_motion", predict_unknown_motion)
     p = make_pipeline(method, dids, names, hints)
     long_gap = p.options.gap_unknown_after_s * p.options.rate_hz

@@ -1022,7 +1022,7 @@ class Pipeline:
                 min(sigma_a * gap_s, o.gap_velocity_max_std_mps) ** 2,
                 min(o.gap_rate_std_radps * gap_s, o.gap_orientation_max_std_rad) ** 2)
             return
-        filt.predict_prechecked(f_s, w_s, f_mG, steps)  # the logged tuples, checked when logged
+        filt.predict_prechecked(f_s, w_s, f_mG, steps=steps)  # the logged tuples, checked when logged
         since = filt.steps_since_update
         if o.hold_tau_s is not None and since is not None and since > o.hold_after_s * o.rate_hz:
             filt.damp_velocity(math.exp(-steps / (o.hold_tau_s * o.rate_hz)))

@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default=None, metavar="NAME[,NAME...]",
                         help="fusion method(s) of tracker.pipeline (default: the pipeline's default, "
                              "and paper)")
+    parser.add_argument("--schedule", default=None, metavar="NAME",
+                        help="pulse schedule for every scenario (tracker.magnetic.schedules: paper, fast; "
+                             "default: each scenario's own, the paper's)")
     parser.add_argument("--smooth", action="store_true", help="RTS-smoothed poses (offline)")
     parser.add_argument("--jobs", type=int, default=None, metavar="N",
                         help="parallel processes (default: the CPU count)")
@@ -52,6 +55,9 @@ def main(args: argparse.Namespace) -> int:
         if args.actuation is not None:
             if args.smooth:
                 raise report.EvalError("--smooth with --actuation: the actuation curve is causal")
+            if args.schedule is not None:
+                raise report.EvalError("--schedule with --actuation: the actuation curve is of the "
+                                       "scenarios' own schedule")
             thresholds = actuation.parse_thresholds(args.actuation)
             if args.max_silence is not None and args.max_silence < 1:
                 raise report.EvalError(f"--max-silence must be at least 1 cycle, got {args.max_silence}")
@@ -60,7 +66,8 @@ def main(args: argparse.Namespace) -> int:
                                          max_interval_cycles=args.max_silence, first_seed=args.first_seed)
         else:
             report.evaluate(scenarios, methods, args.repetitions, args.profile, args.out, n_jobs=args.jobs,
-                            figures=not args.no_figures, smooth=args.smooth, first_seed=args.first_seed)
+                            figures=not args.no_figures, smooth=args.smooth, first_seed=args.first_seed,
+                            schedule=args.schedule)
     except report.EvalError as e:
         print(f"tracker eval: {e}", file=sys.stderr)
         return 2

@@ -95,6 +95,7 @@ class Job:
     profile: str
     keep_series: bool = False
     smooth: bool = False
+    schedule: str | None = None  # a tracker.magnetic.schedules name; None: the scenario's own
 
     @property
     def label(self) -> str:
@@ -104,10 +105,12 @@ class Job:
 def run_job(job: Job) -> dict:
     """One run, in a worker process: plain data only (floats, ints, strings; numpy series if asked)."""
     from tracker.evaluation.table import run_scenario
+    from tracker.magnetic.schedules import get_schedule
 
     t0 = time.perf_counter()  # the job's wall time, reported; never enters the pipeline
     results = run_scenario(job.scenario, job.seed, job.profile, pipeline_options(job.method, job.profile),
-                           keep_series=job.keep_series, smooth=job.smooth)
+                           keep_series=job.keep_series, smooth=job.smooth,
+                           schedule=get_schedule(job.schedule) if job.schedule else None)
     wall_s = time.perf_counter() - t0
     return {"job": dataclasses.asdict(job), "wall_s": wall_s, "segments": [_plain_result(r) for r in results]}
 
@@ -460,8 +463,11 @@ def plot_run(series: dict, path: Path, title: str) -> None:
 
 def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int, profile: str, out_dir: Path,
              n_jobs: int | None = None, figures: bool = True, smooth: bool = False, first_seed: int = 0,
-             stdout: TextIO | None = None, stderr: TextIO | None = None) -> dict:
-    """Run, aggregate, print the table, write results.json (and the figures); returns the document."""
+             stdout: TextIO | None = None, stderr: TextIO | None = None, schedule: str | None = None) -> dict:
+    """Run, aggregate, print the table, write results.json (and the figures); returns the document.
+    ``schedule``: a pulse schedule of tracker.magnetic.schedules for every scenario (None: each
+    scenario's own, the paper's in config/scenarios)."""
+    from tracker.magnetic.schedules import get_schedule
     from tracker.pipeline import DEFAULT_METHOD
 
     stdout = stdout or sys.stdout
@@ -469,14 +475,19 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
         raise EvalError(f"--repetitions must be at least 1, got {repetitions}")
     if profile not in PROFILES:
         raise EvalError(f"--profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+    if schedule is not None:
+        try:
+            get_schedule(schedule)
+        except ValueError as e:
+            raise EvalError(f"--schedule: {e}") from None
     library = scenario_table()
     options = {m: pipeline_options(m, profile) for m in methods}
     if figures:
         _pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = [first_seed + r for r in range(repetitions)]
-    jobs = [Job(s, seed, m, profile, keep_series=figures and seed == seeds[0], smooth=smooth)
-            for s in scenarios for seed in seeds for m in methods]
+    jobs = [Job(s, seed, m, profile, keep_series=figures and seed == seeds[0], smooth=smooth,
+                schedule=schedule) for s in scenarios for seed in seeds for m in methods]
     n_jobs = n_jobs or default_jobs()
     t0 = time.perf_counter()
     results = run_jobs(jobs, run_job, n_jobs, Progress(len(jobs), stderr))
@@ -502,7 +513,7 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
         "settings": {
             "scenarios": list(scenarios), "methods": list(methods), "default_method": DEFAULT_METHOD,
             "reference_method": REFERENCE_METHOD, "profile": profile, "repetitions": repetitions,
-            "seeds": seeds, "smooth": smooth, "jobs": n_jobs,
+            "seeds": seeds, "smooth": smooth, "jobs": n_jobs, "schedule": schedule or "scenario",
             "warmup_s": _warmup_s(),
             "options": {m: dataclasses.asdict(o) for m, o in options.items()},
             "versions": versions(),
@@ -513,8 +524,9 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
         "figures": figure_files,
     }
     write_json(out_dir / "results.json", doc)
-    print(f"Table I on the simulation: {profile} profile, {repetitions} repetition(s) per row, seeds "
-          f"{seeds[0]}..{seeds[-1]}; RMS/SD: means over the runs; mag mm: magnetic-only position RMS",
+    timing = f", the {schedule} pulse schedule" if schedule else ""
+    print(f"Table I on the simulation: {profile} profile{timing}, {repetitions} repetition(s) per row, "
+          f"seeds {seeds[0]}..{seeds[-1]}; RMS/SD: means over the runs; mag mm: magnetic-only position RMS",
           file=stdout)
     print(format_table(rows, methods), file=stdout)
     print(format_checks(judged), file=stdout)

@@ -20,11 +20,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from tracker.magnetic.schedules import NamedSchedule
 from tracker.pipeline import Pipeline, PipelineOptions
 from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
 from tracker.simulation.profiles import get_profile
+from tracker.simulation.scenario import load_scenario
 from tracker.smoothing import SmoothedRun
 
 WARMUP_S = 2.0  # the first fix initialises the filter; its first cycles are not the steady state
@@ -98,14 +100,21 @@ def pipeline_for_sim(res: SimResult, options: PipelineOptions) -> Pipeline:
 
 
 def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOptions,
-                 keep_series: bool = False, smooth: bool = False, gate=None) -> list[RunResult]:
+                 keep_series: bool = False, smooth: bool = False, gate=None,
+                 schedule: NamedSchedule | None = None) -> list[RunResult]:
     """One repetition of a scenario through the whole byte path, scored against its truth.
 
     ``smooth``: score the RTS-smoothed poses (tracker.smoothing) instead of the causal ones.
     ``gate``: an object with ``admit(item) -> bool`` and ``observe(poses)`` between the decoder and
     the pipeline (the adaptive-actuation emulation withholds a skipped cycle's pulse events).
+    ``schedule``: fire the coils with this timing instead of the scenario's own, and demodulate with
+    its settle_s (tracker.magnetic.schedules).
     """
-    res = generate(scenario, seed=seed, profile=profile, keep_internal=False)
+    sc = load_scenario(scenario)
+    if schedule is not None:
+        sc = replace(sc, schedule=schedule.schedule(sc.schedule))
+        options = replace(options, magnetic=schedule.magnetic(options.magnetic))
+    res = generate(sc, seed=seed, profile=profile, keep_internal=False)
     pipeline = pipeline_for_sim(res, options)
     segments = pipeline.segment_names
     pipeline.keep_fixes = True

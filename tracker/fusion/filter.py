@@ -348,8 +348,9 @@ class FusionFilter:
 
     def predict_prechecked(self, f_s: _F3, w_s: _F3, f_m: _F3, steps: int = 1) -> None:
         """:meth:`predict` for a caller whose inputs are already 3-tuples of finite Python floats and
-        whose ``steps`` is a positive int: the pipeline checks each sample once and its re-propagation
-        replays the same tuples, so :meth:`predict`'s three checks (about a tenth of a step) would repeat it."""
+        whose ``steps`` is a positive int: the pipeline checks each sample once and its
+        re-propagation replays the same tuples, so :meth:`predict`'s three checks (about a tenth of
+        a step) would repeat it."""
         for _ in range(steps):
             self._predict_one(f_s, w_s, f_m)
 
