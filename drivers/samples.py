@@ -98,6 +98,15 @@ class PulseSchedule:
     def pulse_start(self, start_index: int, cycle: int, slot: int) -> int:
         return start_index + cycle * self.period_samples + slot * self.slot_samples
 
+    def coil_on_samples(self) -> tuple[bool, ...]:
+        """Per sample of one cycle, whether a coil is on: a pulse and the sample after it, which the
+        magnetometer's low-pass still carries (the pipeline looks it up per sample)."""
+        return tuple(
+            any(slot * self.slot_samples <= k < slot * self.slot_samples + self.pulse_samples + 1
+                for slot in range(len(self.order)))
+            for k in range(self.period_samples)
+        )
+
     def currents_at(
         self, start_index: int, t_s: np.ndarray, rise_tau_s: float = 0.5e-3, n_cycles: int | None = None
     ) -> np.ndarray:

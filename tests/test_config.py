@@ -47,10 +47,6 @@ def _err(text: str) -> str:
             "config.toml: coil.schedule: current_a [1.0, 2.0, 1.0]",
         ),
         ("[coil]\nschedule = 3\n", "config.toml: coil.schedule: expected a table, got 3"),
-        (  # a 30 ms pulse with the paper schedule's 20 ms of settling: one usable sample, no field
-            "[coil.schedule]\npulse_s = 0.03\ngap_s = 0.02\nperiod_s = 0.3\n",
-            "config.toml: magnetic.settle_s: 0.02 s leaves 1 of the 4 samples of a 30 ms pulse",
-        ),
         ('[zenoh]\nmode = "server"\n', 'config.toml: zenoh.mode: expected one of "router", "peer", "client"'),
         ('[zenoh]\nlisten = "tcp/127.0.0.1:7447"\n', "config.toml: zenoh.listen: expected an array"),
         ('[zenoh]\nlisten = ["127.0.0.1:7447"]\n', "config.toml: zenoh: listen endpoint '127.0.0.1:7447'"),

@@ -20,3 +20,16 @@ def test_the_source_vqf_gets_its_earth_field_at_the_still_start_and_not_without(
     assert ours.minutes[0][0] < 30.0 and ours.minutes[0][1] < 2.0  # mm, deg (Table I's arm walking: 15, 1.4)
     stock = run_long_walk(60.0, 0, "tight-walk-tilt", orientation=OrientationOptions())
     assert stock.source_reference == (0.0, 0.0)
+
+
+def test_eval_long_runs_with_another_pulse_schedule_and_refuses_an_unknown_one(capsys):
+    from tracker.cli import main as cli_main
+
+    assert cli_main(["eval-long", "--minutes", "0.5", "--repetitions", "1", "--schedule", "fast",
+                     "--jobs", "1"]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.split()[:1] == ["1"])
+    pos_mm, ori_deg = float(row.split()[1]), float(row.split()[3])
+    assert pos_mm < 30.0 and ori_deg < 2.0  # measured 10.5 mm, 1.41 deg (a 30 s walk)
+    assert cli_main(["eval-long", "--minutes", "0.5", "--schedule", "hourly"]) == 2
+    assert "hourly" in capsys.readouterr().err

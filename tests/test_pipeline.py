@@ -199,10 +199,9 @@ def test_coil_on_table_marks_each_pulse_and_the_sample_after_it():
     for the paper's and an odd schedule it marks exactly the pulses' samples plus one (the
     magnetometer's low-pass still carries the coil field), nothing else."""
     from drivers.samples import PulseSchedule
-    from tracker.pipeline import coil_on_in_cycle
 
     for sched in (PulseSchedule(), PulseSchedule(pulse_s=0.05, gap_s=0.05, period_s=0.5, order=(2, 0, 1))):
-        table = coil_on_in_cycle(sched)
+        table = sched.coil_on_samples()
         assert len(table) == sched.period_samples
         expected = [False] * sched.period_samples
         for slot in range(len(sched.order)):

@@ -484,18 +484,6 @@ def _cross_check(cfg: Config, file: str) -> None:
         raise ConfigError(file, "coil.schedule", f"{exc} (rate from devices.rate_hz)") from None
     if cfg.coil.keepalive_s < 2.0 / cfg.devices.rate_hz:
         raise ConfigError(file, "coil.keepalive_s", "shorter than two sample periods")
-    mag = cfg.magnetic
-    if dataclasses.is_dataclass(mag):  # a shorter pulse with the paper's settling: no field, silently
-        sched = cfg.schedule
-        usable = sum(k / sched.rate_hz >= mag.settle_s - 1e-9 for k in range(sched.pulse_samples))
-        if usable < mag.min_on_samples:
-            raise ConfigError(
-                file, "magnetic.settle_s",
-                f"{mag.settle_s:g} s leaves {usable} of the {sched.pulse_samples} samples of a "
-                f"{sched.pulse_s * 1e3:g} ms pulse (coil.schedule.pulse_s), fewer than magnetic."
-                f"min_on_samples = {mag.min_on_samples}: no pulse would be demodulated (30 ms pulses: "
-                f"settle_s = 0.005, tracker.magnetic.schedules)",
-            )  # fmt: skip
     cal = cfg.coil.calibration_file
     if cal is not None and not Path(cal).is_file():
         raise ConfigError(file, "coil.calibration_file", f"no such file: {cal}")

@@ -29,6 +29,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from vqf import VQF
 
+from drivers.samples import PulseSchedule
+
 # q_GE: rotation from VQF's ENU earth frame to our north-west-up frame, (w, x, y, z): -90 deg about z.
 QUAT_GLOBAL_ENU = np.array([math.sqrt(0.5), 0.0, 0.0, -math.sqrt(0.5)])
 ROT_GLOBAL_ENU = Rotation.from_quat(QUAT_GLOBAL_ENU, scalar_first=True)
@@ -46,6 +48,11 @@ class OrientationOptions:
     mag_dip_threshold_deg: float = 10.0  # disturbance if |dip - dip_ref| > this
     tau_acc_s: float = 3.0  # VQF's inclination correction time constant
     tau_mag_s: float = 9.0  # VQF's heading correction time constant
+    # The share of samples whose magnetometer reaches VQF (under the coils' hold-off) that tau_mag_s
+    # was chosen for; given, a stream under another schedule scales VQF's tau_mag by its share over
+    # this one (OrientationEstimator.set_mag_share), so the heading correction keeps its pace per
+    # second: VQF corrects per sample it sees. None: tau_mag_s whatever the schedule.
+    tau_mag_share: float | None = None
     rest_bias_estimation: bool = True  # gyroscope bias estimated at rest
     motion_bias_estimation: bool = True  # ... and during motion
     vqf_params: dict[str, float | bool] = field(default_factory=dict)  # any further VQF parameter by name
@@ -133,6 +140,9 @@ class OrientationOptions:
         for name, value in (("tau_acc_s", self.tau_acc_s), ("tau_mag_s", self.tau_mag_s)):
             if not value > 0:
                 raise ValueError(f"orientation options: {name} must be > 0 s, got {value}")
+        if self.tau_mag_share is not None and not 0.0 < self.tau_mag_share <= 1.0:
+            raise ValueError("orientation options: tau_mag_share must lie in (0, 1] or be None, "
+                             f"got {self.tau_mag_share}")
         if not (isinstance(self.static_field_min_samples, int) and self.static_field_min_samples >= 1):
             raise ValueError("orientation options: static_field_min_samples must be an integer >= 1, "
                              f"got {self.static_field_min_samples!r}")
@@ -181,9 +191,33 @@ _C = math.sqrt(0.5)
 _CALM_S = 0.1
 
 
+def holdoff_samples(rate_hz: float, holdoff_s: float) -> int:
+    """Whole samples after an invalid one during which the magnetometer stays ignored."""
+    return int(math.ceil(holdoff_s * rate_hz - 1e-9))
+
+
+def magnetometer_share(coil_on: tuple[bool, ...], holdoff: int) -> float:
+    """The share of one (repeating) cycle's samples whose magnetometer reaches VQF: those more than
+    ``holdoff`` samples after the last coil-on sample (``coil_on``: PulseSchedule.coil_on_samples)."""
+    n = len(coil_on)
+    if not any(coil_on):
+        return 1.0
+    last = max(k for k in range(n) if coil_on[k]) - n  # the previous cycle's last coil-on sample
+    used = 0
+    for k in range(n):
+        if coil_on[k]:
+            last = k
+        elif k - last > holdoff:
+            used += 1
+    return used / n
+
+
 # The tracker's settings (tracker.pipeline's default, the daemon's [orientation]): under the coils only
 # 40 % of the samples reach VQF's heading correction (the schedule's pulses and their hold-off mask
 # samples 0-42 of 72), and VQF's per-sample tau_mag of 9 s then acts as 22 s. 4.5 s makes it 11 s.
+# The `fast` schedule (tracker.magnetic.schedules) leaves 25 % (27 of 36 masked): tau_mag_share
+# scales VQF's tau to 2.8 s there (README "A faster schedule of the same energy": a 10-minute walk's
+# last minute 2.62 deg with it, 4.34 without, 2.64 under the paper's schedule; seed 0).
 # Measured (tracker eval-long, README "Long runs"): minute 10 of a simulated walk without rest at
 # 17-23 mm / 1.7-2.7 deg instead of 29-42 mm / 3.6-5.4 deg at 9 s (seeds 0-1, static_field on in
 # both; without it 48-81 mm / 7.8-8.6 deg); Table I (10 runs per row) within 0.1 mm and 0.01-0.03 deg
@@ -192,8 +226,12 @@ _CALM_S = 0.1
 # field at 6 s (2026-12-21; README "Started in motion"): a source started mid-walk 13.2 -> 10.0 deg in
 # its last 3 s; BROAD gated alike 1.88 -> 1.39 deg; Table I and the long walks unchanged. The heading
 # bias at 1.5 s (README "Started in motion"): that source 9.9 -> 1.8 deg; idle after a still start.
-UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, motion_field_after_s=6.0,
-                                 relevel_after_gap_s=0.25, heading_bias_window_s=1.5, settle_at_start=True)
+_PAPER = PulseSchedule()
+PAPER_SCHEDULE_MAG_SHARE = magnetometer_share(  # 29 / 72
+    _PAPER.coil_on_samples(), holdoff_samples(_PAPER.rate_hz, OrientationOptions().mag_holdoff_s))
+UNDER_COILS = OrientationOptions(static_field=True, tau_mag_s=4.5, tau_mag_share=PAPER_SCHEDULE_MAG_SHARE,
+                                 motion_field_after_s=6.0, relevel_after_gap_s=0.25,
+                                 heading_bias_window_s=1.5, settle_at_start=True)
 
 
 def quat_global_from_enu(quat_enu_sensor: np.ndarray) -> np.ndarray:
@@ -225,11 +263,6 @@ def _make_vqf(rate_hz: float, options: OrientationOptions) -> VQF:
         # VQF's dip is -asin(B_up / |B|) in radians: positive for a field pointing down (north hemisphere).
         vqf.setMagRef(float(options.earth_field_norm), math.radians(float(options.earth_field_dip_deg)))
     return vqf
-
-
-def holdoff_samples(rate_hz: float, holdoff_s: float) -> int:
-    """Whole samples after an invalid one during which the magnetometer stays ignored."""
-    return int(math.ceil(holdoff_s * rate_hz - 1e-9))
 
 
 def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
@@ -451,6 +484,7 @@ class OrientationEstimator:
         self.options = options or OrientationOptions()
         self.rate_hz = float(rate_hz)
         self._vqf = _make_vqf(self.rate_hz, self.options)
+        self._tau_mag_s = self.options.tau_mag_s
         self._holdoff = holdoff_samples(self.rate_hz, self.options.mag_holdoff_s)
         self._since_invalid = self._holdoff + 1  # samples since the last coil-on sample
         self._mag_used = False
@@ -561,6 +595,23 @@ class OrientationEstimator:
         """VQF's corrections (re)start now: settling, unless relevel_settle_s is 0."""
         self._settling = self.options.relevel_settle_s > 0
         self._restart_acc = [0.0] * 5 if self._settling else None
+
+    def set_mag_share(self, share: float) -> None:
+        """The share of samples whose magnetometer reaches VQF under the armed schedule (the
+        pipeline's, from magnetometer_share): with tau_mag_share set, VQF's tau_mag becomes tau_mag_s
+        * share / tau_mag_share (the paper's schedule: tau_mag_s itself, untouched)."""
+        ref = self.options.tau_mag_share
+        if ref is None or not share > 0:
+            return
+        tau = self.options.tau_mag_s * (share / ref)
+        if tau != self._tau_mag_s:
+            self._vqf.setTauMag(tau)
+            self._tau_mag_s = tau
+
+    @property
+    def tau_mag_s(self) -> float:
+        """VQF's heading correction time constant now (tau_mag_s, or as set_mag_share scaled it)."""
+        return self._tau_mag_s
 
     @property
     def settling(self) -> bool:

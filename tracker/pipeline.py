@@ -44,7 +44,13 @@ from tracker.magnetic.calibration import coil_set_from_options
 from tracker.magnetic.demodulation import PulseDemodulator, PulseField, PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
-from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
+from tracker.orientation import (
+    UNDER_COILS,
+    OrientationEstimator,
+    OrientationOptions,
+    holdoff_samples,
+    magnetometer_share,
+)
 from tracker.pose import Pose, PoseFlags
 from tracker.so3 import cross3, log_so3, matrix_from_quat, rotation_from_matrix
 
@@ -374,6 +380,7 @@ class Pipeline:
             self._orientation_floor_var[3:, 3:] = np.eye(3) * floor**2
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
+        self._mag_share = 1.0  # of the armed schedule: the share of samples whose magnetometer reaches VQF
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
@@ -490,8 +497,12 @@ class Pipeline:
 
     def on_armed(self, armed: ScheduleArmed) -> None:
         self._armed = armed
+        self._mag_share = magnetometer_share(armed.schedule.coil_on_samples(), holdoff_samples(
+            self.options.rate_hz, self.options.orientation.mag_holdoff_s))
+        self._source_orientation.set_mag_share(self._mag_share)
         for seg in self._segments:
             seg.demod.arm(armed)
+            seg.orientation.set_mag_share(self._mag_share)
 
     def on_fault(self, fault: CoilFault) -> None:
         if fault.kind == CoilFaultKind.OPEN_COIL and fault.coil is not None:
@@ -538,7 +549,7 @@ class Pipeline:
                 self._source_bias_learned = self._bias_known(sigma)
                 fraction = self._source_orientation.mag_used_fraction
                 self._source_heading_std_rad = 0.0 if self._source_bias_learned else min(
-                    _MAX_HEADING_STD_RAD, sigma * o.orientation.tau_mag_s / max(fraction, 1e-3))
+                    _MAX_HEADING_STD_RAD, sigma * self._source_orientation.tau_mag_s / max(fraction, 1e-3))
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
         for seg in self._segments:
             pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
@@ -1117,6 +1128,7 @@ class Pipeline:
             seg.row = dids.index(did)
             if self._armed is not None and seg.name not in old:
                 seg.demod.arm(self._armed)
+                seg.orientation.set_mag_share(self._mag_share)
             segs.append(seg)
         self._segments = segs
         self._dids = dids
@@ -1129,7 +1141,7 @@ class Pipeline:
                 return False
             table = self._coil_on_table
             if table is None or table[0] is not self._armed:
-                table = self._coil_on_table = (self._armed, coil_on_in_cycle(self._armed.schedule))
+                table = self._coil_on_table = (self._armed, self._armed.schedule.coil_on_samples())
             return table[1][rel % len(table[1])]
         return any(a <= index < b + 1 for a, b in self._coil_windows)
 
@@ -1140,16 +1152,6 @@ class Pipeline:
     def source_orientation(self) -> OrientationEstimator:
         """The source MTx's orientation estimator (Phi), for status and evaluation; not to be fed."""
         return self._source_orientation
-
-
-def coil_on_in_cycle(schedule) -> tuple[bool, ...]:
-    """Per sample of one cycle of an armed schedule, whether a coil is on (a pulse and the sample
-    after it, which the magnetometer's low-pass still carries): looked up per sample, not computed."""
-    return tuple(
-        any(slot * schedule.slot_samples <= k < slot * schedule.slot_samples + schedule.pulse_samples + 1
-            for slot in range(len(schedule.order)))
-        for k in range(schedule.period_samples)
-    )
 
 
 def relative_to_coil_centre(position_m, velocity_mps, R_global_source, w_source_radps, r_lever_m):

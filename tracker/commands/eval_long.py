@@ -20,14 +20,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default=None, metavar="NAME[,NAME...]",
                         help="fusion method(s) (default: the pipeline's default)")
     parser.add_argument("--profile", choices=("paper", "datasheet"), default="paper")
+    parser.add_argument("--schedule", default=None, metavar="NAME",
+                        help="pulse schedule (tracker.magnetic.schedules: paper, fast; default: the "
+                             "walk's own, the paper's)")
     parser.add_argument("--jobs", type=int, default=None, help="parallel processes (default: the CPU count)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results to this JSON file")
 
 
 def _run(job):
     from tracker.evaluation.long_walk import run_long_walk
+    from tracker.magnetic.schedules import get_schedule
 
-    return run_long_walk(*job)
+    duration_s, seed, method, profile, schedule = job
+    return run_long_walk(duration_s, seed, method, profile,
+                         schedule=get_schedule(schedule) if schedule else None)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -42,7 +48,16 @@ def main(args: argparse.Namespace) -> int:
     if not (args.minutes * 60.0 >= 30.0 and args.repetitions >= 1):
         print("eval-long: --minutes must be at least 0.5 and --repetitions at least 1", file=sys.stderr)
         return 2
-    jobs = [(args.minutes * 60.0, seed, m, args.profile) for m in methods for seed in range(args.repetitions)]
+    if args.schedule is not None:
+        from tracker.magnetic.schedules import get_schedule
+
+        try:
+            get_schedule(args.schedule)
+        except ValueError as e:
+            print(f"eval-long: --schedule: {e}", file=sys.stderr)
+            return 2
+    jobs = [(args.minutes * 60.0, seed, m, args.profile, args.schedule)
+            for m in methods for seed in range(args.repetitions)]
     workers = max(1, min(args.jobs or os.cpu_count() or 1, len(jobs)))
     print(f"eval-long: {len(jobs)} runs of {args.minutes:g} min in {workers} processes ...", file=sys.stderr)
     with ProcessPoolExecutor(workers) as ex:

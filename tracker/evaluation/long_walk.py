@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from tracker.evaluation.table import angle_error_deg, options_for_profile, pipeline_for_sim, records_of
+from tracker.magnetic.schedules import NamedSchedule
 from tracker.orientation import OrientationOptions
 from tracker.pipeline import method_options
 from tracker.replay import pipeline_inputs
@@ -36,9 +37,14 @@ class LongRun:
 
 
 def run_long_walk(duration_s: float, seed: int, method: str, profile: str = "paper",
-                  orientation: OrientationOptions | None = None) -> LongRun:
-    """One stretched walk through the whole byte path (as Table I's runs), scored per minute."""
-    res = generate(stretched_walk(duration_s), seed=seed, profile=profile, keep_internal=False, oversample=2)
+                  orientation: OrientationOptions | None = None,
+                  schedule: NamedSchedule | None = None) -> LongRun:
+    """One stretched walk through the whole byte path (as Table I's runs), scored per minute;
+    ``schedule``: the coils fired with it instead of the scenario's (tracker.magnetic.schedules)."""
+    sc = stretched_walk(duration_s)
+    if schedule is not None:
+        sc = replace(sc, schedule=schedule.schedule(sc.schedule))
+    res = generate(sc, seed=seed, profile=profile, keep_internal=False, oversample=2)
     o = options_for_profile(method_options(method), profile)
     if orientation is not None:
         o = replace(o, orientation=orientation)

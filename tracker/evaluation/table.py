@@ -107,13 +107,12 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     ``smooth``: score the RTS-smoothed poses (tracker.smoothing) instead of the causal ones.
     ``gate``: an object with ``admit(item) -> bool`` and ``observe(poses)`` between the decoder and
     the pipeline (the adaptive-actuation emulation withholds a skipped cycle's pulse events).
-    ``schedule``: fire the coils with this timing instead of the scenario's own, and demodulate with
-    its settle_s (tracker.magnetic.schedules).
+    ``schedule``: fire the coils with this timing instead of the scenario's own
+    (tracker.magnetic.schedules).
     """
     sc = load_scenario(scenario)
     if schedule is not None:
         sc = replace(sc, schedule=schedule.schedule(sc.schedule))
-        options = replace(options, magnetic=schedule.magnetic(options.magnetic))
     res = generate(sc, seed=seed, profile=profile, keep_internal=False)
     pipeline = pipeline_for_sim(res, options)
     segments = pipeline.segment_names

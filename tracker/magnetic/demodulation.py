@@ -11,7 +11,8 @@ A_k the field of pulse k (the unknowns) and g_k(t) the pulse's shape as the magn
 coil current's exponential rise (L/R) passed through the magnetometer's first-order lag (10 Hz, tau
 15.9 ms). Fitting that shape instead of averaging "settled" samples removes the bias a 60 ms pulse
 leaves (1 - exp(-60/15.9) = 97.7 % at the last sample) and the tail of one pulse in the next (8 % at
-40 ms). Used samples: during each pulse from ``settle_s`` after switch-on, and the pulse-off samples
+40 ms). Used samples: during each pulse from ``settle_s`` after switch-on (for a pulse too short
+for it, from the first instant after switch-on: MagneticOptions.settle_for_pulse_s), and the pulse-off samples
 before the cycle's first pulse and after the last pulse has decayed (the baseline on both sides),
 with ``gap_samples`` also those between the pulses. Linear least squares, one design matrix for the
 three axes; cov(A_k) = sigma^2 [(X^T X)^-1]_kk I.
@@ -329,7 +330,7 @@ def demodulate_cycle(
     fired = [not (p.current_a <= 0 and not miss) for p, miss in zip(events, is_missing, strict=True)]
     on_masks = []
     for p, a, b in zip(events, t_on, t_off, strict=True):
-        mask = (t >= a + options.settle_s - 1e-9) & (t < b - 1e-9)
+        mask = (t >= a + options.settle_for_pulse_s(p.duration_s) - 1e-9) & (t < b - 1e-9)
         mask &= (idx >= p.start_index) & (idx < p.end_index)
         on_masks.append(mask)
     pre = good & (t < first_on - 1e-9) & (t >= first_on - options.baseline_pre_s - 1e-9)

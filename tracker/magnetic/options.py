@@ -28,7 +28,9 @@ class MagneticOptions:
 
     # ---- which samples are used ---------------------------------------------------------------------
     settle_s: float = 0.020
-    """Samples earlier than this after switch-on are not used (current rise, lag, timing jitter)."""
+    """Samples earlier than this after switch-on are not used (current rise, lag, timing jitter),
+    unless that leaves a pulse fewer than min_on_samples (a 30 ms pulse keeps one sample after 20
+    ms): then only the switch-on instant is skipped (:meth:`settle_for_pulse_s`)."""
     max_on_samples: int | None = None
     """Use at most this many settled samples per pulse (the last ones); None = all of them."""
     min_on_samples: int = 2
@@ -106,6 +108,16 @@ class MagneticOptions:
     """Evaluation limit of the least-squares refinement."""
     max_residual_nis: float = 1e4
     """A refined fix whose normalised residual exceeds this is flagged not converged."""
+
+    def settle_for_pulse_s(self, duration_s: float) -> float:
+        """The settling skipped at the start of a pulse of this length: settle_s, or, if that leaves
+        its sample instants (every 1 / rate_hz from switch-on) fewer than min_on_samples, half a
+        sample period (the switch-on instant alone, where the current is still rising: the rise
+        and the lag of the rest are in the fitted pulse shape). The pulse's length, not the samples
+        that arrived, decides, so a drop-out does not change which samples count."""
+        n = math.ceil(duration_s * self.rate_hz - 1e-9)
+        kept = sum(k / self.rate_hz >= self.settle_s - 1e-9 for k in range(n))
+        return self.settle_s if kept >= self.min_on_samples else 0.5 / self.rate_hz
 
     def validate(self) -> None:
         checks = {

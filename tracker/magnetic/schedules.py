@@ -1,4 +1,4 @@
-"""Named pulse schedules of the coil source, each with the demodulator setting it needs.
+"""Named pulse schedules of the coil source.
 
 ``paper``: Roetenberg et al.'s 60 ms pulses X, Y, Z, 100 ms apart, once every 600 ms (1.67 Hz): the
 design's schedule and every Table I scenario's (config/scenarios). ``fast``: 30 ms pulses 50 ms
@@ -6,12 +6,12 @@ apart, once every 300 ms (3.33 Hz). Both keep the coils on 30 % of the time, so 
 they cost the same energy and heat; ``fast`` halves the time the filter goes between corrections,
 and its inertial drift between them (the largest part of the causal error: README, "A faster
 schedule of the same energy"), at sqrt(2) more noise per pulse (half the samples). Its pulses are
-too short for the paper schedule's 20 ms of settling (one sample would be left): the demodulator
-fits the lagged pulse shape anyway (MagneticOptions.mag_lag_tau_s), so ``fast`` drops only the
-switch-on sample (5 ms).
+too short for the paper schedule's 20 ms of settling (one sample would be left), so the demodulator
+skips only their switch-on instant (MagneticOptions.settle_for_pulse_s: it fits the lagged pulse
+shape anyway).
 
-A daemon takes a schedule from its configuration (``[coil.schedule]`` pulse_s, gap_s, period_s and
-``[magnetic]`` settle_s); ``tracker eval --schedule NAME`` runs the scenarios with one of these.
+A daemon takes a schedule from its configuration (``[coil.schedule]`` pulse_s, gap_s, period_s),
+a replay from its recording; ``tracker eval --schedule NAME`` runs the scenarios with one of these.
 """
 
 from __future__ import annotations
@@ -19,17 +19,15 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from drivers.samples import PulseSchedule
-from tracker.magnetic.options import MagneticOptions
 
 
 @dataclass(frozen=True)
 class NamedSchedule:
-    """The timing of one pulse cycle (seconds, as PulseSchedule) and the demodulator's settle_s."""
+    """The timing of one pulse cycle (seconds, as PulseSchedule)."""
 
     pulse_s: float
     gap_s: float
     period_s: float
-    settle_s: float
     description: str
 
     def schedule(self, base: PulseSchedule | None = None) -> PulseSchedule:
@@ -37,9 +35,6 @@ class NamedSchedule:
         out = replace(base or PulseSchedule(), pulse_s=self.pulse_s, gap_s=self.gap_s, period_s=self.period_s)
         out.validate()
         return out
-
-    def magnetic(self, options: MagneticOptions) -> MagneticOptions:
-        return replace(options, settle_s=self.settle_s)
 
     @property
     def duty(self) -> float:
@@ -49,9 +44,9 @@ class NamedSchedule:
 
 _PAPER = PulseSchedule()
 SCHEDULES: dict[str, NamedSchedule] = {
-    "paper": NamedSchedule(_PAPER.pulse_s, _PAPER.gap_s, _PAPER.period_s, MagneticOptions().settle_s,
+    "paper": NamedSchedule(_PAPER.pulse_s, _PAPER.gap_s, _PAPER.period_s,
                            "60 ms pulses 100 ms apart every 600 ms (1.67 Hz), the paper's"),
-    "fast": NamedSchedule(0.030, 0.020, 0.300, 0.005,
+    "fast": NamedSchedule(0.030, 0.020, 0.300,
                           "30 ms pulses 50 ms apart every 300 ms (3.33 Hz): the same energy, twice the rate"),
 }
 
