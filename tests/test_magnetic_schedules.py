@@ -71,3 +71,30 @@ def test_vqfs_heading_correction_keeps_its_pace_under_the_fast_schedule():
         if sched == PulseSchedule():  # the paper's: untouched, so Table I is bit for bit what it was
             assert p.source_orientation.tau_mag_s == paper_tau
     assert p.source_orientation.tau_mag_s == pytest.approx(2.79, abs=0.01)
+
+
+def test_a_simulated_recording_replays_with_the_default_method_under_either_schedule(tmp_path, capsys):
+    """`tracker simulate [--schedule fast]` then `tracker replay`: a recording without the daemon's
+    options is replayed with the default method (it was the bare loosely coupled filter: arm walking
+    292 mm RMS instead of 16.5), the fast one's short pulses demodulated with no setting by hand."""
+    import json
+
+    import numpy as np
+
+    from tracker.cli import main as cli_main
+    from tracker.simulation.generate import generate
+
+    truth = generate("arm_walking", seed=0, profile="paper", keep_internal=False)
+    k0, true_m = int(truth.index[0]), truth.relative_position_m("upper_arm")
+    rms = {}
+    for name in ("paper", "fast"):
+        rec, out = tmp_path / f"{name}.mcap", tmp_path / f"{name}.jsonl"
+        assert cli_main(["simulate", "--scenario", "arm_walking", "--schedule", name, "--out", str(rec)]) == 0
+        assert cli_main(["replay", str(rec), "--out", str(out), "--quiet"]) == 0
+        poses = [json.loads(line) for line in out.read_text().splitlines()]
+        ks = np.array([p["index"] for p in poses]) - k0
+        keep = ks >= 2 * 120
+        err = np.linalg.norm(np.array([p["position_m"] for p in poses])[keep] - true_m[ks[keep]], axis=1)
+        rms[name] = float(np.sqrt(np.mean(err**2))) * 1e3
+    capsys.readouterr()
+    assert rms["paper"] < 25.0 and rms["fast"] < 0.85 * rms["paper"], rms  # measured 16.5 and 12.4 mm

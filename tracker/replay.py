@@ -20,7 +20,7 @@ from pathlib import Path
 from drivers.coil_stream import CoilEventStream
 from drivers.recording import RecordingReader
 from drivers.xbus_stream import XbusSampleStream
-from tracker.pipeline import Pipeline, PipelineOptions
+from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
 from tracker.pose import Pose
 
 XM_CHANNEL = "xbus_master"
@@ -84,8 +84,12 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
     if source_name not in by_name:
         raise ValueError(f"{reader.path}: source MTx {source_name!r} not among the devices {names}")
     if options is None:
+        # a daemon's recording carries its options (bit for bit); any other (tracker simulate) gets the
+        # default method's, as tracker run and tracker eval would use (PipelineOptions() alone is the
+        # loosely coupled filter without a gate, which no command means by its default)
         recorded = _json_value(meta, "pipeline_options", None)
-        options = PipelineOptions() if recorded is None else _options_from_json(recorded, reader.path)
+        options = (method_options(DEFAULT_METHOD) if recorded is None
+                   else _options_from_json(recorded, reader.path))
     # a simulated recording says which hemisphere its mounting implies: it replaces the default one
     # (as the daemon's simulated rig does, tracker.service.pipeline_options), never a chosen one
     hemisphere = _json_value(meta, "hemisphere", None)

@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int, default=0, help="repetition seed (variation and noise), default 0"
     )
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper", help="MTx noise profile")
+    parser.add_argument("--schedule", default=None, metavar="NAME",
+                        help="fire the coils with this pulse schedule (tracker.magnetic.schedules: paper, "
+                             "fast) instead of the scenario's")
     parser.add_argument("--out", help="the recording to write (.mcap)")
     parser.add_argument(
         "--list", action="store_true", help="print the scenario library (with Table I) and exit"
@@ -51,11 +54,23 @@ def main(args: argparse.Namespace) -> int:
     except ScenarioError as e:
         print(f"tracker simulate: {e}", file=sys.stderr)
         return 2
+    if args.schedule is not None:
+        from dataclasses import replace
+
+        from tracker.magnetic.schedules import get_schedule
+
+        try:
+            sc = replace(sc, schedule=get_schedule(args.schedule).schedule(sc.schedule))
+        except ValueError as e:
+            print(f"tracker simulate: --schedule: {e}", file=sys.stderr)
+            return 2
     from tracker.simulation.export import write_recording
     from tracker.simulation.generate import generate
 
     res = generate(sc, seed=args.seed, profile=args.profile, keep_internal=False)
     cmd = f"tracker simulate --scenario {args.scenario} --seed {args.seed} --profile {args.profile}"
+    if args.schedule is not None:
+        cmd += f" --schedule {args.schedule}"
     try:
         write_recording(res, args.out, command=cmd)
     except OSError as e:
