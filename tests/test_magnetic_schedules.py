@@ -75,8 +75,9 @@ def test_vqfs_heading_correction_keeps_its_pace_under_the_fast_schedule():
 
 def test_a_simulated_recording_replays_with_the_default_method_under_either_schedule(tmp_path, capsys):
     """`tracker simulate [--schedule fast]` then `tracker replay`: a recording without the daemon's
-    options is replayed with the default method (it was the bare loosely coupled filter: arm walking
-    292 mm RMS instead of 16.5), the fast one's short pulses demodulated with no setting by hand."""
+    options is replayed with the default method and the simulated MTx's figures, so its poses are
+    tracker eval's (it was the bare loosely coupled filter with the defaults' 50 nT: arm walking 292
+    mm RMS instead of 13.8), the fast one's short pulses demodulated with no setting by hand."""
     import json
 
     import numpy as np
@@ -97,4 +98,7 @@ def test_a_simulated_recording_replays_with_the_default_method_under_either_sche
         err = np.linalg.norm(np.array([p["position_m"] for p in poses])[keep] - true_m[ks[keep]], axis=1)
         rms[name] = float(np.sqrt(np.mean(err**2))) * 1e3
     capsys.readouterr()
-    assert rms["paper"] < 25.0 and rms["fast"] < 0.85 * rms["paper"], rms  # measured 16.5 and 12.4 mm
+    evaluated = {name: run_scenario("arm_walking", 0, "paper", pipeline_options("tight-walk-tilt", "paper"),
+                                    schedule=get_schedule(name))[0].position_rms_mm for name in rms}
+    assert rms == pytest.approx(evaluated, rel=1e-9)
+    assert rms["fast"] < 0.85 * rms["paper"], rms  # measured 13.8 and 10.0 mm

@@ -13,6 +13,7 @@ host sent to the coil board), ``coil_board`` (bytes from it), and the json chann
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -22,6 +23,7 @@ from drivers.recording import RecordingReader
 from drivers.xbus_stream import XbusSampleStream
 from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
 from tracker.pose import Pose
+from tracker.simulation.profiles import PROFILES, get_profile
 
 XM_CHANNEL = "xbus_master"
 COIL_HOST_CHANNEL = "coil_host"
@@ -68,6 +70,20 @@ def run_records(records: Iterable[tuple[str, int, bytes]], pipeline: Pipeline) -
     return pipeline.run(pipeline_inputs(records))
 
 
+def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptions:
+    """What a user would configure for the sensors at hand, read off the simulation's noise profile:
+    the magnetometer's noise per sample (floored at 1 nT: the solver weighs by it) and the time
+    constants of the three low-passes (none for the ideal ``noiseless`` MTx: un-lagging a signal that
+    was never filtered adds its derivative as an error)."""
+    prof = get_profile(profile)
+
+    def lag_s(triad) -> float:
+        return 0.0 if triad.bandwidth_hz is None else 1.0 / (2.0 * math.pi * triad.bandwidth_hz)
+
+    mag = replace(options.magnetic, mag_noise_T=max(prof.mag.noise_rms, 1e-9), mag_lag_tau_s=lag_s(prof.mag))
+    return replace(options, magnetic=mag, acc_lag_s=lag_s(prof.acc), gyr_lag_s=lag_s(prof.gyr))
+
+
 def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | None = None) -> Pipeline:
     """A pipeline set up from a recording's metadata: which DID is the source, which are segments."""
     meta = reader.metadata
@@ -88,8 +104,14 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
         # default method's, as tracker run and tracker eval would use (PipelineOptions() alone is the
         # loosely coupled filter without a gate, which no command means by its default)
         recorded = _json_value(meta, "pipeline_options", None)
-        options = (method_options(DEFAULT_METHOD) if recorded is None
-                   else _options_from_json(recorded, reader.path))
+        if recorded is not None:
+            options = _options_from_json(recorded, reader.path)
+        else:
+            options = method_options(DEFAULT_METHOD)
+            if meta.get("kind") == "simulation" and meta.get("profile") in PROFILES:
+                # the simulated MTx's figures, as tracker eval configures them (arm walking: 16.5 mm
+                # with the defaults' 50 nT magnetometer, 13.8 with the paper profile's 6 nT)
+                options = options_for_profile(options, meta["profile"])
     # a simulated recording says which hemisphere its mounting implies: it replaces the default one
     # (as the daemon's simulated rig does, tracker.service.pipeline_options), never a chosen one
     hemisphere = _json_value(meta, "hemisphere", None)

@@ -22,10 +22,15 @@ from scipy.spatial.transform import Rotation
 
 from tracker.magnetic.schedules import NamedSchedule
 from tracker.pipeline import Pipeline, PipelineOptions
-from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
+from tracker.replay import (  # noqa: F401 - options_for_profile: evaluation's callers import it here
+    COIL_BOARD_CHANNEL,
+    COIL_HOST_CHANNEL,
+    XM_CHANNEL,
+    options_for_profile,
+    pipeline_inputs,
+)
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
-from tracker.simulation.profiles import get_profile
 from tracker.simulation.scenario import load_scenario
 from tracker.smoothing import SmoothedRun
 
@@ -48,20 +53,6 @@ class RunResult:
     fixes: int
     pulses_fired_fraction: float = 1.0
     series: dict = field(default_factory=dict, repr=False)
-
-
-def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptions:
-    """What a user would configure for the sensors at hand, read off the simulation's noise profile:
-    the magnetometer's noise per sample (floored at 1 nT: the solver weighs by it) and the time
-    constants of the three low-passes (none for the ideal ``noiseless`` MTx: un-lagging a signal that
-    was never filtered adds its derivative as an error)."""
-    prof = get_profile(profile)
-
-    def lag_s(triad) -> float:
-        return 0.0 if triad.bandwidth_hz is None else 1.0 / (2.0 * math.pi * triad.bandwidth_hz)
-
-    mag = replace(options.magnetic, mag_noise_T=max(prof.mag.noise_rms, 1e-9), mag_lag_tau_s=lag_s(prof.mag))
-    return replace(options, magnetic=mag, acc_lag_s=lag_s(prof.acc), gyr_lag_s=lag_s(prof.gyr))
 
 
 def records_of(res: SimResult) -> list[tuple[str, int, bytes]]:
