@@ -494,6 +494,7 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
     wall_s = time.perf_counter() - t0
     rows = aggregate(results, library, profile)
     judged = checks(rows, DEFAULT_METHOD)
+    timing = f", {schedule} schedule" if schedule else ""
     figure_files = []
     if figures:
         for res in results:
@@ -505,7 +506,7 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
                 lib = library.get(job["scenario"], {})
                 plot_run(seg["series"], out_dir / name,
                          f"{lib.get('segment', '')} {lib.get('movement', '')} ({job['scenario']}, "
-                         f"{job['method']}, {profile} profile, seed {job['seed']})")
+                         f"{job['method']}, {profile} profile{timing}, seed {job['seed']})")
                 figure_files.append(name)
     doc = {
         "rows": rows,
@@ -524,7 +525,6 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
         "figures": figure_files,
     }
     write_json(out_dir / "results.json", doc)
-    timing = f", the {schedule} pulse schedule" if schedule else ""
     print(f"Table I on the simulation: {profile} profile{timing}, {repetitions} repetition(s) per row, "
           f"seeds {seeds[0]}..{seeds[-1]}; RMS/SD: means over the runs; mag mm: magnetic-only position RMS",
           file=stdout)
