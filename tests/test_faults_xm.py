@@ -351,8 +351,8 @@ def test_a_two_second_gap_while_walking_is_bridged_as_unknown_motion():
     the gap 14.4) against 406 mm / 34 deg held."""
     from dataclasses import replace
 
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
+    from tracker.replay import options_for_profile
 
     new = options_for_profile(method_options("tight-walk-tilt"), "paper")
     old = replace(new, gap_unknown_after_s=math.inf,
@@ -377,8 +377,8 @@ def test_an_mtx_off_the_bus_for_two_seconds_while_walking_comes_back_without_a_c
     192 mm over 15-25 s. Measured now: 19.0 mm (before the gap 19.0), no restart."""
     from dataclasses import replace
 
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
+    from tracker.replay import options_for_profile
 
     new = options_for_profile(method_options("tight-walk-tilt"), "paper")
     still_prior = replace(new, restart_position_std_m=0.0, restart_velocity_std_mps=0.0,
@@ -401,8 +401,8 @@ def test_the_source_mtx_off_the_bus_for_two_seconds_is_a_gap_of_the_filter_too()
     back (before, it took one step for them: its step count fell behind the index and its covariance
     never widened) and flags the pose after as GAP; the source's VQF bridges them as unknown motion.
     Measured over 15-25 s: 14.0 mm (before the gap 19.0); before the fix 31.1 mm."""
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
+    from tracker.replay import options_for_profile
 
     options = options_for_profile(method_options("tight-walk-tilt"), "paper")
     t, e, eo, stats, poses = _arm_walk_with_a_gap(options, 1, 10.0, 2.0, row=0)

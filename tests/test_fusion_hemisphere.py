@@ -8,10 +8,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tracker.evaluation.table import options_for_profile, records_of
+from tracker.evaluation.table import records_of
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.pipeline import Pipeline, method_options
-from tracker.replay import run_records
+from tracker.replay import options_for_profile, run_records
 from tracker.simulation.generate import generate
 
 RATE_HZ = 120.0

@@ -12,12 +12,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample
-from tracker.evaluation.table import options_for_profile, pipeline_for_sim, records_of, run_scenario
+from tracker.evaluation.table import pipeline_for_sim, records_of, run_scenario
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import Pipeline, PipelineOptions, method_options
 from tracker.pose import PoseFlags
-from tracker.replay import XM_CHANNEL, InputDecoder, run_records
+from tracker.replay import XM_CHANNEL, InputDecoder, options_for_profile, run_records
 from tracker.simulation.generate import generate
 
 STATIC = """

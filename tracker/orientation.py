@@ -50,7 +50,7 @@ class OrientationOptions:
     tau_mag_s: float = 9.0  # VQF's heading correction time constant
     # The share of samples whose magnetometer reaches VQF (under the coils' hold-off) that tau_mag_s
     # was chosen for; given, a stream under another schedule scales VQF's tau_mag by its share over
-    # this one (OrientationEstimator.set_mag_share), so the heading correction keeps its pace per
+    # this one (OrientationEstimator.set_coil_schedule), so the heading correction keeps its pace per
     # second: VQF corrects per sample it sees. None: tau_mag_s whatever the schedule.
     tau_mag_share: float | None = None
     rest_bias_estimation: bool = True  # gyroscope bias estimated at rest
@@ -196,20 +196,24 @@ def holdoff_samples(rate_hz: float, holdoff_s: float) -> int:
     return int(math.ceil(holdoff_s * rate_hz - 1e-9))
 
 
+def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
+    """Sample k may use its magnetometer iff samples k-holdoff .. k are all valid.
+
+    Vectorised: index of the last invalid sample at or before k (running maximum), then distance > holdoff.
+    """
+    valid = np.asarray(mag_valid, dtype=bool)
+    idx = np.arange(valid.size)
+    last_invalid = np.maximum.accumulate(np.where(valid, -(holdoff + 1), idx))
+    return (idx - last_invalid) > holdoff
+
+
 def magnetometer_share(coil_on: tuple[bool, ...], holdoff: int) -> float:
-    """The share of one (repeating) cycle's samples whose magnetometer reaches VQF: those more than
-    ``holdoff`` samples after the last coil-on sample (``coil_on``: PulseSchedule.coil_on_samples)."""
+    """The share of one repeating cycle's samples whose magnetometer reaches VQF (``coil_on``:
+    PulseSchedule.coil_on_samples): usable_mag_mask over enough repeats that the cycle before the
+    last one holds the hold-off reaching into it."""
     n = len(coil_on)
-    if not any(coil_on):
-        return 1.0
-    last = max(k for k in range(n) if coil_on[k]) - n  # the previous cycle's last coil-on sample
-    used = 0
-    for k in range(n):
-        if coil_on[k]:
-            last = k
-        elif k - last > holdoff:
-            used += 1
-    return used / n
+    valid = ~np.tile(np.asarray(coil_on, dtype=bool), 2 + holdoff // n)
+    return float(usable_mag_mask(valid, holdoff)[-n:].mean())
 
 
 # The tracker's settings (tracker.pipeline's default, the daemon's [orientation]): under the coils only
@@ -263,17 +267,6 @@ def _make_vqf(rate_hz: float, options: OrientationOptions) -> VQF:
         # VQF's dip is -asin(B_up / |B|) in radians: positive for a field pointing down (north hemisphere).
         vqf.setMagRef(float(options.earth_field_norm), math.radians(float(options.earth_field_dip_deg)))
     return vqf
-
-
-def usable_mag_mask(mag_valid: np.ndarray, holdoff: int) -> np.ndarray:
-    """Sample k may use its magnetometer iff samples k-holdoff .. k are all valid.
-
-    Vectorised: index of the last invalid sample at or before k (running maximum), then distance > holdoff.
-    """
-    valid = np.asarray(mag_valid, dtype=bool)
-    idx = np.arange(valid.size)
-    last_invalid = np.maximum.accumulate(np.where(valid, -(holdoff + 1), idx))
-    return (idx - last_invalid) > holdoff
 
 
 def static_bias_radps(gyr: np.ndarray, acc: np.ndarray, options: OrientationOptions) -> np.ndarray | None:
@@ -596,11 +589,13 @@ class OrientationEstimator:
         self._settling = self.options.relevel_settle_s > 0
         self._restart_acc = [0.0] * 5 if self._settling else None
 
-    def set_mag_share(self, share: float) -> None:
-        """The share of samples whose magnetometer reaches VQF under the armed schedule (the
-        pipeline's, from magnetometer_share): with tau_mag_share set, VQF's tau_mag becomes tau_mag_s
-        * share / tau_mag_share (the paper's schedule: tau_mag_s itself, untouched)."""
+    def set_coil_schedule(self, coil_on: tuple[bool, ...]) -> None:
+        """The armed schedule's coil-on samples per cycle (PulseSchedule.coil_on_samples): with
+        tau_mag_share set, VQF's tau_mag becomes tau_mag_s times the share of samples its
+        magnetometer then reaches (magnetometer_share) over tau_mag_share (the paper's schedule:
+        tau_mag_s itself, untouched)."""
         ref = self.options.tau_mag_share
+        share = magnetometer_share(coil_on, self._holdoff)
         if ref is None or not share > 0:
             return
         tau = self.options.tau_mag_s * (share / ref)
@@ -610,7 +605,7 @@ class OrientationEstimator:
 
     @property
     def tau_mag_s(self) -> float:
-        """VQF's heading correction time constant now (tau_mag_s, or as set_mag_share scaled it)."""
+        """VQF's heading correction time constant now (tau_mag_s, or as set_coil_schedule scaled it)."""
         return self._tau_mag_s
 
     @property

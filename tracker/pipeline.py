@@ -44,13 +44,7 @@ from tracker.magnetic.calibration import coil_set_from_options
 from tracker.magnetic.demodulation import PulseDemodulator, PulseField, PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
-from tracker.orientation import (
-    UNDER_COILS,
-    OrientationEstimator,
-    OrientationOptions,
-    holdoff_samples,
-    magnetometer_share,
-)
+from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
 from tracker.so3 import cross3, log_so3, matrix_from_quat, rotation_from_matrix
 
@@ -380,7 +374,6 @@ class Pipeline:
             self._orientation_floor_var[3:, 3:] = np.eye(3) * floor**2
         self._segments: list[_Segment] = []
         self._armed: ScheduleArmed | None = None
-        self._mag_share = 1.0  # of the armed schedule: the share of samples whose magnetometer reaches VQF
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
         self._failed_coils: set[int] = set()
@@ -497,12 +490,11 @@ class Pipeline:
 
     def on_armed(self, armed: ScheduleArmed) -> None:
         self._armed = armed
-        self._mag_share = magnetometer_share(armed.schedule.coil_on_samples(), holdoff_samples(
-            self.options.rate_hz, self.options.orientation.mag_holdoff_s))
-        self._source_orientation.set_mag_share(self._mag_share)
+        coil_on = self._coil_on_cycle()
+        self._source_orientation.set_coil_schedule(coil_on)
         for seg in self._segments:
             seg.demod.arm(armed)
-            seg.orientation.set_mag_share(self._mag_share)
+            seg.orientation.set_coil_schedule(coil_on)
 
     def on_fault(self, fault: CoilFault) -> None:
         if fault.kind == CoilFaultKind.OPEN_COIL and fault.coil is not None:
@@ -1128,7 +1120,7 @@ class Pipeline:
             seg.row = dids.index(did)
             if self._armed is not None and seg.name not in old:
                 seg.demod.arm(self._armed)
-                seg.orientation.set_mag_share(self._mag_share)
+                seg.orientation.set_coil_schedule(self._coil_on_cycle())
             segs.append(seg)
         self._segments = segs
         self._dids = dids
@@ -1139,11 +1131,17 @@ class Pipeline:
             rel = index - self._armed.start_index
             if rel < 0:
                 return False
-            table = self._coil_on_table
-            if table is None or table[0] is not self._armed:
-                table = self._coil_on_table = (self._armed, self._armed.schedule.coil_on_samples())
-            return table[1][rel % len(table[1])]
+            table = self._coil_on_cycle()
+            return table[rel % len(table)]
         return any(a <= index < b + 1 for a, b in self._coil_windows)
+
+    def _coil_on_cycle(self) -> tuple[bool, ...]:
+        """The armed schedule's coil-on samples per cycle (PulseSchedule.coil_on_samples), built once
+        per schedule: _coil_on looks it up per sample."""
+        table = self._coil_on_table
+        if table is None or table[0] is not self._armed:
+            table = self._coil_on_table = (self._armed, self._armed.schedule.coil_on_samples())
+        return table[1]
 
     def segment_stats(self) -> dict[str, SegmentStats]:
         return {seg.name: seg.stats for seg in self._segments}

@@ -77,8 +77,8 @@ def simulated_records(scenario: str = SCENARIO, seed: int = 0):
 
 
 def make_pipeline(method: str, dids, names, hints):
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import Pipeline, method_options
+    from tracker.replay import options_for_profile
 
     o = options_for_profile(method_options(method), "paper")
     o = replace(o, source_imu_offset_m=hints["source_imu_offset_m"],

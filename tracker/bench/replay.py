@@ -35,9 +35,8 @@ def replay_pipeline(path: Path, method: str = "paper"):
     """A factory of the pipeline a user would configure for this recording: the devices and the
     hemisphere from its metadata (tracker.replay.pipeline_for_recording), the given method."""
     from drivers.recording import RecordingReader
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
-    from tracker.replay import pipeline_for_recording
+    from tracker.replay import options_for_profile, pipeline_for_recording
 
     r = RecordingReader(path)
     o = options_for_profile(method_options(method), "paper")

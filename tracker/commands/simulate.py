@@ -55,12 +55,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"tracker simulate: {e}", file=sys.stderr)
         return 2
     if args.schedule is not None:
-        from dataclasses import replace
-
         from tracker.magnetic.schedules import get_schedule
 
         try:
-            sc = replace(sc, schedule=get_schedule(args.schedule).schedule(sc.schedule))
+            sc = get_schedule(args.schedule).applied_to(sc)
         except ValueError as e:
             print(f"tracker simulate: --schedule: {e}", file=sys.stderr)
             return 2

@@ -14,11 +14,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from tracker.evaluation.table import angle_error_deg, options_for_profile, pipeline_for_sim, records_of
+from tracker.evaluation.table import angle_error_deg, pipeline_for_sim, records_of
 from tracker.magnetic.schedules import NamedSchedule
 from tracker.orientation import OrientationOptions
 from tracker.pipeline import method_options
-from tracker.replay import pipeline_inputs
+from tracker.replay import options_for_profile, pipeline_inputs
 from tracker.simulation.generate import generate
 from tracker.simulation.scenario import stretched_walk
 
@@ -43,7 +43,7 @@ def run_long_walk(duration_s: float, seed: int, method: str, profile: str = "pap
     ``schedule``: the coils fired with it instead of the scenario's (tracker.magnetic.schedules)."""
     sc = stretched_walk(duration_s)
     if schedule is not None:
-        sc = replace(sc, schedule=schedule.schedule(sc.schedule))
+        sc = schedule.applied_to(sc)
     res = generate(sc, seed=seed, profile=profile, keep_internal=False, oversample=2)
     o = options_for_profile(method_options(method), profile)
     if orientation is not None:

@@ -78,8 +78,8 @@ def resolve_methods(spec: str | None) -> list[str]:
 
 def pipeline_options(method: str, profile: str):
     """The PipelineOptions of a job: the named method, configured for the profile's sensors."""
-    from tracker.evaluation.table import options_for_profile
     from tracker.pipeline import method_options
+    from tracker.replay import options_for_profile
 
     return options_for_profile(method_options(method), profile)
 

@@ -22,13 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from tracker.magnetic.schedules import NamedSchedule
 from tracker.pipeline import Pipeline, PipelineOptions
-from tracker.replay import (  # noqa: F401 - options_for_profile: evaluation's callers import it here
-    COIL_BOARD_CHANNEL,
-    COIL_HOST_CHANNEL,
-    XM_CHANNEL,
-    options_for_profile,
-    pipeline_inputs,
-)
+from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
 from tracker.simulation.scenario import load_scenario
@@ -103,7 +97,7 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     """
     sc = load_scenario(scenario)
     if schedule is not None:
-        sc = replace(sc, schedule=schedule.schedule(sc.schedule))
+        sc = schedule.applied_to(sc)
     res = generate(sc, seed=seed, profile=profile, keep_internal=False)
     pipeline = pipeline_for_sim(res, options)
     segments = pipeline.segment_names

@@ -36,6 +36,10 @@ class NamedSchedule:
         out.validate()
         return out
 
+    def applied_to(self, scenario):
+        """A simulation scenario (tracker.simulation.scenario.Scenario) firing its coils at this timing."""
+        return replace(scenario, schedule=self.schedule(scenario.schedule))
+
     @property
     def duty(self) -> float:
         """The share of time a coil is on (three pulses per cycle): the coils' energy per second."""
