@@ -105,6 +105,22 @@ def test_actuation_two_thresholds(tmp_path, short_run):
     assert csv_lines[0].startswith("method,scenario,threshold_mm,fired_fraction") and len(csv_lines) == 3
 
 
+def test_the_noiseless_profile_shows_what_the_method_and_the_movement_alone_cost(tmp_path):
+    """``--profile noiseless``: ideal MTx (exact values, only the ranges). What is left is the
+    method's: the paper's fixes take the sensor as still over the 260 ms of B1-B3, so the abduction's
+    motion (at most 0.1 m/s) leaves them 21 mm off (3 seeds; magnetic.md sec. 3: about 2 |v| dt),
+    above 1.5 x the paper's 5.0 mm whatever the noise; per-pulse updates leave 5 mm."""
+    out = tmp_path / "noiseless"
+    rc = cli_main(["eval", "--scenarios", SCENARIO, "--repetitions", "1", "--profile", "noiseless",
+                   "--method", f"{DEFAULT_METHOD},paper", "--no-figures", "--jobs", "2", "--out", str(out)])
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["settings"]["profile"] == "noiseless"
+    rows = {r["method"]: r for r in doc["rows"]}
+    assert rows["paper"]["magnetic_only_position_rms_mm"] > 1.5 * 5.0
+    assert rows[DEFAULT_METHOD]["position_rms_mm"] < 0.5 * rows["paper"]["magnetic_only_position_rms_mm"]
+
+
 @pytest.mark.parametrize("argv, words", [
     (["--scenarios", "no_such_scenario"], ["no_such_scenario", "arm_abduction"]),
     (["--scenarios", f"{SCENARIO},nope"], ["nope"]),

@@ -489,3 +489,44 @@ def test_the_heading_bias_is_idle_after_a_still_start():
         estimate(gyr, acc, mag, RATE_HZ, mag_valid=~on, options=base))
     with pytest.raises(ValueError, match="heading_bias_gain"):
         replace(base, heading_bias_gain=0.0).validate()
+
+
+def _rest_spans_s(options: OrientationOptions, gyr: np.ndarray, acc: np.ndarray) -> list[tuple[float, float]]:
+    """The (start, end) times of VQF's rest detections with these options' thresholds, 6D."""
+    from tracker.orientation import _make_vqf
+
+    rest = _make_vqf(RATE_HZ, options).updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc))
+    flags = np.concatenate([[False], rest["restDetected"].astype(bool), [False]])
+    edges = np.flatnonzero(np.diff(flags.astype(int)))
+    return [(a / RATE_HZ, (b - 1) / RATE_HZ) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+@pytest.mark.parametrize("profile", ["paper", "noiseless"])
+def test_vqfs_rest_detector_sees_an_mtx_at_rest_and_not_in_a_slow_turn(profile):
+    """The source MTx of the T1 latero-flexion (seed 0) rests for its first 2 s and its last 1.5 s;
+    in between the pelvis rolls 5 deg to and fro over 3 s (at most 1.7 deg/s). VQF's thresholds (2
+    deg/s, 0.5 m/s^2) never see the noisy MTx at rest (its gyro's per-sample noise, 0.63 deg/s per
+    axis, breaks every rest), and on exact data take the whole roll for a rest and its rate for a gyro
+    bias (a 1.5 deg tilt error, measured). The datasheet MTx's thresholds (4 deg/s, 0.1 m/s^2, the
+    configuration's comment) see the two rests and, between them, no more than the turnarounds."""
+    from dataclasses import replace
+
+    from tracker.orientation import UNDER_COILS
+    from tracker.simulation.generate import generate
+
+    mtx = replace(UNDER_COILS, rest_th_gyr_deg_s=4.0, rest_th_acc_mps2=0.1)
+
+    res = generate("t1_lateroflexion", seed=0, profile=profile, keep_internal=False)
+    row = res.imu_names.index("source")
+    gyr, acc = res.gyr_radps[:, row], res.acc_mps2[:, row]
+    duration = len(res.index) / RATE_HZ
+    spans = _rest_spans_s(mtx, gyr, acc)
+    assert spans and spans[0][0] < 2.0 and spans[-1][1] > duration - 0.1, spans
+    # mid-movement at most the instants at its turnarounds, where the pelvis is all but still (exact
+    # data: 25 ms at five of them)
+    assert sum(end - start for start, end in spans if 3.0 < end < duration - 2.0) < 0.2, spans
+    vqf_own = _rest_spans_s(UNDER_COILS, gyr, acc)  # VQF's thresholds
+    if profile == "paper":
+        assert vqf_own == []
+    else:
+        assert any(start < 3.0 and end > 10.0 for start, end in vqf_own), vqf_own

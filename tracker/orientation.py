@@ -54,6 +54,18 @@ class OrientationOptions:
     # second: VQF corrects per sample it sees. None: tau_mag_s whatever the schedule.
     tau_mag_share: float | None = None
     rest_bias_estimation: bool = True  # gyroscope bias estimated at rest
+    # VQF's rest detector: rest while, for rest_min_s (VQF's 1.5 s), every sample's gyro lies within
+    # rest_th_gyr_deg_s of its 0.5 s low-pass and its accelerometer within rest_th_acc_mps2 of its own.
+    # VQF's defaults (2 deg/s, 0.5 m/s^2) suit quieter gyros than the datasheet MTx's: its 0.1
+    # deg/s/sqrt(Hz) over 40 Hz is 0.63 deg/s per axis per sample, so a norm above 2 deg/s comes every
+    # ~30 samples and VQF never sees such an MTx at rest. The accelerometer's threshold is the one that
+    # tells a slow turn from a rest: the gyro's deviation from its low-pass does not see a smooth turn
+    # at all, gravity does (a turn of w rad/s leads its 0.5 s low-pass by w*g*0.5). Measured
+    # (README "What ideal sensors leave"): 4 and 0.1 on the simulated MTx lower Table I's orientation
+    # error on every row, but cost BROAD's quieter real IMU 1.39 -> 3.40 deg (its slow turns pass
+    # for rests): a setting for the gyro at hand, VQF's own by default.
+    rest_th_gyr_deg_s: float = 2.0
+    rest_th_acc_mps2: float = 0.5
     motion_bias_estimation: bool = True  # ... and during motion
     vqf_params: dict[str, float | bool] = field(default_factory=dict)  # any further VQF parameter by name
     # Static start: if the MTx was still for the first static_init_s (per-axis gyro std below
@@ -164,7 +176,9 @@ class OrientationOptions:
         if not self.heading_bias_known_sigma_radps > 0:
             raise ValueError("orientation options: heading_bias_known_sigma_radps must be > 0, "
                              f"got {self.heading_bias_known_sigma_radps}")
-        for name, value in (("static_max_std_radps", self.static_max_std_radps),
+        for name, value in (("rest_th_gyr_deg_s", self.rest_th_gyr_deg_s),
+                            ("rest_th_acc_mps2", self.rest_th_acc_mps2),
+                            ("static_max_std_radps", self.static_max_std_radps),
                             ("static_max_acc_std_mps2", self.static_max_acc_std_mps2)):
             if not value > 0:
                 raise ValueError(f"orientation options: {name} must be > 0, got {value}")
@@ -178,6 +192,8 @@ class OrientationOptions:
             "magDipTh": self.mag_dip_threshold_deg,
             "restBiasEstEnabled": self.rest_bias_estimation,
             "motionBiasEstEnabled": self.motion_bias_estimation,
+            "restThGyr": self.rest_th_gyr_deg_s,
+            "restThAcc": self.rest_th_acc_mps2,
         }
         kwargs.update(self.vqf_params)
         return kwargs

@@ -13,6 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from tracker.simulation.profiles import PROFILES
+
 NAME = "eval"
 HELP = "Table I on the simulation (position/orientation RMS and SD vs the paper), results.json, figures"
 
@@ -23,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repetitions", type=int, default=10,
                         help="runs per scenario, seeds 0.. (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="seed of the first repetition (default 0)")
-    parser.add_argument("--profile", choices=("paper", "datasheet"), default="paper",
-                        help="sensor noise profile of the simulation (default paper)")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
+                        help="sensor noise profile of the simulation (default paper; noiseless: ideal "
+                             "MTx, what the method and the movement alone cost)")
     parser.add_argument("--method", default=None, metavar="NAME[,NAME...]",
                         help="fusion method(s) of tracker.pipeline (default: the pipeline's default, "
                              "and paper)")

@@ -10,6 +10,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from tracker.simulation.profiles import PROFILES
+
 NAME = "eval-long"
 HELP = "arm_walking stretched to minutes without rest: position / orientation RMS per minute"
 
@@ -19,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repetitions", type=int, default=2, help="runs, seeds 0.. (default 2)")
     parser.add_argument("--method", default=None, metavar="NAME[,NAME...]",
                         help="fusion method(s) (default: the pipeline's default)")
-    parser.add_argument("--profile", choices=("paper", "datasheet"), default="paper")
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="paper")
     parser.add_argument("--schedule", default=None, metavar="NAME",
                         help="pulse schedule (tracker.magnetic.schedules: paper, fast; default: the "
                              "walk's own, the paper's)")

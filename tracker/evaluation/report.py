@@ -27,10 +27,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from tracker.simulation.profiles import PROFILES
+
 REFERENCE_METHOD = "paper"  # the method every other one is compared with (Roetenberg et al. 2007)
 RESULT_KEYS = ("position_rms_mm", "position_sd_mm", "orientation_rms_deg", "orientation_sd_deg",
                "magnetic_only_position_rms_mm", "position_source_frame_rms_mm", "source_orientation_rms_deg")
-PROFILES = ("paper", "datasheet")
 
 
 class EvalError(ValueError):
