@@ -62,8 +62,9 @@ class OrientationOptions:
     # tells a slow turn from a rest: the gyro's deviation from its low-pass does not see a smooth turn
     # at all, gravity does (a turn of w rad/s leads its 0.5 s low-pass by w*g*0.5). Measured
     # (README "What ideal sensors leave"): 4 and 0.1 on the simulated MTx lower Table I's orientation
-    # error on every row, but cost BROAD's quieter real IMU 1.39 -> 3.40 deg (its slow turns pass
-    # for rests): a setting for the gyro at hand, VQF's own by default.
+    # error on every row, but cost BROAD's real IMU 1.39 -> 3.40 deg: its gyro is quieter (0.1 deg/s
+    # per axis) but its accelerometer noisier (0.04-0.07 m/s^2), and 0.1 broke its every rest. A
+    # setting for the IMU at hand, VQF's own by default.
     rest_th_gyr_deg_s: float = 2.0
     rest_th_acc_mps2: float = 0.5
     motion_bias_estimation: bool = True  # ... and during motion
