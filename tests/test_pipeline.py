@@ -180,13 +180,20 @@ def test_source_listed_as_segment_is_refused():
 def test_gating_contains_metal_near_the_sensor():
     """A steel ball beside the elbow distorts the fields by up to ~7 %: the gated filter rejects the
     distorted cycles (counted, flagged) and, applying them down-weighted (soft gating), stays closer
-    to the truth than the ungated filter and than one that drops them and drifts meanwhile."""
+    to the truth than the ungated filter, than one that drops them and drifts meanwhile, and than one
+    that down-weights them by the factor they failed by instead of its square."""
     o = options_for_profile(method_options("tight"), "paper")
     gated = run_scenario("arm_abduction_metal", 0, "paper", o, keep_series=True)[0]
     ungated = run_scenario("arm_abduction_metal", 0, "paper", replace(o, gate=False))[0]
     dropped = run_scenario("arm_abduction_metal", 0, "paper", replace(o, soft_gate=False))[0]
     assert gated.position_rms_mm < 0.9 * min(ungated.position_rms_mm, dropped.position_rms_mm), (
         gated, ungated, dropped)
+    # the rejected cycles' noise scaled by the square of the factor they failed by, not the factor
+    # itself: a distorted cycle's NIS grows as its bias squared (measured 66.7 against 70.3 mm)
+    linear = run_scenario("arm_abduction_metal", 0, "paper", replace(o, soft_gate_power=1.0))[0]
+    assert gated.position_rms_mm < 0.98 * linear.position_rms_mm, (gated, linear)
+    with pytest.raises(ValueError, match="soft_gate_power"):
+        Pipeline(1, {2: "x"}, replace(o, soft_gate_power=0.0))
     res = generate("arm_abduction_metal", seed=0, profile="paper", keep_internal=False)
     pl = _pipeline(res)
     poses = list(run_records(records_of(res), pl))

@@ -100,6 +100,13 @@ class PipelineOptions:
     # tight: a cycle the gate rejects is still applied, its noise scaled by the factor it failed by
     # (counted and flagged as rejected all the same); False: rejected cycles are dropped
     soft_gate: bool = True
+    # ... that factor, NIS / gate, raised to soft_gate_power. A cycle that metal distorts carries a
+    # bias b, not noise: its NIS grows as b^2, so at 1 (a Cauchy-like weight of the residual) the
+    # scaled update still pulls by about half of b whatever b; at 2 (Geman-McClure-like) the pull
+    # falls as 1/b. Measured (2026-12-21, tight-walk-tilt, 10 runs): near metal 31.4 -> 29.6 mm, T1
+    # latero-flexion 15.5 -> 15.4, every other Table I row the same to 0.1 mm; a 5 cm ball 42.4 ->
+    # 38.5, a 6 cm one 101 -> 85 mm (seeds 0-2). Dropping them (soft_gate False) was worse: 89 mm.
+    soft_gate_power: float = 2.0
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -355,6 +362,8 @@ class Pipeline:
         o.filter.validate()
         o.magnetic.validate()
         o.orientation.validate()
+        if not (math.isfinite(o.soft_gate_power) and o.soft_gate_power > 0):
+            raise ValueError(f"pipeline: soft_gate_power must be > 0, got {o.soft_gate_power}")
         if source_did in segments:
             raise ValueError(f"pipeline: source DID {source_did:08X} is also listed as a segment")
         self.source_did = source_did
@@ -847,7 +856,7 @@ class Pipeline:
                 # that metal distorts by a few per cent still holds the position better than 0.6 s more
                 # of prediction, whose velocity the previous cycles may have bent (the gated filter of
                 # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
-                noise_scale = sum(scaled) / chi2_gate(sum(dofs))
+                noise_scale = (sum(scaled) / chi2_gate(sum(dofs))) ** o.soft_gate_power
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
                 applied = True
             cov_xi = self.cycle_xi_covariance(log[i]) if applied else None
