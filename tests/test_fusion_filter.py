@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -419,6 +420,38 @@ def test_update_linear_position_only_closed_form():
     assert result.accepted and result.nis == pytest.approx((0.002**2 + 0.001**2) / (prior + r))
     with pytest.raises(FilterInputError, match="H_core"):
         flt.update_linear([0.0, 0.0, 0.0], np.zeros((3, 14)), np.eye(3))
+
+
+def test_update_linear_holding_the_velocity_is_a_consider_update():
+    """hold=V_IDX: after a predict has correlated position and velocity, a position measurement
+    moves the position (by the same gain as without the hold) but not the velocity, and P is the
+    Joseph form of that gain with its velocity rows zeroed: symmetric, positive definite, the
+    velocity's own block unchanged by the measurement."""
+    from tracker.fusion.filter import P_IDX, TH_IDX, V_IDX, reset_jacobian
+
+    flt = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0])
+    flt.predict([0.2, 0.0, 9.81], [0.0, 0.0, 0.0], [0.0, 0.0, 9.81], steps=24)
+    H = np.zeros((3, 15))
+    H[:, P_IDX] = np.eye(3)
+    R = 0.004**2 * np.eye(3)
+    z = np.array([0.002, -0.001, 0.003])
+    free, held = copy.copy(flt), copy.copy(flt)
+    P = flt.core_covariance
+    assert abs(P[0, 3]) > 1e-9  # the predict correlated x with v_x
+    free.update_linear(z, H, R)
+    held.update_linear(z, H, R, hold=V_IDX)
+    np.testing.assert_array_equal(held.velocity_mps, flt.velocity_mps)
+    assert not np.allclose(free.velocity_mps, flt.velocity_mps)
+    np.testing.assert_allclose(held.position_m, free.position_m, atol=1e-15)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    K[V_IDX, :] = 0.0
+    IKH = np.eye(15) - K @ H
+    G = np.eye(15)  # the orientation's reset after the injection (the update moves it by correlation)
+    G[TH_IDX, TH_IDX] = reset_jacobian(K[TH_IDX] @ z)
+    expected = G @ (IKH @ P @ IKH.T + K @ R @ K.T) @ G.T
+    np.testing.assert_allclose(held.core_covariance, expected, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(held.core_covariance[V_IDX, V_IDX], P[V_IDX, V_IDX], rtol=1e-12)
+    assert np.linalg.eigvalsh(held.core_covariance).min() > 0
 
 
 def test_pose_record():

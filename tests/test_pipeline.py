@@ -15,7 +15,7 @@ from drivers.samples import BusSample
 from tracker.evaluation.table import pipeline_for_sim, records_of, run_scenario
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
-from tracker.pipeline import Pipeline, PipelineOptions, method_options
+from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
 from tracker.pose import PoseFlags
 from tracker.replay import XM_CHANNEL, InputDecoder, options_for_profile, run_records
 from tracker.simulation.generate import generate
@@ -178,20 +178,23 @@ def test_source_listed_as_segment_is_refused():
 
 
 def test_gating_contains_metal_near_the_sensor():
-    """A steel ball beside the elbow distorts the fields by up to ~7 %: the gated filter rejects the
-    distorted cycles (counted, flagged) and, applying them down-weighted (soft gating), stays closer
-    to the truth than the ungated filter, than one that drops them and drifts meanwhile, and than one
-    that down-weights them by the factor they failed by instead of its square."""
-    o = options_for_profile(method_options("tight"), "paper")
-    gated = run_scenario("arm_abduction_metal", 0, "paper", o, keep_series=True)[0]
-    ungated = run_scenario("arm_abduction_metal", 0, "paper", replace(o, gate=False))[0]
-    dropped = run_scenario("arm_abduction_metal", 0, "paper", replace(o, soft_gate=False))[0]
-    assert gated.position_rms_mm < 0.9 * min(ungated.position_rms_mm, dropped.position_rms_mm), (
-        gated, ungated, dropped)
-    # the rejected cycles' noise scaled by the square of the factor they failed by, not the factor
-    # itself: a distorted cycle's NIS grows as its bias squared (measured 66.7 against 70.3 mm)
-    linear = run_scenario("arm_abduction_metal", 0, "paper", replace(o, soft_gate_power=1.0))[0]
-    assert gated.position_rms_mm < 0.98 * linear.position_rms_mm, (gated, linear)
+    """A steel ball beside the elbow distorts the fields by up to ~7 %: the gated filter (the default
+    method) rejects the distorted cycles (counted, flagged) and, applying them down-weighted (soft
+    gating), stays closer to the truth than the ungated filter, than one that down-weights them by
+    the factor they failed by instead of its square, than one that lets them move the velocity,
+    and (seed 5, where the arm comes closest) than one that drops them and drifts meanwhile.
+    Measured, seed 0: 30.4 mm against 41.2 ungated, 32.2 linear, 32.3 velocity free; seed 5: about
+    51 against 115 dropped."""
+    o = options_for_profile(method_options(DEFAULT_METHOD), "paper")
+
+    def rms(seed: int, **changes) -> float:
+        return run_scenario("arm_abduction_metal", seed, "paper", replace(o, **changes))[0].position_rms_mm
+
+    gated = rms(0)
+    assert gated < 0.85 * rms(0, gate=False)
+    assert gated < 0.98 * rms(0, soft_gate_power=1.0)  # a distorted cycle's NIS grows as its bias^2
+    assert gated < 0.97 * rms(0, soft_gate_hold_velocity=False)
+    assert rms(5) < 0.7 * rms(5, soft_gate=False)
     with pytest.raises(ValueError, match="soft_gate_power"):
         Pipeline(1, {2: "x"}, replace(o, soft_gate_power=0.0))
     res = generate("arm_abduction_metal", seed=0, profile="paper", keep_internal=False)

@@ -107,6 +107,13 @@ class PipelineOptions:
     # latero-flexion 15.5 -> 15.4, every other Table I row the same to 0.1 mm; a 5 cm ball 42.4 ->
     # 38.5, a 6 cm one 101 -> 85 mm (seeds 0-2). Dropping them (soft_gate False) was worse: 89 mm.
     soft_gate_power: float = 2.0
+    # ... and such a cycle corrects position, orientation and biases but not the velocity (its gain's
+    # velocity rows zeroed, FusionFilter.update_linear's hold): its three pulses, 100 ms apart and
+    # each distorted by a different amount as the arm passes the metal, otherwise set a false
+    # relative velocity (~0.2 m/s after one such cycle, 35 -> 295 mm in the next 1.2 s: a 4.5 cm
+    # ball, seed 5). Measured (2026-12-21, tight-walk-tilt, 10 runs): near metal 29.6 -> 29.1 mm, a
+    # 4.5 cm ball 38.1 -> 34.9 mm (its ungated 41.1, the clean abduction 16.9).
+    soft_gate_hold_velocity: bool = True
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -826,7 +833,7 @@ class Pipeline:
             return
         log = seg.log
 
-        def run_cycle(noise_scale: float):
+        def run_cycle(noise_scale: float, hold_velocity: bool = False):
             filt = copy.copy(log[i0].snapshot)
             snapshots: dict[int, FusionFilter] = {}
             i = i0
@@ -838,7 +845,7 @@ class Pipeline:
                 i = yield from self._advance(seg, filt, i, j, snapshots)
                 result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
                                      pulse_current_a(f, o.magnetic), self.tight_options(filt),
-                                     noise_scale=noise_scale)
+                                     noise_scale=noise_scale, hold_velocity=hold_velocity)
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
@@ -846,7 +853,7 @@ class Pipeline:
             return filt, snapshots, i, nis_values, dofs
 
         try:
-            noise_scale = 1.0
+            noise_scale, hold_velocity = 1.0, False
             filt, snapshots, i, nis_values, dofs = yield from run_cycle(noise_scale)
             scaled = [v / o.gate_nis_scale for v in nis_values]
             accepted = bool(nis_values) and (not o.gate or joint_gate(scaled, dofs))
@@ -857,7 +864,8 @@ class Pipeline:
                 # of prediction, whose velocity the previous cycles may have bent (the gated filter of
                 # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
                 noise_scale = (sum(scaled) / chi2_gate(sum(dofs))) ** o.soft_gate_power
-                filt, snapshots, i, _, _ = yield from run_cycle(noise_scale)
+                hold_velocity = o.soft_gate_hold_velocity
+                filt, snapshots, i, _, _ = yield from run_cycle(noise_scale, hold_velocity)
                 applied = True
             cov_xi = self.cycle_xi_covariance(log[i]) if applied else None
             if cov_xi is not None:
@@ -876,7 +884,7 @@ class Pipeline:
             seg.stats.fixes += 1
             if self.capture is not None:
                 for f in usable:
-                    self.capture("pulse", seg.name, f.index, (f, noise_scale))
+                    self.capture("pulse", seg.name, f.index, (f, noise_scale, hold_velocity))
                 if cov_xi is not None:
                     self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, cov_xi))
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)

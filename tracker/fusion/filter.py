@@ -574,12 +574,15 @@ class FusionFilter:
             H[3:6, XI_IDX] = W_xi
         return self._kalman_update(P, z, H)
 
-    def update_linear(self, z, H_core, R) -> UpdateResult:
+    def update_linear(self, z, H_core, R, *, hold: slice | None = None) -> UpdateResult:
         """A general linearised measurement of the core states: z = H_core dx[:15] + v, v ~ N(0, R).
 
         For measurements other than the loosely coupled fix (a position alone, or one pulse's field
         vector of a tightly coupled scheme, linearised by the caller around the current nominal state).
         z (m,), H_core (m, 15), R (m, m) SPD. The same gate, Joseph form, injection and reset apply.
+        hold: core states this measurement may not move (e.g. V_IDX): their rows of the gain are
+        zeroed, a Schmidt "consider" update; the Joseph form keeps P right for any gain, so P still
+        says how well the held states are known, and how they correlate with the others.
         """
         z_a = np.asarray(z, dtype=float)
         if z_a.ndim != 1 or not math.isfinite(sum(z_a.tolist())):
@@ -591,10 +594,11 @@ class FusionFilter:
         R_a = _spd(R, m, "R")
         # Only the core takes part: H is zero on the magnetic states, so neither S nor the core's gain
         # and posterior depend on their block (and their own posterior is redrawn at the next step).
-        return self._kalman_update(self._P, z_a, H_a, R_a)
+        return self._kalman_update(self._P, z_a, H_a, R_a, hold)
 
     def _kalman_update(
-        self, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray | None = None
+        self, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray | None = None,
+        hold: slice | None = None,
     ) -> UpdateResult:
         """The update on P over the core (15) or over core and magnetic states (n): H (m, len(P))."""
         dof = z.size
@@ -617,6 +621,8 @@ class FusionFilter:
             return UpdateResult(False, nis, dof, f"chi-square gate: NIS {nis:.3g} > {gate:g}")
 
         K = np.dot(PHt, np.dot(L_inv.T, L_inv))  # P H^T S^-1
+        if hold is not None:
+            K[hold, :] = 0.0
         dx = np.dot(K, z)
         # Joseph form, kept symmetric: P+ = (I - K H) P (I - K H)^T + K R K^T (R of Eq. 6 is zero for
         # the magnetic fix, whose noise lives in the white states; update_linear passes its own R).

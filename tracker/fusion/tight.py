@@ -46,6 +46,7 @@ from tracker.fusion.filter import (
     N_CORE,
     P_IDX,
     TH_IDX,
+    V_IDX,
     FilterInputError,
     FusionFilter,
     NominalState,
@@ -194,12 +195,14 @@ def apply_pulse(
     options: TightOptions | None = None,
     gate_chi2: float | None = None,
     noise_scale: float = 1.0,
+    hold_velocity: bool = False,
 ) -> UpdateResult:
     """Update ``filt`` (a FusionFilter at sample ``field.index``) with one pulse's field.
 
     gate_chi2: reject (without touching the filter) when the innovation's NIS exceeds it, e.g.
     gating.chi2_gate(3) = 11.34; the filter's own options.gate_chi2 applies as well.
     noise_scale: the pulse's R times this (a down-weighted pulse of a cycle that failed the gate).
+    hold_velocity: the pulse corrects all but the velocity (FusionFilter.update_linear's hold).
     """
     m = pulse_measurement(field, filt.nominal, R_global_source, r_lever_source_m, coils, current_a, options)
     if noise_scale != 1.0:
@@ -210,4 +213,4 @@ def apply_pulse(
         value = nis(nu, m.H_core @ P @ m.H_core.T + m.R_T2)
         if value > gate_chi2:
             return UpdateResult(False, value, 3, f"chi-square gate: NIS {value:.3g} > {gate_chi2:g}")
-    return filt.update_linear(nu, m.H_core, m.R_T2)
+    return filt.update_linear(nu, m.H_core, m.R_T2, hold=V_IDX if hold_velocity else None)
