@@ -101,19 +101,24 @@ class PipelineOptions:
     # (counted and flagged as rejected all the same); False: rejected cycles are dropped
     soft_gate: bool = True
     # ... that factor, NIS / gate, raised to soft_gate_power. A cycle that metal distorts carries a
-    # bias b, not noise: its NIS grows as b^2, so at 1 (a Cauchy-like weight of the residual) the
-    # scaled update still pulls by about half of b whatever b; at 2 (Geman-McClure-like) the pull
-    # falls as 1/b. Measured (2026-12-21, tight-walk-tilt, 10 runs): near metal 31.4 -> 29.6 mm, T1
-    # latero-flexion 15.5 -> 15.4, every other Table I row the same to 0.1 mm; a 5 cm ball 42.4 ->
-    # 38.5, a 6 cm one 101 -> 85 mm (seeds 0-2). Dropping them (soft_gate False) was worse: 89 mm.
+    # bias b, not noise: its NIS grows as b^2, so the scaled noise grows as b^(2p) and the update's
+    # pull on the state as b^(1-2p): at 1 (a Cauchy-like weight of the residual) as 1/b, at 2
+    # (Geman-McClure-like) as 1/b^3, so a badly distorted cycle moves the state far less. Measured
+    # (2026-12-21, tight-walk-tilt, 10 runs): near metal 31.4 -> 29.6 mm, T1 latero-flexion 15.5 ->
+    # 15.4, every other Table I row the same to 0.1 mm; a 5 cm ball 42.4 -> 38.5, a 6 cm one 101 ->
+    # 85 mm (seeds 0-2). Dropping them (soft_gate False) was worse: 89 mm.
     soft_gate_power: float = 2.0
     # ... and such a cycle corrects position, orientation and biases but not the velocity (its gain's
     # velocity rows zeroed, FusionFilter.update_linear's hold): its three pulses, 100 ms apart and
     # each distorted by a different amount as the arm passes the metal, otherwise set a false
     # relative velocity (~0.2 m/s after one such cycle, 35 -> 295 mm in the next 1.2 s: a 4.5 cm
-    # ball, seed 5). Measured (2026-12-21, tight-walk-tilt, 10 runs): near metal 29.6 -> 29.1 mm, a
-    # 4.5 cm ball 38.1 -> 34.9 mm (its ungated 41.1, the clean abduction 16.9).
+    # ball, seed 5). Measured (2026-12-21, tight-walk-tilt, 10 runs): near metal 29.6 -> 28.8 mm, a
+    # 4.5 cm ball 38.1 -> 34.9 mm (its ungated 41.1, the clean abduction 16.8); tight near metal 84.4
+    # -> 67.4. The smoother applies such cycles with the full gain (tracker.smoothing).
     soft_gate_hold_velocity: bool = True
+    # ... if the velocity is known that well before the cycle (its largest per-axis sigma): after a
+    # gap of unknown motion it is not, and there the rejected cycles are how it is learned again
+    soft_gate_hold_max_velocity_std_mps: float = 0.1
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -864,7 +869,8 @@ class Pipeline:
                 # of prediction, whose velocity the previous cycles may have bent (the gated filter of
                 # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
                 noise_scale = (sum(scaled) / chi2_gate(sum(dofs))) ** o.soft_gate_power
-                hold_velocity = o.soft_gate_hold_velocity
+                hold_velocity = o.soft_gate_hold_velocity and (
+                    _velocity_std_mps(log[i0].snapshot) <= o.soft_gate_hold_max_velocity_std_mps)
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale, hold_velocity)
                 applied = True
             cov_xi = self.cycle_xi_covariance(log[i]) if applied else None
@@ -1210,3 +1216,8 @@ class _IndexView:
 
 def _hex(dids) -> str:
     return "[" + ", ".join(f"{d:08X}" for d in dids) + "]"
+
+
+def _velocity_std_mps(filt: FusionFilter) -> float:
+    """The largest per-axis standard deviation of the filter's velocity error, m/s."""
+    return math.sqrt(max(np.diag(filt.core_covariance)[3:6].tolist()))
