@@ -507,14 +507,17 @@ def test_vqfs_rest_detector_sees_an_mtx_at_rest_and_not_in_a_slow_turn(profile):
     in between the pelvis rolls 5 deg to and fro over 3 s (at most 1.7 deg/s). VQF's thresholds (2
     deg/s, 0.5 m/s^2) never see the noisy MTx at rest (its gyro's per-sample noise, 0.63 deg/s per
     axis, breaks every rest), and on exact data take the whole roll for a rest and its rate for a gyro
-    bias (a 1.5 deg tilt error, measured). The datasheet MTx's thresholds (4 deg/s, 0.1 m/s^2, the
-    configuration's comment) see the two rests and, between them, no more than the turnarounds."""
-    from dataclasses import replace
-
+    bias (a 1.5 deg tilt error, measured). The thresholds the pipeline derives from the datasheet
+    MTx's noise (PipelineOptions.rest_th_noise_factor: 4.4 deg/s, 0.076 m/s^2) see the two rests
+    and, between them, no more than the turnarounds."""
     from tracker.orientation import UNDER_COILS
+    from tracker.pipeline import PipelineOptions, rest_thresholds_from_noise
     from tracker.simulation.generate import generate
 
-    mtx = replace(UNDER_COILS, rest_th_gyr_deg_s=4.0, rest_th_acc_mps2=0.1)
+    o = PipelineOptions()
+    mtx = rest_thresholds_from_noise(o, o.filter.source_acc_noise_density)
+    assert mtx.rest_th_gyr_deg_s == pytest.approx(4.38, abs=0.01)
+    assert mtx.rest_th_acc_mps2 == pytest.approx(0.0759, abs=1e-4)
 
     res = generate("t1_lateroflexion", seed=0, profile=profile, keep_internal=False)
     row = res.imu_names.index("source")

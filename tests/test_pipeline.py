@@ -204,6 +204,29 @@ def test_gating_contains_metal_near_the_sensor():
     assert any(p.flags & PoseFlags.MAGNETIC_DISTURBANCE for p in poses)
 
 
+def test_each_vqf_gets_rest_thresholds_from_the_configured_noise():
+    """PipelineOptions.rest_th_noise_factor: the remote and the source MTx's VQF rest detectors at k
+    times the per-sample noise norm of their configured densities and bandwidths; off at k = 0,
+    without a bandwidth (a lag of 0: the noiseless profile) or with thresholds given in the
+    orientation options, and a negative k is refused."""
+    from tracker.pipeline import rest_thresholds_from_noise
+
+    o = replace(PipelineOptions(), filter=replace(PipelineOptions().filter, source_acc_noise_density=0.004))
+    p = Pipeline(1, {2: "arm"}, o)
+    k = o.rest_th_noise_factor
+    gyr = k * math.sqrt(3.0) * math.degrees(o.filter.gyr_noise_density) * math.sqrt(40.0)
+    src = p.source_orientation.options
+    assert src.rest_th_gyr_deg_s == pytest.approx(gyr, rel=1e-6)
+    assert src.rest_th_acc_mps2 == pytest.approx(k * math.sqrt(3.0) * 0.004 * math.sqrt(30.0), rel=1e-6)
+    assert rest_thresholds_from_noise(o, o.filter.acc_noise_density).rest_th_acc_mps2 == pytest.approx(
+        src.rest_th_acc_mps2 / 2.0, rel=1e-9)
+    given = replace(o, orientation=replace(o.orientation, rest_th_gyr_deg_s=3.0))
+    for off in (replace(o, rest_th_noise_factor=0.0), replace(o, acc_lag_s=0.0), given):
+        assert rest_thresholds_from_noise(off, 0.002) is off.orientation
+    with pytest.raises(ValueError, match="rest_th_noise_factor"):
+        Pipeline(1, {2: "arm"}, replace(o, rest_th_noise_factor=-1.0))
+
+
 def test_coil_on_table_marks_each_pulse_and_the_sample_after_it():
     """The per-sample gate of the orientation estimators comes from a table built once per schedule:
     for the paper's and an odd schedule it marks exactly the pulses' samples plus one (the
