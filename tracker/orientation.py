@@ -64,7 +64,8 @@ class OrientationOptions:
     # (README "What ideal sensors leave"): 4 and 0.1 on the simulated MTx lower Table I's orientation
     # error on every row, but cost BROAD's real IMU 1.39 -> 3.40 deg: its gyro is quieter (0.1 deg/s
     # per axis) but its accelerometer noisier (0.04-0.07 m/s^2), and 0.1 broke its every rest. A
-    # setting for the IMU at hand, VQF's own by default.
+    # setting for the IMU at hand, VQF's own by default; the pipeline derives them from the noise
+    # its filter options give each MTx unless they are set (PipelineOptions.rest_th_noise_factor).
     rest_th_gyr_deg_s: float = 2.0
     rest_th_acc_mps2: float = 0.5
     motion_bias_estimation: bool = True  # ... and during motion

@@ -35,7 +35,7 @@ import numpy as np
 
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
-from tracker.fusion.filter import N_CORE, TH_IDX, FilterInputError, FusionFilter
+from tracker.fusion.filter import N_CORE, TH_IDX, V_IDX, FilterInputError, FusionFilter
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.options import FilterOptions
@@ -204,9 +204,10 @@ class PipelineOptions:
     # over three axes of its noise density times the root of its bandwidth (1 / (2 pi lag)), so the
     # detector fits the sensors configured (the datasheet MTx: 4.4 deg/s and 0.076 m/s^2, where
     # VQF's own 2 deg/s never sees it at rest). 0 (or a lag of 0, a bandwidth not known), or
-    # thresholds set in the orientation options: those. Measured (2026-12-21, 10 runs per Table I row against
-    # VQF's thresholds): tight-walk-tilt's orientation error lower on every row by 0.04-0.08 deg, its
-    # position lower on nine rows by 0.1-0.3 mm (the abduction +0.1); the paper's method's orientation
+    # thresholds set in the orientation options: those. Measured (2026-12-21, 10 runs per Table I
+    # row against VQF's thresholds): tight-walk-tilt's orientation error lower on every row by
+    # 0.04-0.08 deg, its position lower on nine rows by 0.1-0.5 mm (the abduction +0.1); the paper's
+    # method's orientation
     # lower on every row; k = 5 cost the T1 rotation 0.08 deg (a turn about the vertical, which the
     # accelerometer cannot see, passed for a rest more often).
     rest_th_noise_factor: float = 4.0
@@ -874,7 +875,7 @@ class Pipeline:
             return filt, snapshots, i, nis_values, dofs
 
         try:
-            noise_scale, hold_velocity = 1.0, False
+            noise_scale = 1.0
             filt, snapshots, i, nis_values, dofs = yield from run_cycle(noise_scale)
             scaled = [v / o.gate_nis_scale for v in nis_values]
             accepted = bool(nis_values) and (not o.gate or joint_gate(scaled, dofs))
@@ -906,7 +907,7 @@ class Pipeline:
             seg.stats.fixes += 1
             if self.capture is not None:
                 for f in usable:
-                    self.capture("pulse", seg.name, f.index, (f, noise_scale, hold_velocity))
+                    self.capture("pulse", seg.name, f.index, (f, noise_scale))
                 if cov_xi is not None:
                     self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, cov_xi))
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
@@ -1236,7 +1237,7 @@ def _hex(dids) -> str:
 
 def _velocity_std_mps(filt: FusionFilter) -> float:
     """The largest per-axis standard deviation of the filter's velocity error, m/s."""
-    return math.sqrt(max(np.diag(filt.core_covariance)[3:6].tolist()))
+    return math.sqrt(max(np.diag(filt.core_covariance)[V_IDX].tolist()))
 
 
 def rest_thresholds_from_noise(o: PipelineOptions, acc_noise_density: float) -> OrientationOptions:

@@ -155,12 +155,12 @@ class SmoothedRun:
                     position, q_mag, q_xi, cov_mag = data
                     seg.filt.update(position, q_mag, q_xi, cov_mag=cov_mag, cov_xi=cov_xi)
                 elif kind == "pulse" and s is not None:
-                    # A cycle the causal filter held its velocity for (PipelineOptions.
-                    # soft_gate_hold_velocity) gets the full gain here: the hold guards a filter
-                    # against a false velocity until its next correction; the smoother sees those
-                    # corrections, and its backward pass is derived for the Kalman gain (with the
-                    # hold the near-metal row smoothed 6.7 -> 17.9 mm, 3 runs).
-                    field, noise_scale, _held = data
+                    # Full gain, also for a cycle the causal filter held its velocity for
+                    # (PipelineOptions.soft_gate_hold_velocity): the hold guards a filter against a
+                    # false velocity until its next correction; the smoother sees those corrections,
+                    # and its backward pass is derived for the Kalman gain (with the hold the
+                    # near-metal row smoothed 6.7 -> 17.9 mm, 3 runs).
+                    field, noise_scale = data
                     apply_pulse(seg.filt, field, s.R_global_source, self._r_lever, self.pipeline.coils,
                                 pulse_current_a(field, o.magnetic), self.pipeline.tight_options(seg.filt),
                                 noise_scale=noise_scale)
