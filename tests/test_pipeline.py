@@ -183,7 +183,8 @@ def test_gating_contains_metal_near_the_sensor():
     gating), stays closer to the truth than the ungated filter and than one that lets them move the
     velocity (seeds 0 and 1), and (seed 5, where the arm comes closest) than one that drops them and
     drifts meanwhile. Measured: seeds 0, 1 34.2, 28.0 mm against 41.5, 35.4 ungated and 33.5, 32.4
-    with the velocity free; seed 5 44.3 against 105 dropped."""
+    with the velocity free; seed 5 30.0 against 67.9 dropped (44.3 against 105 while the cycles
+    with an unstable baseline were dropped: gate_unstable_baselines)."""
     o = options_for_profile(method_options(DEFAULT_METHOD), "paper")
 
     def rms(seeds, **changes) -> float:
@@ -201,6 +202,37 @@ def test_gating_contains_metal_near_the_sensor():
     poses = list(run_records(records_of(res), pl))
     assert pl.segment_stats()["upper_arm"].updates_rejected >= 3
     assert any(p.flags & PoseFlags.MAGNETIC_DISTURBANCE for p in poses)
+
+
+def test_cycles_with_an_unstable_baseline_go_to_the_gate():
+    """PipelineOptions.gate_unstable_baselines: with the gate on, a tight update uses the pulses whose
+    only fault is an unstable earth-field baseline (the flag taken off for the pulse model), not those
+    with another fault; without the gate, or with the option off, they are dropped as before. Near a
+    4.25 cm ball (seed 5, where the arm comes closest) the demodulator calls four cycles of the
+    approach unstable: dropped, the filter predicted through them and went 400 mm off. Measured:
+    36.8 mm RMS against 87.0 dropped."""
+    from tracker.evaluation.disturbance import with_ball_radius
+    from tracker.magnetic.demodulation import PulseField, PulseFlags
+    from tracker.simulation.scenario import load_scenario
+
+    def pulse(coil, flags):
+        return PulseField(coil, 7, 100 + coil, 0.8, np.full(3, 1e-7), np.eye(3) * 1e-18, 5, flags, 1.5)
+
+    fields = [pulse(0, PulseFlags.BASELINE_UNSTABLE),
+              pulse(1, PulseFlags.BASELINE_UNSTABLE | PulseFlags.SATURATED),
+              pulse(2, PulseFlags.BASELINE_ONE_SIDED)]
+    o = options_for_profile(method_options(DEFAULT_METHOD), "paper")
+    assert o.gate and o.gate_unstable_baselines
+    used = Pipeline(1, {2: "arm"}, o)._tight_usable(fields)
+    assert [(f.coil, f.flags) for f in used] == [(0, PulseFlags.NONE), (2, PulseFlags.BASELINE_ONE_SIDED)]
+    assert fields[0].flags == PulseFlags.BASELINE_UNSTABLE  # the demodulator's record is left alone
+    for off in (replace(o, gate=False), replace(o, gate_unstable_baselines=False)):
+        assert [f.coil for f in Pipeline(1, {2: "arm"}, off)._tight_usable(fields)] == [2]
+
+    ball = with_ball_radius(load_scenario("arm_abduction_metal"), 0.0425)
+    gated = run_scenario(ball, 5, "paper", o)[0].position_rms_mm
+    dropped = run_scenario(ball, 5, "paper", replace(o, gate_unstable_baselines=False))[0].position_rms_mm
+    assert gated < 0.6 * dropped, (gated, dropped)
 
 
 def test_each_vqf_gets_rest_thresholds_from_the_configured_noise():

@@ -41,7 +41,7 @@ from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
 from tracker.magnetic.calibration import coil_set_from_options
-from tracker.magnetic.demodulation import PulseDemodulator, PulseField, PulseFlags
+from tracker.magnetic.demodulation import UNUSABLE_PULSE, PulseDemodulator, PulseField, PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
@@ -66,6 +66,8 @@ _GAP = PoseFlags.GAP.value
 _SENSOR_LOST = PoseFlags.SENSOR_LOST.value
 _SOURCE_LOST = PoseFlags.SOURCE_LOST.value
 _PREDICTION_ONLY = PoseFlags.PREDICTION_ONLY.value
+_BASELINE_UNSTABLE = PulseFlags.BASELINE_UNSTABLE
+_UNUSABLE_BUT_BASELINE = UNUSABLE_PULSE & ~PulseFlags.BASELINE_UNSTABLE
 
 FixTime = Literal["end", "middle"]
 Coupling = Literal["loose", "tight"]
@@ -119,6 +121,17 @@ class PipelineOptions:
     # ... if the velocity is known that well before the cycle (its largest per-axis sigma): after a
     # gap of unknown motion it is not, and there the rejected cycles are how it is learned again
     soft_gate_hold_max_velocity_std_mps: float = 0.1
+    # tight with the gate on: a cycle whose earth-field baseline the demodulator calls unstable
+    # (MagneticOptions.baseline_max_change_T, baseline_max_rms_sigma) goes to the gate like any
+    # other instead of being dropped. Metal near the sensor, magnetised by the earth, changes the
+    # field the moving sensor sees between the pulses and trips that fixed limit on the cycles
+    # nearest the metal, whose fields are still measured; dropped, they left the filter to
+    # predict through the approach (a 4.25 cm ball, seed 5: 400 mm off, 87 mm RMS), while the
+    # gate weighs them by how far they miss the state's prediction. Without the gate they are
+    # dropped as before. Measured (2026-12-24, tight-walk-tilt, 10 runs): near metal 28.7 -> 27.3
+    # mm, a 4.25 cm ball 34.9 -> 28.9, a 4.5 cm ball 34.5 -> 31.1 (ungated 33.5, 36.8, 40.7; the
+    # clean abduction 16.9).
+    gate_unstable_baselines: bool = True
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -843,7 +856,7 @@ class Pipeline:
         """Beyond the paper: every pulse is its own measurement at its own sample (magnetic.md sec. 3),
         the cycle's pulses gated jointly, then the segment's own fused orientation Xi."""
         o = self.options
-        usable = sorted((f for f in fields if f.ok), key=lambda f: f.index)
+        usable = sorted(self._tight_usable(fields), key=lambda f: f.index)
         if not usable:
             seg.stats.fixes_failed += 1
             seg.flags |= PoseFlags.MAGNETIC_MISSING.value
@@ -913,6 +926,21 @@ class Pipeline:
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
+
+    def _tight_usable(self, fields: list[PulseField]) -> list[PulseField]:
+        """The pulses a tight update may use: the usable ones and, with the gate on and
+        ``gate_unstable_baselines``, those whose only fault is an unstable baseline (the flag taken
+        off, so that the pulse model accepts them: the gate judges them instead)."""
+        o = self.options
+        if not (o.gate and o.gate_unstable_baselines):
+            return [f for f in fields if f.ok]
+        out = []
+        for f in fields:
+            if f.flags & _BASELINE_UNSTABLE and not f.flags & _UNUSABLE_BUT_BASELINE:
+                f = replace(f, flags=f.flags & ~_BASELINE_UNSTABLE)
+            if f.ok:
+                out.append(f)
+        return out
 
     def _start(self, seg: _Segment, i: int, position_m: np.ndarray, flipped: bool = False,
                restart: bool = False) -> Iterator[int]:

@@ -25,7 +25,7 @@ from tracker.pipeline import Pipeline, PipelineOptions
 from tracker.replay import COIL_BOARD_CHANNEL, COIL_HOST_CHANNEL, XM_CHANNEL, pipeline_inputs
 from tracker.simulation.export import coil_frames, xm_frames
 from tracker.simulation.generate import SimResult, generate
-from tracker.simulation.scenario import load_scenario
+from tracker.simulation.scenario import Scenario, load_scenario
 from tracker.smoothing import SmoothedRun
 
 WARMUP_S = 2.0  # the first fix initialises the filter; its first cycles are not the steady state
@@ -84,7 +84,7 @@ def pipeline_for_sim(res: SimResult, options: PipelineOptions) -> Pipeline:
     return Pipeline(res.dids[0], segments, options)
 
 
-def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOptions,
+def run_scenario(scenario: str | Scenario, seed: int, profile: str, options: PipelineOptions,
                  keep_series: bool = False, smooth: bool = False, gate=None,
                  schedule: NamedSchedule | None = None) -> list[RunResult]:
     """One repetition of a scenario through the whole byte path, scored against its truth.
@@ -93,9 +93,12 @@ def run_scenario(scenario: str, seed: int, profile: str, options: PipelineOption
     ``gate``: an object with ``admit(item) -> bool`` and ``observe(poses)`` between the decoder and
     the pipeline (the adaptive-actuation emulation withholds a skipped cycle's pulse events).
     ``schedule``: fire the coils with this timing instead of the scenario's own
-    (tracker.magnetic.schedules).
+    (tracker.magnetic.schedules). ``scenario``: a library name, a file, or a Scenario itself.
     """
-    sc = load_scenario(scenario)
+    if isinstance(scenario, Scenario):
+        sc, scenario = scenario, scenario.name
+    else:
+        sc = load_scenario(scenario)
     if schedule is not None:
         sc = schedule.applied_to(sc)
     res = generate(sc, seed=seed, profile=profile, keep_internal=False)
