@@ -195,6 +195,20 @@ def test_bench_decode_part_writes_its_figures(tmp_path, capsys):
     assert cli_main(["bench", "--only", "nope"]) == 2
 
 
+def test_bench_pipeline_split_sees_every_stage():
+    """Each stage of the pipeline bench's split is entered on a real run of the default method (the
+    predict stage once read 0.0: the pipeline had moved to predict_prechecked, which it did not
+    time, and its cost went to "other")."""
+    from tracker.bench.pipeline import measure_method, simulated_records
+    from tracker.pipeline import DEFAULT_METHOD
+
+    records, dids, names, hints = simulated_records()
+    out = measure_method(DEFAULT_METHOD, records, dids, names, hints, repeats=1, publisher=None)
+    for stage in ("orientation", "predict", "update", "demod", "pose", "other"):
+        assert out[stage] > 0.0, (stage, out)
+    assert out["predict"] > 0.03 * out["plain"]  # measured 22-25 of 200-260 us per sample
+
+
 def test_bench_publish_part_puts_every_pose_to_a_subscriber_process(tmp_path):
     """The publish part's figures come from poses that really went out: the subscriber process got
     every one of them (spaced and burst), on the daemon's own publisher."""

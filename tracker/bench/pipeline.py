@@ -157,7 +157,8 @@ def _stage_targets() -> dict[str, list[tuple[type, str]]]:
 
     return {
         "orientation": [(OrientationEstimator, "update")],
-        "predict": [(FusionFilter, "predict")],
+        # the pipeline predicts through predict_prechecked (its inputs checked once per sample)
+        "predict": [(FusionFilter, "predict"), (FusionFilter, "predict_prechecked")],
         "update": [(Pipeline, "_apply_fix")],
         "demod": [(PulseDemodulator, "add_sample"), (PulseDemodulator, "add_pulse")],
         "pose": [(Pipeline, "_pose")],
