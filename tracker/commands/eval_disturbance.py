@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
+from typing import NamedTuple
 
 from tracker.simulation.profiles import PROFILES
 
@@ -33,13 +32,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
 
 
-def _run(job) -> float:
+class _Job(NamedTuple):
+    radius_m: float | None  # None: the clean abduction
+    seed: int
+    variant: str
+    method: str
+    profile: str
+
+    @property
+    def label(self) -> str:
+        where = "clean" if self.radius_m is None else f"{self.radius_m * 100:g} cm {self.variant}"
+        return f"{where} seed {self.seed}"
+
+
+def _run(job: _Job) -> dict:
     from tracker.evaluation.disturbance import run_one
     from tracker.pipeline import method_options
     from tracker.replay import options_for_profile
 
-    radius_m, seed, variant, method, profile = job
-    return run_one(radius_m, seed, variant, profile, options_for_profile(method_options(method), profile))
+    options = options_for_profile(method_options(job.method), job.profile)
+    return {"position_rms_mm": run_one(job.radius_m, job.seed, job.variant, job.profile, options)}
 
 
 def _radii_m(text: str) -> list[float]:
@@ -54,6 +66,7 @@ def _radii_m(text: str) -> list[float]:
 
 def main(args: argparse.Namespace) -> int:
     from tracker.evaluation.disturbance import VARIANTS, format_rows, rows_from_runs
+    from tracker.evaluation.report import Progress, default_jobs, run_jobs
     from tracker.pipeline import DEFAULT_METHOD, METHODS
 
     method = args.method or DEFAULT_METHOD
@@ -70,14 +83,14 @@ def main(args: argparse.Namespace) -> int:
         print("eval-disturbance: --repetitions must be at least 1", file=sys.stderr)
         return 2
     seeds = list(range(args.repetitions))
-    jobs = [(None, s, "gated", method, args.profile) for s in seeds]
-    jobs += [(r, s, v, method, args.profile) for r in radii for s in seeds for v in VARIANTS]
-    workers = max(1, min(args.jobs or os.cpu_count() or 1, len(jobs)))
+    jobs = [_Job(None, s, "gated", method, args.profile) for s in seeds]
+    jobs += [_Job(r, s, v, method, args.profile) for r in radii for s in seeds for v in VARIANTS]
+    workers = max(1, min(args.jobs or default_jobs(), len(jobs)))
     print(f"eval-disturbance: {len(jobs)} runs in {workers} processes ...", file=sys.stderr)
-    with ProcessPoolExecutor(workers) as ex:
-        values = list(ex.map(_run, jobs))
-    clean = {s: v for (r, s, _, _, _), v in zip(jobs, values, strict=True) if r is None}
-    runs = {(r, s, var): v for (r, s, var, _, _), v in zip(jobs, values, strict=True) if r is not None}
+    values = [d["position_rms_mm"] for d in run_jobs(jobs, _run, workers, Progress(len(jobs)))]
+    clean = {j.seed: v for j, v in zip(jobs, values, strict=True) if j.radius_m is None}
+    runs = {(j.radius_m, j.seed, j.variant): v for j, v in zip(jobs, values, strict=True)
+            if j.radius_m is not None}
     rows = rows_from_runs(radii, seeds, clean, runs)
     print(format_rows(rows, method, len(seeds)))
     if args.json is not None:
