@@ -31,8 +31,7 @@ def with_ball_radius(scenario: Scenario, radius_m: float) -> Scenario:
     """``scenario`` with every ferromagnetic sphere's radius set to ``radius_m`` (named after it)."""
     if not radius_m > 0:
         raise ValueError(f"ball radius must be positive, got {radius_m!r} m")
-    balls = [d for d in scenario.disturbances if isinstance(d, FerromagneticSphere)]
-    if not balls:
+    if not any(isinstance(d, FerromagneticSphere) for d in scenario.disturbances):
         raise ValueError(f"scenario {scenario.name!r} has no ferromagnetic sphere to resize")
     disturbances = tuple(replace(d, radius_m=radius_m) if isinstance(d, FerromagneticSphere) else d
                          for d in scenario.disturbances)
