@@ -382,3 +382,56 @@ def test_lag_term_and_rotation_products_match_their_step_by_step_definitions():
         e = np.exp(-h / tau)
         expect[i] = e * expect[i - 1] + (1.0 - e) * u[i - 1] + (u[i] - u[i - 1]) * (1.0 - tau / h * (1.0 - e))
     np.testing.assert_allclose(c, expect, rtol=1e-12, atol=1e-15 * np.abs(expect).max())
+
+
+def test_early_pulses_come_before_their_cycle_ends_close_to_its_own_fields():
+    """MagneticOptions.early_pulses: every pulse but a cycle's last is given out (PROVISIONAL) once the
+    samples up to the next switch-on are in, from the cycle so far; the cycle's own fields follow
+    unchanged. A turning, noisy sensor's early field errs hardly more than the whole cycle's, and its
+    covariance says so."""
+    sched = PulseSchedule()
+    base = MagneticOptions(mag_noise_T=6e-9, mag_calibration_rel_std=0.0, walk_weighting=True,
+                           gap_samples=True, baseline_post_s=0.05)
+    omega = np.radians([40.0, -25.0, 60.0])
+    early_nees, early_err, final_err = [], [], []
+    for seed in range(12):
+        rec = static_sensor_recording(Q, ROT, COILS, n_cycles=2, schedule=sched, mag_noise_T=6e-9,
+                                      gyr_noise_radps=0.011, omega_sensor_radps=omega,
+                                      rng=np.random.default_rng(seed))
+        plain = PulseDemodulator(base)
+        plain.arm(ScheduleArmed(60, sched))
+        early = PulseDemodulator(dataclasses.replace(base, early_pulses=True))
+        early.arm(ScheduleArmed(60, sched))
+        emitted: list = []
+        for k, i in enumerate(rec.index):
+            new = early.add_sample(i, rec.gyr_radps[k], rec.mag_norm[k])
+            for e in rec.events:
+                if e.end_index == i:
+                    new += early.add_pulse(e)
+            emitted += [(int(i), f) for f in new]
+        whole = [f for _, f in emitted if not f.flags & PulseFlags.PROVISIONAL]
+        ref = _stream(rec, plain)
+        assert len(whole) == len(ref) == 6
+        for a, b in zip(whole, ref, strict=True):  # the cycle's own fields, as without early pulses
+            np.testing.assert_array_equal(a.field_T, b.field_T)
+        provisional = [(i, f) for i, f in emitted if f.flags & PulseFlags.PROVISIONAL]
+        assert [(f.cycle, f.coil) for _, f in provisional] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+        for i, f in provisional:
+            ev = next(e for e in rec.events if e.cycle == f.cycle and e.coil == f.coil)
+            assert i == ev.start_index + sched.slot_samples - 1  # the sample before the next switch-on
+            assert f.ok
+            at = int(np.flatnonzero(rec.index == f.index)[0])
+            truth = _truth_sensor(Q, rec.R_source_sensor[at], f.coil)
+            d = f.field_T - truth
+            early_nees.append(float(d @ np.linalg.solve(f.cov_T2, d)) / 3.0)
+            early_err.append(float(np.linalg.norm(d)))
+            same = next(g for g in whole if g.cycle == f.cycle and g.coil == f.coil)
+            final_err.append(float(np.linalg.norm(same.field_T - truth)))
+    # measured: 11.4 against 11.3 nT RMS (each pulse's baseline comes mostly from the samples next to
+    # it under the walk weighting), NEES 0.73
+    assert np.sqrt(np.mean(np.square(early_err))) < 1.25 * np.sqrt(np.mean(np.square(final_err)))
+    assert 0.5 < np.mean(early_nees) < 1.6  # 48 draws of chi-square(3)/3
+    # no schedule, no early pulse (the next switch-on is not known)
+    rec = static_sensor_recording(Q, ROT, COILS, n_cycles=1)
+    out = _stream(rec, PulseDemodulator(dataclasses.replace(base, early_pulses=True)))
+    assert not any(f.flags & PulseFlags.PROVISIONAL for f in out)

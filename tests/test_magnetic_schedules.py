@@ -77,7 +77,7 @@ def test_a_simulated_recording_replays_with_the_default_method_under_either_sche
     """`tracker simulate [--schedule fast]` then `tracker replay`: a recording without the daemon's
     options is replayed with the default method and the simulated MTx's figures, so its poses are
     tracker eval's (it was the bare loosely coupled filter with the defaults' 50 nT: arm walking 292
-    mm RMS instead of 13.8), the fast one's short pulses demodulated with no setting by hand."""
+    mm RMS instead of 11.1), the fast one's short pulses demodulated with no setting by hand."""
     import json
 
     import numpy as np
@@ -98,7 +98,11 @@ def test_a_simulated_recording_replays_with_the_default_method_under_either_sche
         err = np.linalg.norm(np.array([p["position_m"] for p in poses])[keep] - true_m[ks[keep]], axis=1)
         rms[name] = float(np.sqrt(np.mean(err**2))) * 1e3
     capsys.readouterr()
-    evaluated = {name: run_scenario("arm_walking", 0, "paper", pipeline_options("tight-walk-tilt", "paper"),
+    from tracker.pipeline import DEFAULT_METHOD
+
+    evaluated = {name: run_scenario("arm_walking", 0, "paper", pipeline_options(DEFAULT_METHOD, "paper"),
                                     schedule=get_schedule(name))[0].position_rms_mm for name in rms}
     assert rms == pytest.approx(evaluated, rel=1e-9)
-    assert rms["fast"] < 0.85 * rms["paper"], rms  # measured 13.8 and 10.0 mm
+    # measured 11.1 and 9.4 mm (tight-early; tight-walk-tilt, which waits for the whole cycle: 13.8
+    # and 10.0): the early pulses take part of what the faster schedule gave
+    assert rms["fast"] < 0.9 * rms["paper"], rms

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from drivers.samples import BusSample
 from tracker.evaluation.table import pipeline_for_sim, records_of, run_scenario
+from tracker.magnetic.demodulation import PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
@@ -182,9 +183,9 @@ def test_gating_contains_metal_near_the_sensor():
     method) rejects the distorted cycles (counted, flagged) and, applying them down-weighted (soft
     gating), stays closer to the truth than the ungated filter and than one that lets them move the
     velocity (seeds 0 and 1), and (seed 5, where the arm comes closest) than one that drops them and
-    drifts meanwhile. Measured: seeds 0, 1 34.2, 28.0 mm against 41.5, 35.4 ungated and 33.5, 32.4
-    with the velocity free; seed 5 30.0 against 67.9 dropped (44.3 against 105 while the cycles
-    with an unstable baseline were dropped: gate_unstable_baselines)."""
+    drifts meanwhile. Measured (tight-early): seeds 0, 1 23.9, 20.0 mm against 28.9, 24.7 ungated and
+    23.3, 23.2 with the velocity free; seed 5 21.2 against 63.8 dropped (tight-walk-tilt: 34.2, 28.0
+    against 41.5, 35.4 and 33.5, 32.4; seed 5 30.0 against 67.9)."""
     o = options_for_profile(method_options(DEFAULT_METHOD), "paper")
 
     def rms(seeds, **changes) -> float:
@@ -229,6 +230,10 @@ def test_cycles_with_an_unstable_baseline_go_to_the_gate():
     for off in (replace(o, gate=False), replace(o, gate_unstable_baselines=False)):
         assert [f.coil for f in Pipeline(1, {2: "arm"}, off)._tight_usable(fields)] == [2]
 
+    # without early pulses: with them (tight-early) a dropped cycle's first two pulses, demodulated
+    # over their shorter windows and not called unstable, still reach the filter (seed 5: 20.8 mm
+    # dropped, 27.9 gated), so dropping is no longer what this option guards against
+    o = options_for_profile(method_options("tight-walk-tilt"), "paper")
     ball = with_ball_radius(load_scenario("arm_abduction_metal"), 0.0425)
     gated = run_scenario(ball, 5, "paper", o)[0].position_rms_mm
     dropped = run_scenario(ball, 5, "paper", replace(o, gate_unstable_baselines=False))[0].position_rms_mm
@@ -408,6 +413,82 @@ def test_periodic_xi_is_applied_alike_live_and_in_the_re_propagation(sim):
         assert np.array_equal(filt.covariance, seg.filter.covariance)
         checked += 1
     assert checked >= 5
+
+
+def test_early_pulses_reach_the_poses_sooner_and_leave_the_cycles_own_application_as_it_was(sim):
+    """PipelineOptions.early_pulses (tight-early = tight-walk-tilt + early pulses): each pulse but the
+    cycle's last goes into the live filter as soon as it is known. The cycle's own application starts
+    from a log the early pulses left alone and replaces the live filter, so, fed in lockstep with
+    tight-walk-tilt, the two give the same poses bit for bit on every sample whose live filter holds
+    no early pulse (the cycle committed, the next one's first pulse not yet known), and differ only
+    while one does."""
+    late, early = _pipeline(sim, "tight-walk-tilt"), _pipeline(sim, "tight-early")
+    assert early.options.early_pulses and not late.options.early_pulses
+    decoder = InputDecoder()
+    same = differ = 0
+    for ch, t, data in records_of(sim):
+        for item in decoder.feed(ch, data, t):
+            a, b = late.feed(item), early.feed(item)
+            if not (a and b):
+                assert len(a) == len(b)
+                continue
+            seg_l, seg_e = late._segments[0], early._segments[0]
+            equal = (np.array_equal(a[0].position_m, b[0].position_m)
+                     and np.array_equal(a[0].quat_global_sensor, b[0].quat_global_sensor)
+                     and np.array_equal(a[0].covariance, b[0].covariance))
+            if seg_e.early_in_live == 0 and seg_e.last_update_index == seg_l.last_update_index:
+                assert equal, a[0].index
+                same += 1
+            else:
+                differ += not equal
+    stats = early.segment_stats()[sim.imu_names[1]]
+    assert stats.early_applied >= 1.8 * stats.fixes  # two of each cycle's three pulses
+    assert same > 0.5 * len(sim.index) and differ > 0.25 * len(sim.index)  # measured 61 % and 34 %
+    # and sooner is better (10 runs per Table I row in the README: 20-30 % lower position RMS)
+    (r_late,) = run_scenario("arm_abduction", 5, "paper", late.options)
+    (r_early,) = run_scenario("arm_abduction", 5, "paper", early.options)
+    assert r_early.position_rms_mm < 0.9 * r_late.position_rms_mm  # measured 15.4 against 20.1 mm
+
+
+def test_an_early_pulse_that_fails_its_gate_is_applied_down_weighted_or_not_at_all(sim):
+    """An early pulse is gated on its own (99 %, NIS / gate_nis_scale). One that fails goes in as a
+    failed cycle does with soft gating (its noise scaled by how far it failed, its velocity held),
+    and not at all without; an accepted one goes in at its own weight. (Near a 5 cm ball, 10 runs:
+    dropped 33.0 mm, ungated 28.6, down-weighted 28.3.)"""
+    p = _pipeline(sim, "tight-early")
+    seen = []
+    apply_early = p._apply_early
+
+    def spy(seg, fields):
+        seen.append(fields)
+        return apply_early(seg, fields)
+
+    p._apply_early = spy
+    decoder = InputDecoder()
+    for ch, t, data in records_of(sim):
+        for item in decoder.feed(ch, data, t):
+            p.feed(item)
+        if len(seen) >= 20 and p._job is None:
+            break
+    seg = p._segments[0]
+    good = seen[-1][0]
+    assert good.flags & PulseFlags.PROVISIONAL and good.ok
+    bent = replace(good, field_T=1.3 * good.field_T)  # 30 % off: metal, not noise
+
+    def moved(options, field):
+        p.options, p._pending_fixes = options, type(p._pending_fixes)()
+        before, stats = seg.filter, copy.copy(seg.stats)
+        for _ in p._apply_early(seg, [field]):
+            pass
+        after, seg.filter, seg.stats = seg.filter, before, stats
+        return None if after is before else float(np.linalg.norm(after.position_m - before.position_m))
+
+    o = p.options
+    full = moved(replace(o, gate=False), bent)
+    soft = moved(o, bent)
+    assert full is not None and soft is not None and 0 < soft < 0.5 * full
+    assert moved(replace(o, soft_gate=False), bent) is None
+    assert moved(o, good) is not None
 
 
 def test_xi_tilt_at_ten_hertz_cuts_the_causal_error_of_a_walking_arm():

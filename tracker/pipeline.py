@@ -67,6 +67,7 @@ _SENSOR_LOST = PoseFlags.SENSOR_LOST.value
 _SOURCE_LOST = PoseFlags.SOURCE_LOST.value
 _PREDICTION_ONLY = PoseFlags.PREDICTION_ONLY.value
 _BASELINE_UNSTABLE = PulseFlags.BASELINE_UNSTABLE
+_PROVISIONAL = PulseFlags.PROVISIONAL
 _UNUSABLE_BUT_BASELINE = UNUSABLE_PULSE & ~PulseFlags.BASELINE_UNSTABLE
 
 FixTime = Literal["end", "middle"]
@@ -132,6 +133,12 @@ class PipelineOptions:
     # mm, a 4.25 cm ball 34.9 -> 28.9, a 4.5 cm ball 34.5 -> 31.1 (ungated 33.5, 36.8, 40.7; the
     # clean abduction 16.9).
     gate_unstable_baselines: bool = True
+    # Tight coupling: apply each pulse but a cycle's last one as soon as it is known, from the cycle so
+    # far (MagneticOptions.early_pulses), to the live filter only: the cycle's own pulses, demodulated
+    # whole, replace them when it ends (re-propagated from the log, which the early ones leave as it
+    # was). Why: the cycle's first pulse was applied 0.28 s after its middle (the third's post-pulse
+    # baseline, then the work), and the causal error grows fastest at the end of the prediction.
+    early_pulses: bool = False
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -321,8 +328,21 @@ METHODS: dict[str, dict] = {
                             xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                             xi_every_max_bias_sigma_radps=math.radians(0.3),
                             magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
+    # "tight-walk-tilt" with each pulse but the cycle's last one applied as soon as it is known, from
+    # the cycle so far, to the live filter only (PipelineOptions.early_pulses); the cycle's own
+    # pulses, demodulated whole, replace them when it ends. The first pulse's field reached the
+    # poses 33 samples (0.28 s) after its middle, now 8. 10 runs per Table I row against
+    # "tight-walk-tilt" (2026-12-24): position RMS 10-29 % lower on every row (abduction 16.9 -> 13.0
+    # mm, arm walking 14.8 -> 11.4, T1 walking 21.2 -> 16.8, thigh 20.6 -> 15.8, bench 37.2 -> 33.3,
+    # near metal 27.3 -> 19.4), orientation equal or lower on every row.
+    "tight-early": dict(coupling="tight", gate=True, xi_update=True,
+                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
+                        xi_wait_for_bias=True,
+                        xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
+                        xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
+                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
-DEFAULT_METHOD = "tight-walk-tilt"
+DEFAULT_METHOD = "tight-early"
 
 
 @dataclass(slots=True)
@@ -350,6 +370,9 @@ class SegmentStats:
     updates_accepted: int = 0
     updates_rejected: int = 0
     late_fixes: int = 0  # referred to a sample older than history_s: dropped
+    early_applied: int = 0  # early pulses (PipelineOptions.early_pulses) in the live filter
+    early_rejected: int = 0  # ... that failed their own gate
+    early_skipped: int = 0  # ... not applied: a whole cycle waiting, or their sample not logged
     filter_errors: int = 0
     reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
     starts_held: int = 0  # cycles not used to (re)start while a VQF settled (hold_start_while_settling)
@@ -369,7 +392,8 @@ class _Segment:
         self.orientation = OrientationEstimator(opts.rate_hz, rest_thresholds_from_noise(
             opts, opts.filter.acc_noise_density))
         self.bias_learned = False  # its VQF's gyro-bias sigma has been within the limit (_Logged)
-        self.demod = PulseDemodulator(opts.magnetic)
+        early = opts.early_pulses and opts.coupling == "tight"
+        self.demod = PulseDemodulator(replace(opts.magnetic, early_pulses=early))
         self.filter: FusionFilter | None = None
         # Trimmed by hand to log_max, and not while a fix of this segment is in progress: the fix
         # holds positions in it (a deque with maxlen would shift them under it).
@@ -380,6 +404,7 @@ class _Segment:
         self.owed_demod: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (index, w_corr, mag)
         self.last_index: int | None = None
         self.last_update_index: int | None = None
+        self.early_in_live = 0  # early pulses in the live filter since its last commit (early_pulses)
         self.last_nis = float("nan")
         # sticky quality flags until the next cycle: PoseFlags as a plain int (IntFlag arithmetic
         # costs ~1 us per operation, several per segment and sample)
@@ -714,6 +739,10 @@ class Pipeline:
         of each piece of work done, and run_deferred resumes it at the next sample when its budget is
         spent. While it waits, the segment's live filter goes on predicting; the correction reaches
         the poses when the re-propagated filter replaces it (_commit)."""
+        if fields and all(f.flags & _PROVISIONAL for f in fields):
+            if seg.filter is not None:
+                yield from self._apply_early(seg, fields)
+            return
         if seg.filter is None:
             if self.options.hold_start_while_settling and (
                     self._source_orientation.settling or seg.orientation.settling):
@@ -862,7 +891,9 @@ class Pipeline:
             seg.flags |= PoseFlags.MAGNETIC_MISSING.value
             return
         seg.flags &= ~PoseFlags.MAGNETIC_MISSING.value
-        i0 = self._position(seg, usable[0].index)
+        # with early pulses, from the cycle's first pulse even if it is not usable: the log's filter
+        # there holds none of the cycle's early pulses (those after it may)
+        i0 = self._position(seg, min(f.index for f in fields) if o.early_pulses else usable[0].index)
         if i0 is None or seg.log[i0].snapshot is None:
             seg.stats.late_fixes += 1
             return
@@ -916,6 +947,10 @@ class Pipeline:
             # start again from this cycle's own 6-DOF fix, on the segment's hemisphere.
             yield from self._apply_loose(seg, fields, initialise=True, restart=True)
             return
+        if not applied and seg.early_in_live:
+            # the cycle failed its gate and is not applied: nor are its early pulses (the live filter
+            # again the log's, which never held them, carried to now)
+            yield from self._commit(seg, i0, copy.copy(log[i0].snapshot), {})
         if applied:
             seg.stats.fixes += 1
             if self.capture is not None:
@@ -926,6 +961,55 @@ class Pipeline:
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)
+
+    def _apply_early(self, seg: _Segment, fields: list[PulseField]) -> Iterator[int]:
+        """Early pulses (PipelineOptions.early_pulses) into the live filter: each from the log's
+        filter at its sample (which holds the cycle's earlier early pulses, not this one), gated
+        alone (99 %), then carried to now. The log's snapshots are left as they were, so the cycle's
+        own application starts from a filter without them and replaces the live one when it
+        commits. Skipped while a whole cycle of the segment waits to be applied: carried from an
+        older snapshot, it would undo that cycle's correction."""
+        o = self.options
+        if any(s is seg and not all(f.flags & _PROVISIONAL for f in g) for s, g in self._pending_fixes):
+            seg.stats.early_skipped += len(fields)
+            return
+        log = seg.log
+        gate = chi2_gate(3) * o.gate_nis_scale if o.gate else None
+        for f in sorted(self._tight_usable(fields), key=lambda f: f.index):
+            j = self._position(seg, f.index)
+            if j is None or log[j].snapshot is None:
+                seg.stats.early_skipped += 1
+                continue
+            filt = copy.copy(log[j].snapshot)
+            try:
+                result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
+                                     pulse_current_a(f, o.magnetic), self.tight_options(filt),
+                                     gate_chi2=gate)
+                yield PULSE_UPDATE_UNITS
+                if not result.accepted:
+                    # as a rejected cycle is (soft_gate): applied, its noise scaled by how far it
+                    # failed, its velocity held (a 5 cm ball, 10 runs: 33.0 -> 28.3 mm; dropped, the
+                    # ungated filter did better: 28.6)
+                    seg.stats.early_rejected += 1
+                    if not o.soft_gate:
+                        continue
+                    filt = copy.copy(log[j].snapshot)
+                    hold = o.soft_gate_hold_velocity and (
+                        _velocity_std_mps(filt) <= o.soft_gate_hold_max_velocity_std_mps)
+                    apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
+                                pulse_current_a(f, o.magnetic), self.tight_options(filt),
+                                noise_scale=(result.nis / gate) ** o.soft_gate_power, hold_velocity=hold)
+                    yield PULSE_UPDATE_UNITS
+                i, scratch = j, {}
+                while i < len(log) - 1:
+                    i = yield from self._advance(seg, filt, i, len(log) - 1, scratch)
+            except FilterInputError:
+                seg.stats.filter_errors += 1
+                continue
+            seg.filter = filt
+            seg.last_update_index = log[j].index
+            seg.early_in_live += 1
+            seg.stats.early_applied += 1
 
     def _tight_usable(self, fields: list[PulseField]) -> list[PulseField]:
         """The pulses a tight update may use: the usable ones and, with the gate on and
@@ -1121,6 +1205,7 @@ class Pipeline:
         for k, snap in later.items():
             log[k].snapshot = snap
         seg.filter = filt
+        seg.early_in_live = 0
         if update_index is not None:
             seg.last_update_index = update_index
 

@@ -32,7 +32,7 @@ Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntFlag
 
 import numpy as np
@@ -54,6 +54,7 @@ class PulseFlags(IntFlag):
     BASELINE_ONE_SIDED = 64  # baseline from one side only (no drift term); informational
     EVENT_MISSING = 128  # the schedule says the coil fired but no PulseEvent came; modelled, not used
     COIL_SILENT = 256  # the board reported the pulse, but its field is far below the predicted one
+    PROVISIONAL = 512  # an early estimate from the cycle so far (MagneticOptions.early_pulses); informational
 
 
 UNUSABLE_PULSE = (
@@ -543,6 +544,7 @@ class PulseDemodulator:
         self._failed_coils: set[int] = set()
         self._armed: ScheduleArmed | None = None
         self._done_cycles: set[int] = set()
+        self._early_done: dict[int, set[int]] = {}  # cycle -> slots given out early
         self.last_index: int | None = None
 
     # ---- inputs --------------------------------------------------------------------------------------
@@ -577,7 +579,7 @@ class PulseDemodulator:
         last = self.last_index
         self.last_index = int(index)
         try:
-            return any(self._ready(cycle) for cycle in self._pending)
+            return any(self._ready(cycle) or self._early_slots(cycle) for cycle in self._pending)
         finally:
             self.last_index = last
 
@@ -637,12 +639,77 @@ class PulseDemodulator:
         for cycle in sorted(self._pending):
             if self._ready(cycle):
                 out += self._demodulate(cycle)
+            else:
+                for slot in self._early_slots(cycle):
+                    out += self._demodulate_early(cycle, slot)
         self._trim()
         return out
+
+    def _early_slots(self, cycle: int) -> list[int]:
+        """The slots of a pending cycle whose early estimate is due (MagneticOptions.early_pulses):
+        their event came, and the samples up to the next pulse's switch-on have arrived. The last
+        slot has none: its post-pulse baseline completes the cycle itself."""
+        armed = self._armed
+        if not self.options.early_pulses or armed is None or self.last_index is None:
+            return []
+        sched = armed.schedule
+        done = self._early_done.get(cycle, ())
+        out = []
+        for p in self._pending[cycle]:
+            k = p.slot
+            if k in done or not 0 <= k < len(sched.order) - 1 or p.current_a <= 0:
+                continue
+            if self.last_index >= sched.pulse_start(armed.start_index, cycle, k + 1) - 1:
+                out.append(k)
+        return sorted(set(out))
+
+    def _demodulate_early(self, cycle: int, slot: int) -> list[PulseField]:
+        """Pulse ``slot`` of a cycle not yet complete, from the cycle so far: the baseline before its
+        first pulse, its pulses up to this one, and the pulse-off samples after it up to the next
+        switch-on as the post-pulse baseline (flagged PROVISIONAL). Why: the whole cycle is known
+        only after its last pulse; a filter that waits for it predicts up to 0.3 s longer on the
+        inertial sensors alone. The cycle's own demodulation follows as before."""
+        self._early_done.setdefault(cycle, set()).add(slot)
+        armed = self._armed
+        sched = armed.schedule
+        by_slot: dict[int, PulseEvent] = {}
+        for p in self._pending[cycle]:
+            if p.slot <= slot:
+                by_slot[p.slot] = p
+        events = [by_slot[s] for s in sorted(by_slot)]
+        missing = [p for p in self._expected_missing(cycle, events) if p.slot <= slot]
+        fields = self._fit(events, missing, sched.pulse_start(armed.start_index, cycle, slot + 1) - 1)
+        coil = by_slot[slot].coil
+        out = []
+        for f in fields:
+            if f.coil != coil:
+                continue
+            flags = f.flags | PulseFlags.PROVISIONAL
+            if f.coil in self._failed_coils:
+                flags |= PulseFlags.COIL_FAILED
+            out.append(replace(f, flags=flags))
+        return out
+
+    def _fit(self, events: list[PulseEvent], missing: list[PulseEvent], hi: float) -> list[PulseField]:
+        """demodulate_cycle on the buffered samples from the baseline before the first pulse to
+        sample index ``hi``."""
+        o = self.options
+        lo = min(p.start_index for p in events + missing) - o.baseline_pre_s * o.rate_hz - 1
+        idx = np.asarray(self._idx, dtype=np.int64)
+        sel = (idx >= lo) & (idx <= hi)
+        return demodulate_cycle(
+            idx[sel],
+            np.asarray(self._gyr, dtype=float).reshape(-1, 3)[sel],
+            np.asarray(self._mag, dtype=float).reshape(-1, 3)[sel],
+            events,
+            o,
+            missing,
+        )
 
     def _demodulate(self, cycle: int) -> list[PulseField]:
         events = self._pending.pop(cycle)
         self._window_end.pop(cycle, None)
+        self._early_done.pop(cycle, None)
         self._done_cycles.add(cycle)
         if len(self._done_cycles) > 64:
             self._done_cycles = set(sorted(self._done_cycles)[-32:])
@@ -653,18 +720,8 @@ class PulseDemodulator:
         events = [by_slot[s] for s in sorted(by_slot)]
         missing = self._expected_missing(cycle, events)
         o = self.options
-        lo = min(p.start_index for p in events + missing) - o.baseline_pre_s * o.rate_hz - 1
         hi = self._last_off_s(events + missing) * o.rate_hz + (o.decay_s + o.baseline_post_s) * o.rate_hz + 1
-        idx = np.asarray(self._idx, dtype=np.int64)
-        sel = (idx >= lo) & (idx <= hi)
-        fields = demodulate_cycle(
-            idx[sel],
-            np.asarray(self._gyr, dtype=float).reshape(-1, 3)[sel],
-            np.asarray(self._mag, dtype=float).reshape(-1, 3)[sel],
-            events,
-            o,
-            missing,
-        )
+        fields = self._fit(events, missing, hi)
         out = []
         for f in fields:
             if f.coil in self._failed_coils and not (f.flags & PulseFlags.COIL_FAILED):

@@ -81,6 +81,12 @@ class MagneticOptions:
     spreads the walk of the whole window over every pulse (arm abduction, paper profile: pulse
     errors 10 nT per axis against a 3 nT noise floor, two thirds of it this walk); the covariance
     of the fields is the fit's own (the Brownian-bridge term is then not added)."""
+    early_pulses: bool = False
+    """Give out each pulse but a cycle's last one early as well, flagged PROVISIONAL: demodulated from
+    the cycle so far as soon as the samples up to the next pulse's switch-on have come (the gap
+    after it as its post-pulse baseline; needs the armed schedule). The cycle's own demodulation
+    follows unchanged. For a tightly coupled filter, which can apply a pulse as soon as it is known
+    (PipelineOptions.early_pulses)."""
     baseline_max_change_T: float = 1.0e-6
     """Baseline drift across the cycle larger than this -> baseline unstable (T)."""
     baseline_max_rms_sigma: float = 5.0
