@@ -51,16 +51,25 @@ POSE_KEYS = {
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("e2e")
+    return _run_daemon(tmp_path_factory.mktemp("e2e"), "", N_POSE_SAMPLES)
+
+
+@pytest.fixture(scope="module")
+def smoothed_run(tmp_path_factory):
+    # ~5 s of streaming: the smoothed stream starts ~0.9 s behind the causal one
+    return _run_daemon(tmp_path_factory.mktemp("e2e-smoothed"), "[tracking]\nsmoothed_lag_s = 0.3\n", 1800)
+
+
+def _run_daemon(tmp, extra_config: str, n_pose_samples: int) -> dict:
     port_d, port_s = free_port(), free_port()
     cfg_file = tmp / "test.toml"
     # everything else is the embedded default (simulated devices); zenoh on free ports only
     cfg_file.write_text(
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port_d}"]\nconnect = ["tcp/127.0.0.1:{port_s}"]\n'
-        '[logging]\nformat = "json"\n'
+        '[logging]\nformat = "json"\n' + extra_config
     )
     out = tmp / "sub.json"
-    sub = start_subscriber(f"tcp/127.0.0.1:{port_s}", out, N_POSE_SAMPLES, 40.0)
+    sub = start_subscriber(f"tcp/127.0.0.1:{port_s}", out, n_pose_samples, 40.0)
     rec_dir = tmp / "rec"
     daemon = subprocess.Popen(
         [sys.executable, "-m", "tracker", "run", "--config", str(cfg_file), "--record", str(rec_dir)],
@@ -224,3 +233,36 @@ def test_replay_of_the_recording_gives_the_received_poses_bit_for_bit(run):
     meta = reader.metadata
     assert json.loads(meta["dids"]) == [0x00300100, 0x00300101] and meta["time_base"] == "host_monotonic"
     assert "devices" in reader.metadata_records and "config.toml" in reader.attachments
+
+
+def test_the_smoothed_stream_is_the_recordings_smoothing_bit_for_bit(smoothed_run):
+    """[tracking] smoothed_lag_s: the daemon also publishes <segment>/pose/smoothed, the RTS smoother
+    run live (tracker.smoothing.SmoothedRun with its live window and horizon): each pose flagged
+    SMOOTHED, about lag + 0.6 s behind the causal poses, and the same bytes as smoothing the
+    daemon's recording offline with those settings."""
+    from tracker.pose import PoseFlags
+    from tracker.replay import INPUT_CHANNELS, pipeline_inputs
+    from tracker.smoothing import LIVE_HORIZON_S, LIVE_WINDOW_S, SmoothedRun
+
+    run = smoothed_run
+    assert run["rc"] == 0
+    smoothed = [(k, t, d, p) for k, t, d, _, p in _poses(run, "upper_arm") if k.endswith("/pose/smoothed")]
+    causal = {d["index"]: t for k, t, d, _, _ in _poses(run, "upper_arm") if k.endswith("/upper_arm/pose")}
+    assert len(smoothed) > 200
+    assert all(d["flags"] & int(PoseFlags.SMOOTHED) for _, _, d, _ in smoothed)
+    # arrival behind the causal pose of the same sample: horizon + lag (+ a chunk)
+    late_s = [(t - causal[d["index"]]) / 1e9 for _, t, d, _ in smoothed if d["index"] in causal]
+    assert late_s and 0.7 < float(np.median(late_s)) < 1.5, np.median(late_s)
+    [path] = run["recordings"]
+    cfg = run["cfg"]
+    rig = SimRig(cfg)
+    options = pipeline_options(
+        cfg, source_imu_offset_m=tuple(rig.scenario.source.imu_offset_m), hemisphere=rig.hemisphere()
+    )
+    offline = SmoothedRun(build_pipeline(cfg, options), window_s=LIVE_WINDOW_S,
+                          lag_s=cfg.tracking.smoothed_lag_s, horizon_s=LIVE_HORIZON_S)
+    reader = RecordingReader(path)
+    by_index = {p.index: p for p in offline.run(pipeline_inputs(reader.messages(*INPUT_CHANNELS)))
+                if p.segment == "upper_arm"}
+    for _, _, d, payload in smoothed:
+        assert encode_pose_json(by_index[d["index"]]) == payload.encode()

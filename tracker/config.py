@@ -421,12 +421,20 @@ class TrackingConfig:
     method: str = "tight-early"  # a name of tracker.pipeline.METHODS (paper, loose-plus, tight, ...)
     # the source MTx's position from the coil centre, in the coil (source) frame, m
     source_imu_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.07)
+    # Also publish a smoothed pose stream (<segment>/pose/smoothed): the RTS smoother run live, each
+    # pose this many seconds of future seen (plus tracker.smoothing's 0.5 s horizon and 0.1 s
+    # chunks: about lag + 0.6 s behind the causal poses). About half the causal position error at
+    # 0.3 s (README), at about twice the pipeline's CPU per segment. Absent: off.
+    smoothed_lag_s: float | None = None
 
     def validate(self) -> None:
         from tracker.pipeline import METHODS
 
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}: choose one of {', '.join(METHODS)}")
+        lag = self.smoothed_lag_s
+        if lag is not None and not (isinstance(lag, (int, float)) and 0 <= lag <= 10):
+            raise ValueError(f"smoothed_lag_s must lie in [0, 10] s, got {lag!r}")
 
 
 try:  # the fusion and magnetic engineers' option dataclasses, when they are in the tree

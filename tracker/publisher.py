@@ -4,6 +4,8 @@ Keys (``P`` = prefix, ``S`` = subject, both from the [zenoh] configuration):
 
 - ``P/S/<segment>/pose``: one payload per pose (JSON, or CDR when payload = "cdr"); with payload =
   "both", JSON there and CDR on ``P/S/<segment>/pose/cdr``. ``P/S/source/pose``: the source's pose.
+- ``P/S/<segment>/pose/smoothed`` (and ``.../smoothed/cdr`` likewise): the smoothed stream, when the
+  service runs one ([tracking] smoothed_lag_s): poses flagged SMOOTHED, some time behind.
 - ``P/S/status``: the status JSON, published at 1 Hz by the service, and answered by a queryable.
 - ``P/S/config``: queryable answering the running configuration (JSON).
 - liveliness tokens ``P/S/alive`` (the daemon) and ``P/S/devices/<device>`` (each device that streams).
@@ -32,7 +34,7 @@ from tracker.payloads import (
     encode_pose_json,
     encode_status,
 )
-from tracker.pose import Pose
+from tracker.pose import Pose, PoseFlags
 
 SOURCE_SEGMENT = "source"
 
@@ -67,6 +69,7 @@ class PublisherStats:
     poses: dict[str, int] = field(default_factory=dict)  # per segment
     bytes: int = 0
     status: int = 0
+    smoothed: int = 0  # smoothed poses, all segments
     queries: int = 0
     errors: int = 0
     last_error: str = ""
@@ -88,6 +91,7 @@ class ZenohPublisher:
         *,
         config_json: dict | None = None,
         session: zenoh.Session | None = None,
+        smoothed: bool = False,
     ):
         self.cfg = cfg
         self.base = f"{cfg.prefix}/{cfg.subject}"
@@ -99,6 +103,9 @@ class ZenohPublisher:
         self._cdr_on = cfg.payload in ("cdr", "both")
         self._pub_json: dict[str, zenoh.Publisher] = {}
         self._pub_cdr: dict[str, zenoh.Publisher] = {}
+        # the smoothed stream's, keyed by segment (the source has none)
+        self._pub_json_smoothed: dict[str, zenoh.Publisher] = {}
+        self._pub_cdr_smoothed: dict[str, zenoh.Publisher] = {}
         self._devices: dict[str, zenoh.LivelinessToken] = {}
         self._closed = False
         self._lock = threading.Lock()  # guards the closed flag against a concurrent close()
@@ -115,6 +122,14 @@ class ZenohPublisher:
                 if self._cdr_on:
                     ckey = key + "/cdr" if self._json else key
                     self._pub_cdr[seg] = s.declare_publisher(ckey, encoding=zenoh.Encoding(ENCODING_CDR))
+                if smoothed and seg != SOURCE_SEGMENT:
+                    skey = key + "/smoothed"
+                    if self._json:
+                        self._pub_json_smoothed[seg] = s.declare_publisher(
+                            skey, encoding=zenoh.Encoding(ENCODING_JSON))
+                    if self._cdr_on:
+                        self._pub_cdr_smoothed[seg] = s.declare_publisher(
+                            skey + "/cdr" if self._json else skey, encoding=zenoh.Encoding(ENCODING_CDR))
             self._pub_status = s.declare_publisher(self.status_key, encoding=zenoh.Encoding(ENCODING_JSON))
             self._q_status = s.declare_queryable(self.status_key, self._answer_status, complete=True)
             self._q_config = s.declare_queryable(self.config_key, self._answer_config, complete=True)
@@ -159,23 +174,31 @@ class ZenohPublisher:
             raise ValueError(
                 f"publish_pose: segment {seg!r} was not declared ({', '.join(self.stats.poses)})"
             )
+        smoothed = bool(pose.flags & PoseFlags.SMOOTHED)
+        pub_json, pub_cdr = ((self._pub_json_smoothed, self._pub_cdr_smoothed) if smoothed
+                             else (self._pub_json, self._pub_cdr))
+        if smoothed and seg not in (pub_json if self._json else pub_cdr):
+            raise ValueError(f"publish_pose: no smoothed stream was declared for segment {seg!r}")
         if self._closed:
             return False
         try:
             n = 0
             if self._json:
                 data = encode_pose_json(pose)
-                self._pub_json[seg].put(data)
+                pub_json[seg].put(data)
                 n += len(data)
             if self._cdr_on:
                 data = self._cdr.encode(pose)
-                self._pub_cdr[seg].put(data)
+                pub_cdr[seg].put(data)
                 n += len(data)
         except Exception as exc:  # zenoh.ZError (session closing) or an unencodable pose
             self.stats.errors += 1
             self.stats.last_error = f"{seg}: {exc}"
             return False
-        self.stats.poses[seg] += 1
+        if smoothed:
+            self.stats.smoothed += 1
+        else:
+            self.stats.poses[seg] += 1
         self.stats.bytes += n
         return True
 
@@ -237,7 +260,8 @@ class ZenohPublisher:
                     obj.undeclare()
                 except zenoh.ZError:
                     pass
-        for pub in [*self._pub_json.values(), *self._pub_cdr.values()]:
+        for pub in [*self._pub_json.values(), *self._pub_cdr.values(), *self._pub_json_smoothed.values(),
+                    *self._pub_cdr_smoothed.values()]:
             try:
                 pub.undeclare()
             except zenoh.ZError:

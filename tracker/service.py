@@ -227,6 +227,7 @@ class Service:
         self.rig = None
         self.publisher = None
         self.pipeline: Pipeline | None = None
+        self.smoother = None  # tracker.smoothing.SmoothedRun of the smoothed stream, when configured
         self.decoder = InputDecoder()
         self.recorder: rec.LiveRecorder | None = None
         self._recording_note: str | None = None
@@ -305,7 +306,21 @@ class Service:
                 self._pipeline_error(exc, type(item).__name__)
         if pipeline is not None:
             self._run_deferred(pipeline)
+            if self.smoother is not None:
+                self._publish_smoothed()
         self._watchdog()
+
+    def _publish_smoothed(self) -> None:
+        """The smoothed poses that became final with this chunk (after the causal ones and the
+        deferred work: they wait a horizon anyway)."""
+        try:
+            poses = self.smoother.ready()
+        except Exception as exc:
+            self._pipeline_error(exc, "smoothing")
+            return
+        if self.publisher is not None:
+            for pose in poses:
+                self.publisher.publish_pose(pose)
 
     def _run_deferred(self, pipeline: Pipeline) -> None:
         """The chunk's poses are out: do the work they did not wait for (demodulation, fixes)."""
@@ -477,10 +492,16 @@ class Service:
         self.options = pipeline_options(cfg, **self._sim_hints)
         if self.track:
             self.pipeline = build_pipeline(cfg, self.options)
+            if cfg.tracking.smoothed_lag_s is not None:
+                from tracker.smoothing import LIVE_HORIZON_S, LIVE_WINDOW_S, SmoothedRun
+
+                self.smoother = SmoothedRun(self.pipeline, window_s=LIVE_WINDOW_S,
+                                            lag_s=cfg.tracking.smoothed_lag_s, horizon_s=LIVE_HORIZON_S)
             from tracker.publisher import PublisherError, ZenohPublisher
 
             try:
-                self.publisher = ZenohPublisher(cfg.zenoh, cfg.segment_names, config_json=config_to_dict(cfg))
+                self.publisher = ZenohPublisher(cfg.zenoh, cfg.segment_names, config_json=config_to_dict(cfg),
+                                                smoothed=self.smoother is not None)
             except PublisherError as exc:
                 raise ServiceError(str(exc), EX_UNAVAILABLE) from None
             self.log.info(

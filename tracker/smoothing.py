@@ -29,6 +29,13 @@ from tracker.so3 import quat_from_matrix
 
 WINDOW_S = 2.0  # smoother chunk (s)
 LAG_S = 6.0  # future each smoothed step sees at least (s): the bias states remember for seconds
+# The daemon's smoothed stream ([tracking] smoothed_lag_s): short chunks, and pass 2 half a second
+# behind pass 1, not history_s: a measurement is captured at most ~0.4 s after its sample (a
+# cycle's first pulse, 33 samples, plus the work's slicing), and one that comes later is applied
+# at the next step. Measured (tight-early, lag 0.3 s, 5 runs of four Table I rows): a horizon of
+# 0.5 s gives the 1.5 s horizon's figures to 0.1 mm; 0.25 s cost the walking arm 1 mm.
+LIVE_WINDOW_S = 0.1
+LIVE_HORIZON_S = 0.5
 
 
 @dataclass
@@ -59,11 +66,14 @@ class _Segment:
 class SmoothedRun:
     """Feed pipeline inputs; get smoothed poses (in time order per segment) as they become final."""
 
-    def __init__(self, pipeline: Pipeline, window_s: float = WINDOW_S, lag_s: float = LAG_S) -> None:
+    def __init__(self, pipeline: Pipeline, window_s: float = WINDOW_S, lag_s: float = LAG_S,
+                 horizon_s: float | None = None) -> None:
         self.pipeline = pipeline
         o = pipeline.options
         self.rate_hz = o.rate_hz
-        self.horizon = int(o.history_s * o.rate_hz) + 2
+        if horizon_s is not None and not horizon_s >= 0:
+            raise ValueError(f"smoothing: horizon_s must be >= 0, got {horizon_s!r}")
+        self.horizon = int((o.history_s if horizon_s is None else horizon_s) * o.rate_hz) + 2
         self.window = max(1, int(window_s * o.rate_hz))
         self.lag = max(0, int(lag_s * o.rate_hz))
         self.filter_options = replace(o.filter, store_history=True, history_max_steps=10**9)
@@ -84,6 +94,12 @@ class SmoothedRun:
 
     def feed(self, item) -> list[Pose]:
         self.pipeline.feed(item)
+        return self.ready()
+
+    def ready(self) -> list[Pose]:
+        """The smoothed poses that became final since the last call: pass 2 up to ``horizon``
+        samples behind the pipeline's last sample. For a caller that feeds the pipeline itself and
+        publishes its causal poses first (the daemon's smoothed stream)."""
         last = self.pipeline.last_index
         if last is None:
             return []

@@ -62,7 +62,7 @@ def subscriber_main(argv: list[str]) -> int:
     def on_sample(sample) -> None:
         t = time.monotonic_ns()
         key = str(sample.key_expr)
-        if key.endswith("/pose") or key.endswith("/pose/cdr"):
+        if key.endswith(("/pose", "/pose/cdr", "/pose/smoothed")):
             poses.append((key, t, sample.payload.to_bytes().decode("utf-8", "replace"), str(sample.encoding)))
         elif key.endswith("/status"):
             statuses.append((t, sample.payload.to_bytes().decode()))
@@ -267,7 +267,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     lat, read = [], []
     by_segment: dict[str, list[float]] = {}
     for key, t_ns, payload, _enc in r["data"]["poses"]:
-        if "/source/" in key or not r["t0"] <= t_ns <= r["t1"]:
+        if "/source/" in key or key.endswith("/smoothed") or not r["t0"] <= t_ns <= r["t1"]:
             continue
         d = json.loads(payload)
         if d["index"] in write_ns:

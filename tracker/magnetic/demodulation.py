@@ -247,8 +247,8 @@ def _walk_weighted_fit(idx, ref_pos, use, x, y, b_vec, options):
     basis = np.stack([u1, u2, u3], axis=1)  # columns: across, across, along b
     yu = y @ basis
     try:
-        factor = cho_factor(cov_across, lower=True)
-        wx = cho_solve(factor, x)  # Sigma^-1 X
+        factor = cho_factor(cov_across, lower=True, check_finite=False)  # finite: built from checked data
+        wx = cho_solve(factor, x, check_finite=False)  # Sigma^-1 X
         info_across = x.T @ wx
         cov_a = np.linalg.inv(info_across)
         beta_a = cov_a @ (wx.T @ yu[:, :2])

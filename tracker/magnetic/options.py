@@ -85,8 +85,9 @@ class MagneticOptions:
     """Give out each pulse but a cycle's last one early as well, flagged PROVISIONAL: demodulated from
     the cycle so far as soon as the samples up to the next pulse's switch-on have come (the gap
     after it as its post-pulse baseline; needs the armed schedule). The cycle's own demodulation
-    follows unchanged. For a tightly coupled filter, which can apply a pulse as soon as it is known
-    (PipelineOptions.early_pulses)."""
+    follows unchanged. For a tightly coupled filter, which can apply a pulse as soon as it is known:
+    the pipeline sets it from PipelineOptions.early_pulses (the ``tight-early`` method), whatever
+    the [magnetic] configuration says."""
     baseline_max_change_T: float = 1.0e-6
     """Baseline drift across the cycle larger than this -> baseline unstable (T)."""
     baseline_max_rms_sigma: float = 5.0

@@ -1,0 +1,65 @@
+"""The daemon's smoothed stream ([tracking] smoothed_lag_s): tracker.smoothing.SmoothedRun run beside
+the live pipeline, its poses taken as they become final (``ready``). The same poses as feeding the
+smoother item by item, about lag + horizon behind, and more accurate than the causal ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracker.evaluation.report import pipeline_options
+from tracker.evaluation.table import pipeline_for_sim, records_of
+from tracker.pose import PoseFlags
+from tracker.replay import InputDecoder
+from tracker.simulation.generate import generate
+from tracker.smoothing import LIVE_HORIZON_S, LIVE_WINDOW_S, SmoothedRun
+
+LAG_S = 0.3
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return generate("arm_abduction", seed=0, profile="paper", keep_internal=False)
+
+
+def _rms_mm(res, poses) -> float:
+    k0, truth = int(res.index[0]), res.relative_position_m("upper_arm")
+    e = [np.linalg.norm(p.position_m - truth[p.index - k0]) for p in poses if p.index - k0 >= 240]
+    return 1e3 * float(np.sqrt(np.mean(np.square(e))))
+
+
+def test_the_live_smoothed_stream_is_the_smoothers_own_later_and_better(sim):
+    options = pipeline_options("tight-early", "paper")
+    # as the daemon does: each chunk's items through the pipeline (its causal poses out first), then
+    # the smoothed poses that became final
+    live = pipeline_for_sim(sim, options)
+    run = SmoothedRun(live, window_s=LIVE_WINDOW_S, lag_s=LAG_S, horizon_s=LIVE_HORIZON_S)
+    decoder = InputDecoder()
+    causal, smoothed, behind = [], [], []
+    for ch, t, data in records_of(sim):
+        for item in decoder.feed(ch, data, t):
+            causal += [p for p in live.feed_iter(item)]
+        live.run_deferred()
+        new = run.ready()
+        behind += [live.last_index - p.index for p in new]
+        smoothed += new
+    # item by item, as tracker replay --smooth feeds it
+    other = pipeline_for_sim(sim, options)
+    offline = SmoothedRun(other, window_s=LIVE_WINDOW_S, lag_s=LAG_S, horizon_s=LIVE_HORIZON_S)
+    decoder = InputDecoder()
+    reference = [p for ch, t, data in records_of(sim) for item in decoder.feed(ch, data, t)
+                 for p in offline.feed(item)]
+    assert len(smoothed) == len(reference) > 0.9 * len(causal)
+    for a, b in zip(smoothed, reference, strict=True):
+        assert a.index == b.index and a.flags & PoseFlags.SMOOTHED
+        assert np.array_equal(a.position_m, b.position_m) and np.array_equal(a.covariance, b.covariance)
+    # behind the causal poses by the horizon, the lag and up to a chunk of the smoother
+    lo = (LIVE_HORIZON_S + LAG_S) * 120
+    assert lo <= np.median(behind) <= lo + LIVE_WINDOW_S * 120 + 4, np.median(behind)
+    # measured: 6.6 against 12.1 mm; 104 samples behind (median)
+    assert _rms_mm(sim, smoothed) < 0.7 * _rms_mm(sim, [p for p in causal if p.segment == "upper_arm"])
+
+
+def test_a_negative_horizon_is_refused(sim):
+    with pytest.raises(ValueError, match="horizon_s"):
+        SmoothedRun(pipeline_for_sim(sim, pipeline_options("tight-early", "paper")), horizon_s=-1.0)
