@@ -103,6 +103,6 @@ def test_a_simulated_recording_replays_with_the_default_method_under_either_sche
     evaluated = {name: run_scenario("arm_walking", 0, "paper", pipeline_options(DEFAULT_METHOD, "paper"),
                                     schedule=get_schedule(name))[0].position_rms_mm for name in rms}
     assert rms == pytest.approx(evaluated, rel=1e-9)
-    # measured 11.1 and 9.4 mm (tight-early; tight-walk-tilt, which waits for the whole cycle: 13.8
-    # and 10.0): the early pulses take part of what the faster schedule gave
+    # measured 10.5 and 9.0 mm (tight-still; tight-early 11.1 and 9.4; tight-walk-tilt, which waits for
+    # the whole cycle: 13.8 and 10.0): the early pulses take part of what the faster schedule gave
     assert rms["fast"] < 0.9 * rms["paper"], rms

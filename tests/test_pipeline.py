@@ -183,9 +183,10 @@ def test_gating_contains_metal_near_the_sensor():
     method) rejects the distorted cycles (counted, flagged) and, applying them down-weighted (soft
     gating), stays closer to the truth than the ungated filter and than one that lets them move the
     velocity (seeds 0 and 1), and (seed 5, where the arm comes closest) than one that drops them and
-    drifts meanwhile. Measured (tight-early): seeds 0, 1 23.9, 20.0 mm against 28.9, 24.7 ungated and
-    23.3, 23.2 with the velocity free; seed 5 21.2 against 63.8 dropped (tight-walk-tilt: 34.2, 28.0
-    against 41.5, 35.4 and 33.5, 32.4; seed 5 30.0 against 67.9)."""
+    drifts meanwhile. Measured (tight-still): seeds 0, 1 13.5, 14.8 mm against 23.9, 19.2 ungated and
+    20.4, 16.8 with the velocity free. The drift of the dropping filter shows without the zero-velocity
+    updates, which hold it at the ball too (seed 5, tight-still: 18.1 against 18.6 dropped): measured
+    on tight-early, seed 5 21.2 against 63.8 dropped (tight-walk-tilt: 30.0 against 67.9)."""
     o = options_for_profile(method_options(DEFAULT_METHOD), "paper")
 
     def rms(seeds, **changes) -> float:
@@ -195,6 +196,7 @@ def test_gating_contains_metal_near_the_sensor():
     gated = rms((0, 1))
     assert gated < 0.85 * rms((0, 1), gate=False)
     assert gated < 0.97 * rms((0, 1), soft_gate_hold_velocity=False)
+    o = options_for_profile(method_options("tight-early"), "paper")
     assert rms((5,)) < 0.7 * rms((5,), soft_gate=False)
     with pytest.raises(ValueError, match="soft_gate_power"):
         Pipeline(1, {2: "x"}, replace(o, soft_gate_power=0.0))

@@ -418,7 +418,7 @@ class SimulationConfig:
 class TrackingConfig:
     """How samples become poses: the fusion method and the geometry the tracker must be told."""
 
-    method: str = "tight-early"  # a name of tracker.pipeline.METHODS (paper, loose-plus, tight, ...)
+    method: str = "tight-still"  # a name of tracker.pipeline.METHODS (paper, loose-plus, tight, ...)
     # the source MTx's position from the coil centre, in the coil (source) frame, m
     source_imu_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.07)
     # Also publish a smoothed pose stream (<segment>/pose/smoothed): the RTS smoother run live, each

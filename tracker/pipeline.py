@@ -39,6 +39,7 @@ from tracker.fusion.filter import N_CORE, TH_IDX, V_IDX, FilterInputError, Fusio
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.options import FilterOptions
+from tracker.fusion.stillness import StillnessDetector, ZeroVelocityOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
 from tracker.magnetic.calibration import coil_set_from_options
 from tracker.magnetic.demodulation import UNUSABLE_PULSE, PulseDemodulator, PulseField, PulseFlags
@@ -139,6 +140,12 @@ class PipelineOptions:
     # was). Why: the cycle's first pulse was applied 0.28 s after its middle (the third's post-pulse
     # baseline, then the work), and the causal error grows fastest at the end of the prediction.
     early_pulses: bool = False
+    # Zero-velocity updates: while the source's MTx and a segment's are both still (a windowed test
+    # of each one's accelerometer and gyroscope, tracker.fusion.stillness), the segment's velocity
+    # relative to the source is measured as zero, in the live filter, its re-propagation and the
+    # smoother alike. Why: between pulse cycles the position drifts with the velocity error a cycle
+    # left; a still moment stops it (a hold, the pauses between repetitions). None: off.
+    zero_velocity: ZeroVelocityOptions | None = None
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -341,8 +348,24 @@ METHODS: dict[str, dict] = {
                         xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                         xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
                         magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
+    # "tight-early" with zero-velocity updates while the source's MTx and the segment's are both still
+    # (PipelineOptions.zero_velocity: 0.25 s windows, a measurement of 5 mm/s per axis at 30 Hz, once
+    # a cycle has passed the gate since the filter started). 10 runs per Table I row against
+    # "tight-early" (2026-12-24): position RMS lower on every row, 17-26 % on the rows with holds
+    # (abduction 13.0 -> 10.1 mm, flexion 11.3 -> 9.1, T1 flexion 15.5 -> 12.8, latero-flexion 11.5
+    # -> 9.4, rotation 11.7 -> 8.6, near metal 19.4 -> 14.6), 4 % on the walking ones (their still
+    # end: arm 11.4 -> 10.9, T1 16.8 -> 16.2, thigh 15.8 -> 15.1), the bench's never still hand 33.3
+    # -> 33.2; orientation equal or lower. The window, the threshold and the noise each moved the
+    # held rows by at most 0.3 mm over 8-14, 0.15-0.4 s and 2.5-20 mm/s (seeds 0-2).
+    "tight-still": dict(coupling="tight", gate=True, xi_update=True,
+                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
+                        xi_wait_for_bias=True,
+                        xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
+                        xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
+                        zero_velocity=ZeroVelocityOptions(),
+                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
-DEFAULT_METHOD = "tight-early"
+DEFAULT_METHOD = "tight-still"
 
 
 @dataclass(slots=True)
@@ -361,6 +384,7 @@ class _Logged:
     xi_bias_learned: bool  # whether that sigma was within the limit at k or before (xi_wait_for_bias),
     # and the VQF not settling
     snapshot: FusionFilter | None  # the filter after its predict to k
+    still: bool = False  # the source's MTx and this segment's both still at k (zero_velocity)
 
 
 @dataclass
@@ -380,6 +404,7 @@ class SegmentStats:
     hemisphere_sign: int = 1  # +1: the configured hemisphere; -1: its mirror, learnt from the motion
     periodic_xi_applied: int = 0  # live: periodic Xi updates applied (PipelineOptions.xi_every_samples)
     periodic_xi_skipped: int = 0  # live: ... skipped, VQF's gyro bias not yet known well enough
+    zero_velocity_applied: int = 0  # live: zero-velocity measurements (PipelineOptions.zero_velocity)
     last_fix: MagneticFix | None = None
 
 
@@ -392,6 +417,7 @@ class _Segment:
         self.orientation = OrientationEstimator(opts.rate_hz, rest_thresholds_from_noise(
             opts, opts.filter.acc_noise_density))
         self.bias_learned = False  # its VQF's gyro-bias sigma has been within the limit (_Logged)
+        self.stillness = _stillness_detector(opts, opts.filter.acc_noise_density)
         early = opts.early_pulses and opts.coupling == "tight"
         self.demod = PulseDemodulator(replace(opts.magnetic, early_pulses=early))
         self.filter: FusionFilter | None = None
@@ -411,6 +437,7 @@ class _Segment:
         self.flags = 0
         self.monitor = DisturbanceMonitor()
         self.rejected_in_a_row = 0
+        self.agreed = False  # a cycle passed the gate since the filter (re)started (zero_velocity)
         self.stats = SegmentStats()
         vote = opts.hemisphere_vote if opts.coupling == "tight" else None
         self.vote = HemisphereVote(opts.rate_hz, self.log_max, vote) if vote is not None else None
@@ -441,6 +468,12 @@ class Pipeline:
         self._source_orientation = OrientationEstimator(o.rate_hz, rest_thresholds_from_noise(
             o, o.filter.source_acc_noise_density))
         self._source_last_index: int | None = None  # the source MTx's last finite sample
+        if o.zero_velocity is not None:
+            o.zero_velocity.validate()
+        self._source_stillness = _stillness_detector(o, o.filter.source_acc_noise_density)
+        self._source_still = False
+        self._zero_velocity_R = (np.eye(3) * o.zero_velocity.velocity_std_mps**2
+                                 if o.zero_velocity is not None else None)
         self._source_bias_learned = False  # its VQF's gyro-bias sigma has been within the limit
         self._source_heading_std_rad = 0.0  # published_covariance's heading term
         floor = o.pose_orientation_floor_std_rad
@@ -597,6 +630,7 @@ class Pipeline:
         self.last_index = s.index
         o = self.options
         mag_valid = not self._coil_on(s.index)
+        raw = s  # the MTx's own signals, for the stillness tests (their noise is the configured one)
         s = self._unlag(s, steps)
         self._owes_work = True
         src = self._source_row
@@ -619,8 +653,15 @@ class Pipeline:
                 self._source_heading_std_rad = 0.0 if self._source_bias_learned else min(
                     _MAX_HEADING_STD_RAD, sigma * self._source_orientation.tau_mag_s / max(fraction, 1e-3))
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
+            if self._source_stillness is not None:
+                self._source_still = self._source_stillness.update(
+                    raw.acc_mps2[src].tolist(), raw.gyr_radps[src].tolist(),
+                    self._source_orientation.gyr_bias_radps.tolist(), src_steps)
+        elif self._source_stillness is not None:
+            self._source_stillness.reset()
+            self._source_still = False
         for seg in self._segments:
-            pose = self._segment_sample(seg, s, steps, mag_valid, source_ok)
+            pose = self._segment_sample(seg, s, steps, mag_valid, source_ok, raw)
             if pose is not None:
                 yield pose
 
@@ -644,19 +685,26 @@ class Pipeline:
         # BusSample(...) rather than dataclasses.replace: a third of the cost, once per sample
         return BusSample(s.index, s.counter, s.dids, acc, gyr, s.mag_norm, s.host_time_ns, s.gap)
 
-    def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool):
+    def _segment_sample(self, seg: _Segment, s: BusSample, steps: int, mag_valid: bool, source_ok: bool,
+                        raw: BusSample):
         o = self.options
         f_s, w_s, mag_s = s.acc_mps2[seg.row], s.gyr_radps[seg.row], s.mag_norm[seg.row]
         f_st, w_st = tuple(f_s.tolist()), tuple(w_s.tolist())
         sensor_ok = math.isfinite(sum(f_st) + sum(w_st))
         if not sensor_ok:
             seg.flags |= _SENSOR_LOST
+            if seg.stillness is not None:
+                seg.stillness.reset()
             return None
         seg.flags &= ~_SENSOR_LOST
         seg_steps = steps if seg.last_index is None else s.index - seg.last_index
         seg.last_index = s.index
         q_xi = seg.orientation.update_steps(seg_steps, w_s, f_s, mag_s, mag_valid, o.max_gap_samples)
         xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
+        still = False
+        if seg.stillness is not None:
+            still = seg.stillness.update(raw.acc_mps2[seg.row].tolist(), raw.gyr_radps[seg.row].tolist(),
+                                         seg.orientation.gyr_bias_radps.tolist(), seg_steps)
         # Xi is left out while the segment's VQF re-levels after a gap in motion (its inclination the
         # mean of a walking MTx's accelerometer since the restart: 20 deg off at first), in the live
         # filter, its re-propagation and the smoother alike (logged as a bias not known)
@@ -670,6 +718,13 @@ class Pipeline:
         # gap of either one is bridged, in the live filter and its re-propagation alike.
         if seg.log:
             seg_steps = s.index - seg.log[-1].index
+        # Zero velocity (PipelineOptions.zero_velocity) while the source's MTx is still too, once a
+        # cycle has passed the gate since the filter (re)started, and not while the last one failed
+        # it: a filter the pulses disagree with must widen to take them, which pinning its velocity
+        # prevents (the datasheet profile's first fixes, 3-5 cm off: the next cycle rejected at rest,
+        # with the velocity held the ones after it too, until the filter restarted; T1 walking seed
+        # 1: 49 -> 67 mm). Logged with the sample, so its re-propagation and the smoother agree.
+        still = still and self._source_still and seg.agreed and not seg.rejected_in_a_row
         flags = _GAP if s.gap or steps > 1 or seg_steps > 1 else 0
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
@@ -687,13 +742,14 @@ class Pipeline:
                     if applied is not None:  # counted live only (the re-propagation repeats it)
                         seg.stats.periodic_xi_applied += applied
                         seg.stats.periodic_xi_skipped += not applied
+                    seg.stats.zero_velocity_applied += self.zero_velocity(seg.filter, s.index, still)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         if not seg.bias_learned and self._bias_known(xi_bias_sigma):
             seg.bias_learned = True
         snapshot = copy.copy(seg.filter) if seg.filter is not None else None
         entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_sigma,
-                        seg.bias_learned and not settling, snapshot)
+                        seg.bias_learned and not settling, snapshot, still)
         log = seg.log
         log.append(entry)
         if len(log) > seg.log_max and not seg.fix_in_progress:
@@ -1039,6 +1095,7 @@ class Pipeline:
                 initial_velocity_std=max(fo.initial_velocity_std, o.restart_velocity_std_mps),
                 initial_orientation_std=max(fo.initial_orientation_std, o.restart_orientation_std_rad))
         filt = FusionFilter(o.rate_hz, position_m, entry.quat_xi, options=fo)
+        seg.agreed = False
         if seg.vote is not None:
             seg.vote.flipped() if flipped else seg.vote.restart()
         if self.capture is not None:
@@ -1120,6 +1177,7 @@ class Pipeline:
     def _judged(self, seg: _Segment, accepted: bool, nis: float) -> None:
         seg.last_nis = nis
         seg.rejected_in_a_row = 0 if accepted else seg.rejected_in_a_row + 1
+        seg.agreed = seg.agreed or accepted
         if accepted:
             seg.stats.updates_accepted += 1
             seg.flags &= ~PoseFlags.UPDATE_REJECTED.value
@@ -1140,6 +1198,7 @@ class Pipeline:
             e = log[i]
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
             self.periodic_xi(filt, e.index, e.quat_xi, e.xi_bias_sigma_radps)
+            self.zero_velocity(filt, e.index, e.still)
             snapshots[i] = copy.copy(filt)
             yield 1
         return i
@@ -1160,6 +1219,17 @@ class Pipeline:
         if o.xi_every_heading_noise_rad is not None:
             cov[2, 2] = o.xi_every_heading_noise_rad**2
         apply_xi(filt, quat_xi, cov)
+        return True
+
+    def zero_velocity(self, filt: FusionFilter, index: int, still: bool) -> bool:
+        """The zero-velocity measurement at sample ``index`` if both MTx were still there and it is one
+        of every ``zero_velocity.every_samples`` (PipelineOptions.zero_velocity); whether it was
+        applied. The measurement: z = 0 - v, H the velocity error, R velocity_std_mps^2 per axis."""
+        zv = self.options.zero_velocity
+        if not still or zv is None or index % zv.every_samples:
+            return False
+        v0, v1, v2 = filt.velocity_mps.tolist()
+        filt.update_linear((-v0, -v1, -v2), _H_V, self._zero_velocity_R)
         return True
 
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
@@ -1327,6 +1397,24 @@ def apply_xi(filt: FusionFilter, quat_xi_wxyz: np.ndarray, cov_xi: np.ndarray):
 
 _H_XI = np.zeros((3, N_CORE))  # Xi's measurement matrix: the orientation error, nothing else
 _H_XI[:, TH_IDX] = np.eye(3)
+_H_V = np.zeros((3, N_CORE))  # the zero-velocity measurement's: the velocity error
+_H_V[:, V_IDX] = np.eye(3)
+
+
+def _stillness_detector(o: PipelineOptions, acc_noise_density: float) -> StillnessDetector | None:
+    """An MTx's stillness test (PipelineOptions.zero_velocity), its noise per sample the configured
+    density times the root of the bandwidth (1 / (2 pi lag); without a lag, the Nyquist frequency)."""
+    zv = o.zero_velocity
+    if zv is None:
+        return None
+
+    def per_sample(density: float, lag_s: float) -> float:
+        bandwidth_hz = 1.0 / (2.0 * math.pi * lag_s) if lag_s > 0 else 0.5 * o.rate_hz
+        return max(density * math.sqrt(bandwidth_hz), 1e-9)
+
+    return StillnessDetector(max(2, round(zv.window_s * o.rate_hz)),
+                             per_sample(acc_noise_density, o.acc_lag_s),
+                             per_sample(o.filter.gyr_noise_density, o.gyr_lag_s), zv.threshold)
 
 
 class _IndexView:

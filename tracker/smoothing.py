@@ -51,6 +51,7 @@ class _Sample:
     quat_global_source: np.ndarray
     w_source: np.ndarray
     source_heading_std_rad: float  # for Pipeline.published_covariance
+    still: bool  # both MTx still (PipelineOptions.zero_velocity)
 
 
 @dataclass
@@ -88,7 +89,7 @@ class SmoothedRun:
             q_gm, w_m, heading_std = b
             seg.samples.append(_Sample(e.index, e.steps, e.f_sensor, e.w_sensor, e.f_source_G,
                                        e.R_global_source, e.quat_xi, e.xi_bias_sigma_radps, q_gm, w_m,
-                                       heading_std))
+                                       heading_std, e.still))
         else:
             seg.measurements.append((kind, int(a), b))
 
@@ -145,6 +146,7 @@ class SmoothedRun:
                 self.pipeline.predict_sample(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
                 # as the causal pass does, on the bias sigma it logged
                 self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi, s.xi_bias_sigma_radps)
+                self.pipeline.zero_velocity(seg.filt, s.index, s.still)
             except FilterInputError:
                 pass
         if seg.filt is None:

@@ -32,7 +32,7 @@ from dataclasses import replace
 NAME = "pipeline"
 DESCRIPTION = "pipeline per IMU sample per remote sensor (decode, orientation, predict, update, publish)"
 SCENARIO = "arm_walking"
-METHODS_MEASURED = ("paper", "tight", "tight-walk", "tight-walk-tilt", "tight-early")
+METHODS_MEASURED = ("paper", "tight", "tight-walk", "tight-walk-tilt", "tight-early", "tight-still")
 STAGES = ("decode", "orientation", "predict", "update", "demod", "pose", "other", "publish")
 
 
