@@ -177,3 +177,19 @@ def test_the_smoother_replays_the_zero_velocity_updates(abduction):
     # the smoother sees the whole recording: the still moments add little to it (7.40 against 7.51),
     # but had it left them out, its filter would part from the causal one it smooths
     assert smoothed.position_rms_mm < smoothed_without.position_rms_mm
+
+
+def test_on_real_data_the_test_calls_still_only_what_the_optics_see_still(broad_dir):
+    """BROAD (a real IMU by hand, optical ground truth): the test finds the dataset's rests and calls
+    nothing still that the markers see move faster than the optical noise allows. Measured on the six
+    trials: rests found 0.93-0.99, 10 still samples inside the dataset's movement flag (35 ms at a
+    movement's edge, one trial), the marker's speed at still samples p95 0.9-3.1 mm/s, max 5-10."""
+    from tracker.evaluation.broad import trial_files
+    from tracker.evaluation.broad_stillness import stillness_trial
+
+    results = [stillness_trial(p) for p in trial_files(broad_dir)]
+    assert len(results) == 6
+    for r in results:
+        assert r.rest_found > 0.85, r
+        assert r.still_while_moving <= 20, r
+        assert r.speed_p95_mps < 0.005 and r.speed_max_mps < 0.015, r
