@@ -38,6 +38,7 @@ from tracker.coil_model import CoilSet
 from tracker.fusion.filter import N_CORE, TH_IDX, V_IDX, FilterInputError, FusionFilter
 from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
+from tracker.fusion.joint import JointFit, JointGeometry, JointOptions, joint_measurement
 from tracker.fusion.options import FilterOptions
 from tracker.fusion.stillness import StillnessDetector, ZeroVelocityOptions
 from tracker.fusion.tight import TightOptions, apply_pulse, pulse_current_a
@@ -146,6 +147,12 @@ class PipelineOptions:
     # smoother alike. Why: between pulse cycles the position drifts with the velocity error a cycle
     # left; a still moment stops it (a hold, the pauses between repetitions). None: off.
     zero_velocity: ZeroVelocityOptions | None = None
+    # A segment that hangs from the source's body by one joint (the thigh from the pelvis, a rigid
+    # trunk): its position p = R_GM h + R_GS d from the two orientations, h and d fitted to the
+    # filter's corrected positions after each cycle (tracker.fusion.joint), measured every few
+    # samples while the fit's residual says the model holds; in the live filter, its
+    # re-propagation and the smoother alike (the geometry logged with each sample). None: off.
+    joint: JointOptions | None = None
     xi_update: bool = True  # tight: after the pulses, correct the orientation with the segment's Xi
     # Xi's error is not isotropic: VQF's inclination (accelerometer-aided) is far better than its
     # heading (0.7 vs 2.4 deg on BROAD). None: FilterOptions.xi_noise on every axis (the paper).
@@ -364,6 +371,15 @@ METHODS: dict[str, dict] = {
                         xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
                         zero_velocity=ZeroVelocityOptions(),
                         magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
+    # "tight-still" with the joint model for a segment that hangs from the source's body
+    # (PipelineOptions.joint): opt-in, see the README (Fusion methods, `tight-joint`)
+    "tight-joint": dict(coupling="tight", gate=True, xi_update=True,
+                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
+                        xi_wait_for_bias=True,
+                        xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
+                        xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
+                        zero_velocity=ZeroVelocityOptions(), joint=JointOptions(),
+                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
 DEFAULT_METHOD = "tight-still"
 
@@ -385,6 +401,7 @@ class _Logged:
     # and the VQF not settling
     snapshot: FusionFilter | None  # the filter after its predict to k
     still: bool = False  # the source's MTx and this segment's both still at k (zero_velocity)
+    joint: JointGeometry | None = None  # the joint model as fitted at k, if it held (joint)
 
 
 @dataclass
@@ -405,6 +422,7 @@ class SegmentStats:
     periodic_xi_applied: int = 0  # live: periodic Xi updates applied (PipelineOptions.xi_every_samples)
     periodic_xi_skipped: int = 0  # live: ... skipped, VQF's gyro bias not yet known well enough
     zero_velocity_applied: int = 0  # live: zero-velocity measurements (PipelineOptions.zero_velocity)
+    joint_applied: int = 0  # live: joint-model position measurements (PipelineOptions.joint)
     last_fix: MagneticFix | None = None
 
 
@@ -418,6 +436,7 @@ class _Segment:
             opts, opts.filter.acc_noise_density))
         self.bias_learned = False  # its VQF's gyro-bias sigma has been within the limit (_Logged)
         self.stillness = _stillness_detector(opts, opts.filter.acc_noise_density)
+        self.joint = JointFit(opts.joint) if opts.joint is not None else None
         early = opts.early_pulses and opts.coupling == "tight"
         self.demod = PulseDemodulator(replace(opts.magnetic, early_pulses=early))
         self.filter: FusionFilter | None = None
@@ -470,6 +489,8 @@ class Pipeline:
         self._source_last_index: int | None = None  # the source MTx's last finite sample
         if o.zero_velocity is not None:
             o.zero_velocity.validate()
+        if o.joint is not None:
+            o.joint.validate()
         self._source_stillness = _stillness_detector(o, o.filter.source_acc_noise_density)
         self._source_still = False
         self._zero_velocity_R = (np.eye(3) * o.zero_velocity.velocity_std_mps**2
@@ -725,6 +746,7 @@ class Pipeline:
         # with the velocity held the ones after it too, until the filter restarted; T1 walking seed
         # 1: 49 -> 67 mm). Logged with the sample, so its re-propagation and the smoother agree.
         still = still and self._source_still and seg.agreed and not seg.rejected_in_a_row
+        joint = seg.joint.geometry if seg.joint is not None else None
         flags = _GAP if s.gap or steps > 1 or seg_steps > 1 else 0
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
@@ -743,13 +765,14 @@ class Pipeline:
                         seg.stats.periodic_xi_applied += applied
                         seg.stats.periodic_xi_skipped += not applied
                     seg.stats.zero_velocity_applied += self.zero_velocity(seg.filter, s.index, still)
+                    seg.stats.joint_applied += self.joint_position(seg.filter, s.index, self._R_gm, joint)
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         if not seg.bias_learned and self._bias_known(xi_bias_sigma):
             seg.bias_learned = True
         snapshot = copy.copy(seg.filter) if seg.filter is not None else None
         entry = _Logged(s.index, seg_steps, f_st, w_st, f_mG, self._R_gm, q_xi, xi_sigma,
-                        seg.bias_learned and not settling, snapshot, still)
+                        seg.bias_learned and not settling, snapshot, still, joint)
         log = seg.log
         log.append(entry)
         if len(log) > seg.log_max and not seg.fix_in_progress:
@@ -1199,6 +1222,7 @@ class Pipeline:
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
             self.periodic_xi(filt, e.index, e.quat_xi, e.xi_bias_sigma_radps)
             self.zero_velocity(filt, e.index, e.still)
+            self.joint_position(filt, e.index, e.R_global_source, e.joint)
             snapshots[i] = copy.copy(filt)
             yield 1
         return i
@@ -1232,6 +1256,18 @@ class Pipeline:
         filt.update_linear((-v0, -v1, -v2), _H_V, self._zero_velocity_R)
         return True
 
+    def joint_position(self, filt: FusionFilter, index: int, R_global_source: np.ndarray,
+                       geometry: JointGeometry | None) -> bool:
+        """The joint model's position measurement at sample ``index`` (PipelineOptions.joint), if it
+        held there and the index is one of every ``joint.every_samples``; whether it was applied."""
+        jo = self.options.joint
+        if geometry is None or jo is None or index % jo.every_samples:
+            return False
+        z, H = joint_measurement(filt.position_m, filt.R_global_sensor, R_global_source, geometry,
+                                 self._r_lever)
+        filt.update_linear(z, H, np.eye(3) * geometry.std_m**2)
+        return True
+
     def predict_sample(self, filt: FusionFilter, f_s, w_s, f_mG, steps: int) -> None:
         """One sample's predict. Across a gap the held inputs are not the motion, so P widens by an
         unknown acceleration of ``gap_accel_std`` over the gap (else the next fix cannot fix v); past
@@ -1262,6 +1298,10 @@ class Pipeline:
         arrive meanwhile included), then store its snapshots and let it replace the live filter, in
         one step with no sample between."""
         log = seg.log
+        if seg.joint is not None:  # the corrected position: what the joint model is fitted to
+            e = log[i]
+            seg.joint.add(e.R_global_source, filt.R_global_sensor,
+                          filt.position_m + np.dot(e.R_global_source, self._r_lever))
         for k, snap in snapshots.items():
             log[k].snapshot = snap
         log[i].snapshot = copy.copy(filt)

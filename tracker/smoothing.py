@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tracker.fusion.filter import FilterInputError, FusionFilter, StepRecord
+from tracker.fusion.joint import JointGeometry
 from tracker.fusion.smoother import ChunkedSmoother, SmoothedStep
 from tracker.fusion.tight import apply_pulse, pulse_current_a
 from tracker.pipeline import Pipeline, apply_xi, relative_to_coil_centre
@@ -52,6 +53,7 @@ class _Sample:
     w_source: np.ndarray
     source_heading_std_rad: float  # for Pipeline.published_covariance
     still: bool  # both MTx still (PipelineOptions.zero_velocity)
+    joint: JointGeometry | None  # the joint model as fitted then (PipelineOptions.joint)
 
 
 @dataclass
@@ -89,7 +91,7 @@ class SmoothedRun:
             q_gm, w_m, heading_std = b
             seg.samples.append(_Sample(e.index, e.steps, e.f_sensor, e.w_sensor, e.f_source_G,
                                        e.R_global_source, e.quat_xi, e.xi_bias_sigma_radps, q_gm, w_m,
-                                       heading_std, e.still))
+                                       heading_std, e.still, e.joint))
         else:
             seg.measurements.append((kind, int(a), b))
 
@@ -147,6 +149,7 @@ class SmoothedRun:
                 # as the causal pass does, on the bias sigma it logged
                 self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi, s.xi_bias_sigma_radps)
                 self.pipeline.zero_velocity(seg.filt, s.index, s.still)
+                self.pipeline.joint_position(seg.filt, s.index, s.R_global_source, s.joint)
             except FilterInputError:
                 pass
         if seg.filt is None:
