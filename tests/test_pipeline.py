@@ -64,9 +64,10 @@ def _payloads(poses):
     return [encode_pose_json(replace(p, host_time_ns=0)) for p in poses]
 
 
-def test_same_bytes_same_poses_bit_for_bit_in_any_chunking(sim):
+@pytest.mark.parametrize("method", ["tight", "tight-joint"])  # the latter: early pulses, zero velocity, joint
+def test_same_bytes_same_poses_bit_for_bit_in_any_chunking(sim, method):
     records = records_of(sim)
-    first = _payloads(run_records(records, _pipeline(sim)))
+    first = _payloads(run_records(records, _pipeline(sim, method)))
     assert len(first) > 2000
     # the same bytes again, and cut into random pieces (reads split frames arbitrarily)
     rng = random.Random(1)
@@ -75,8 +76,8 @@ def test_same_bytes_same_poses_bit_for_bit_in_any_chunking(sim):
         cuts = sorted(rng.sample(range(1, len(data)), min(3, len(data) - 1))) if len(data) > 1 else []
         for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True):
             pieces.append((ch, t, data[a:b]))
-    assert _payloads(run_records(records, _pipeline(sim))) == first
-    assert _payloads(run_records(pieces, _pipeline(sim))) == first
+    assert _payloads(run_records(records, _pipeline(sim, method))) == first
+    assert _payloads(run_records(pieces, _pipeline(sim, method))) == first
 
 
 def test_deferred_work_may_run_any_time_before_the_next_input(sim):

@@ -28,8 +28,9 @@ def _rms_mm(res, poses) -> float:
     return 1e3 * float(np.sqrt(np.mean(np.square(e))))
 
 
-def test_the_live_smoothed_stream_is_the_smoothers_own_later_and_better(sim):
-    options = pipeline_options("tight-early", "paper")
+@pytest.mark.parametrize("method", ["tight-early", "tight-joint"])  # the latter: zero velocity, the joint
+def test_the_live_smoothed_stream_is_the_smoothers_own_later_and_better(sim, method):
+    options = pipeline_options(method, "paper")
     # as the daemon does: each chunk's items through the pipeline (its causal poses out first), then
     # the smoothed poses that became final
     live = pipeline_for_sim(sim, options)
@@ -56,8 +57,10 @@ def test_the_live_smoothed_stream_is_the_smoothers_own_later_and_better(sim):
     # behind the causal poses by the horizon, the lag and up to a chunk of the smoother
     lo = (LIVE_HORIZON_S + LAG_S) * 120
     assert lo <= np.median(behind) <= lo + LIVE_WINDOW_S * 120 + 4, np.median(behind)
-    # measured: 6.6 against 12.1 mm; 104 samples behind (median)
-    assert _rms_mm(sim, smoothed) < 0.7 * _rms_mm(sim, [p for p in causal if p.segment == "upper_arm"])
+    # measured: 6.6 against 12.1 mm (tight-early), 4.9 against 6.9 (tight-joint, whose causal poses
+    # leave less to smooth); 104 samples behind (median)
+    ratio = 0.7 if method == "tight-early" else 0.8
+    assert _rms_mm(sim, smoothed) < ratio * _rms_mm(sim, [p for p in causal if p.segment == "upper_arm"])
 
 
 def test_a_negative_horizon_is_refused(sim):
