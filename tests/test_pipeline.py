@@ -606,7 +606,10 @@ def test_periodic_xi_sees_the_same_bias_sigma_live_re_propagated_and_smoothed(si
 
     def recording(filt, index, quat_xi, sigma):
         seen.setdefault(index, set()).add((tuple(quat_xi), sigma))
-        callers.add(sys._getframe(1).f_code.co_name)
+        caller = sys._getframe(1)
+        if caller.f_code.co_name == "sample_measurements":  # the three sites' shared step
+            caller = caller.f_back
+        callers.add(caller.f_code.co_name)
         return original(filt, index, quat_xi, sigma)
 
     p.periodic_xi = recording

@@ -355,32 +355,20 @@ METHODS: dict[str, dict] = {
                         xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
                         xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
                         magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
-    # "tight-early" with zero-velocity updates while the source's MTx and the segment's are both still
-    # (PipelineOptions.zero_velocity: 0.25 s windows, a measurement of 5 mm/s per axis at 30 Hz, once
-    # a cycle has passed the gate since the filter started). 10 runs per Table I row against
-    # "tight-early" (2026-12-24): position RMS lower on every row, 17-26 % on the rows with holds
-    # (abduction 13.0 -> 10.1 mm, flexion 11.3 -> 9.1, T1 flexion 15.5 -> 12.8, latero-flexion 11.5
-    # -> 9.4, rotation 11.7 -> 8.6, near metal 19.4 -> 14.6), 4 % on the walking ones (their still
-    # end: arm 11.4 -> 10.9, T1 16.8 -> 16.2, thigh 15.8 -> 15.1), the bench's never still hand 33.3
-    # -> 33.2; orientation equal or lower. The window, the threshold and the noise each moved the
-    # held rows by at most 0.3 mm over 8-14, 0.15-0.4 s and 2.5-20 mm/s (seeds 0-2).
-    "tight-still": dict(coupling="tight", gate=True, xi_update=True,
-                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
-                        xi_wait_for_bias=True,
-                        xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
-                        xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
-                        zero_velocity=ZeroVelocityOptions(),
-                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
-    # "tight-still" with the joint model for a segment that hangs from the source's body
-    # (PipelineOptions.joint): opt-in, see the README (Fusion methods, `tight-joint`)
-    "tight-joint": dict(coupling="tight", gate=True, xi_update=True,
-                        xi_tilt_noise_rad=math.radians(0.5), xi_heading_noise_rad=math.radians(1.5),
-                        xi_wait_for_bias=True,
-                        xi_every_samples=12, xi_every_heading_noise_rad=math.radians(30.0),
-                        xi_every_max_bias_sigma_radps=math.radians(0.3), early_pulses=True,
-                        zero_velocity=ZeroVelocityOptions(), joint=JointOptions(),
-                        magnetic=dict(walk_weighting=True, gap_samples=True, baseline_post_s=0.05)),
 }
+# "tight-early" with zero-velocity updates while the source's MTx and the segment's are both still
+# (PipelineOptions.zero_velocity: 0.25 s windows, a measurement of 5 mm/s per axis at 30 Hz, once
+# a cycle has passed the gate since the filter started). 10 runs per Table I row against
+# "tight-early" (2026-12-24): position RMS lower on every row, 17-26 % on the rows with holds
+# (abduction 13.0 -> 10.1 mm, flexion 11.3 -> 9.1, T1 flexion 15.5 -> 12.8, latero-flexion 11.5
+# -> 9.4, rotation 11.7 -> 8.6, near metal 19.4 -> 14.6), 4 % on the walking ones (their still
+# end: arm 11.4 -> 10.9, T1 16.8 -> 16.2, thigh 15.8 -> 15.1), the bench's never still hand 33.3
+# -> 33.2; orientation equal or lower. The window, the threshold and the noise each moved the
+# held rows by at most 0.3 mm over 8-14, 0.15-0.4 s and 2.5-20 mm/s (seeds 0-2).
+METHODS["tight-still"] = dict(METHODS["tight-early"], zero_velocity=ZeroVelocityOptions())
+# "tight-still" with the joint model for a segment that hangs from the source's body
+# (PipelineOptions.joint): opt-in, see the README (Fusion methods, `tight-joint`)
+METHODS["tight-joint"] = dict(METHODS["tight-still"], joint=JointOptions())
 DEFAULT_METHOD = "tight-still"
 
 
@@ -722,10 +710,11 @@ class Pipeline:
         seg.last_index = s.index
         q_xi = seg.orientation.update_steps(seg_steps, w_s, f_s, mag_s, mag_valid, o.max_gap_samples)
         xi_bias_sigma = seg.orientation.gyr_bias_sigma_radps
+        gyr_bias = seg.orientation.gyr_bias_radps
         still = False
         if seg.stillness is not None:
             still = seg.stillness.update(raw.acc_mps2[seg.row].tolist(), raw.gyr_radps[seg.row].tolist(),
-                                         seg.orientation.gyr_bias_radps.tolist(), seg_steps)
+                                         gyr_bias.tolist(), seg_steps)
         # Xi is left out while the segment's VQF re-levels after a gap in motion (its inclination the
         # mean of a walking MTx's accelerometer since the restart: 20 deg off at first), in the live
         # filter, its re-propagation and the smoother alike (logged as a bias not known)
@@ -760,12 +749,14 @@ class Pipeline:
             else:
                 try:
                     self.predict_sample(seg.filter, f_st, w_st, f_mG, seg_steps)
-                    applied = self.periodic_xi(seg.filter, s.index, q_xi, xi_sigma)
-                    if applied is not None:  # counted live only (the re-propagation repeats it)
-                        seg.stats.periodic_xi_applied += applied
-                        seg.stats.periodic_xi_skipped += not applied
-                    seg.stats.zero_velocity_applied += self.zero_velocity(seg.filter, s.index, still)
-                    seg.stats.joint_applied += self.joint_position(seg.filter, s.index, self._R_gm, joint)
+                    xi, zero_v, by_joint = self.sample_measurements(
+                        seg.filter, s.index, q_xi, xi_sigma, still, self._R_gm, joint)
+                    # counted live only (the re-propagation repeats them)
+                    if xi is not None:
+                        seg.stats.periodic_xi_applied += xi
+                        seg.stats.periodic_xi_skipped += not xi
+                    seg.stats.zero_velocity_applied += zero_v
+                    seg.stats.joint_applied += by_joint
                 except FilterInputError:
                     seg.stats.filter_errors += 1
         if not seg.bias_learned and self._bias_known(xi_bias_sigma):
@@ -781,7 +772,7 @@ class Pipeline:
             self.capture("sample", seg.name, entry, (self._q_gm, self._w_m, self._source_heading_std_rad))
         # The demodulator turns the earth field with the gyroscope: use VQF's bias-corrected rate (a
         # raw 1 deg/s bias alone moves a 49 uT baseline by ~0.3 uT over a cycle).
-        seg.owed_demod.append((s.index, w_s - seg.orientation.gyr_bias_radps, mag_s))
+        seg.owed_demod.append((s.index, w_s - gyr_bias, mag_s))
         if seg.filter is None:
             return None
         return self._pose(seg, s, flags)
@@ -1220,9 +1211,8 @@ class Pipeline:
             i += 1
             e = log[i]
             self.predict_sample(filt, e.f_sensor, e.w_sensor, e.f_source_G, e.steps)
-            self.periodic_xi(filt, e.index, e.quat_xi, e.xi_bias_sigma_radps)
-            self.zero_velocity(filt, e.index, e.still)
-            self.joint_position(filt, e.index, e.R_global_source, e.joint)
+            self.sample_measurements(filt, e.index, e.quat_xi, e.xi_bias_sigma_radps, e.still,
+                                     e.R_global_source, e.joint)
             snapshots[i] = copy.copy(filt)
             yield 1
         return i
@@ -1244,6 +1234,16 @@ class Pipeline:
             cov[2, 2] = o.xi_every_heading_noise_rad**2
         apply_xi(filt, quat_xi, cov)
         return True
+
+    def sample_measurements(self, filt: FusionFilter, index: int, quat_xi, xi_bias_sigma_radps: float,
+                            still: bool, R_global_source: np.ndarray, joint: JointGeometry | None,
+                            ) -> tuple[bool | None, bool, bool]:
+        """The measurements a logged sample carries, after its predict: the periodic Xi, the zero
+        velocity, the joint model; in the live filter, its re-propagation and the smoother alike.
+        Returns whether each was applied (periodic_xi's None: not its sample)."""
+        return (self.periodic_xi(filt, index, quat_xi, xi_bias_sigma_radps),
+                self.zero_velocity(filt, index, still),
+                self.joint_position(filt, index, R_global_source, joint))
 
     def zero_velocity(self, filt: FusionFilter, index: int, still: bool) -> bool:
         """The zero-velocity measurement at sample ``index`` if both MTx were still there and it is one
@@ -1441,16 +1441,21 @@ _H_V = np.zeros((3, N_CORE))  # the zero-velocity measurement's: the velocity er
 _H_V[:, V_IDX] = np.eye(3)
 
 
+def _root_bandwidth(lag_s: float, rate_hz: float) -> float:
+    """sqrt(Hz) of an MTx signal's first-order low-pass (1 / (2 pi lag)); without a lag, of the
+    Nyquist frequency: the noise of one sample is the density times this."""
+    return math.sqrt(1.0 / (2.0 * math.pi * lag_s) if lag_s > 0 else 0.5 * rate_hz)
+
+
 def _stillness_detector(o: PipelineOptions, acc_noise_density: float) -> StillnessDetector | None:
     """An MTx's stillness test (PipelineOptions.zero_velocity), its noise per sample the configured
-    density times the root of the bandwidth (1 / (2 pi lag); without a lag, the Nyquist frequency)."""
+    density times the root of the bandwidth (_root_bandwidth)."""
     zv = o.zero_velocity
     if zv is None:
         return None
 
     def per_sample(density: float, lag_s: float) -> float:
-        bandwidth_hz = 1.0 / (2.0 * math.pi * lag_s) if lag_s > 0 else 0.5 * o.rate_hz
-        return max(density * math.sqrt(bandwidth_hz), 1e-9)
+        return max(density * _root_bandwidth(lag_s, o.rate_hz), 1e-9)
 
     return StillnessDetector(max(2, round(zv.window_s * o.rate_hz)),
                              per_sample(acc_noise_density, o.acc_lag_s),
@@ -1492,7 +1497,7 @@ def rest_thresholds_from_noise(o: PipelineOptions, acc_noise_density: float) -> 
         return o.orientation
 
     def per_sample_norm(density: float, lag_s: float) -> float:
-        return math.sqrt(3.0) * density * math.sqrt(1.0 / (2.0 * math.pi * lag_s))
+        return math.sqrt(3.0) * density * _root_bandwidth(lag_s, o.rate_hz)
 
     gyr_deg_s = math.degrees(per_sample_norm(o.filter.gyr_noise_density, o.gyr_lag_s))
     return replace(o.orientation, rest_th_gyr_deg_s=k * gyr_deg_s,

@@ -146,10 +146,9 @@ class SmoothedRun:
         elif seg.filt is not None:
             try:
                 self.pipeline.predict_sample(seg.filt, s.f_sensor, s.w_sensor, s.f_source_G, s.steps)
-                # as the causal pass does, on the bias sigma it logged
-                self.pipeline.periodic_xi(seg.filt, s.index, s.quat_xi, s.xi_bias_sigma_radps)
-                self.pipeline.zero_velocity(seg.filt, s.index, s.still)
-                self.pipeline.joint_position(seg.filt, s.index, s.R_global_source, s.joint)
+                # as the causal pass does, on what it logged
+                self.pipeline.sample_measurements(seg.filt, s.index, s.quat_xi, s.xi_bias_sigma_radps,
+                                                  s.still, s.R_global_source, s.joint)
             except FilterInputError:
                 pass
         if seg.filt is None:
