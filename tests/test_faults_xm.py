@@ -382,7 +382,7 @@ def test_an_mtx_off_the_bus_for_two_seconds_while_walking_comes_back_without_a_c
 
     new = options_for_profile(method_options("tight-walk-tilt"), "paper")
     still_prior = replace(new, restart_position_std_m=0.0, restart_velocity_std_mps=0.0,
-                          restart_orientation_std_rad=0.0,
+                          restart_orientation_std_rad=0.0, widen_before_restart=False,
                           orientation=replace(new.orientation, relevel_settle_s=0.0))
     out = {}
     for name, options in (("now", new), ("before", still_prior)):

@@ -194,6 +194,15 @@ class PipelineOptions:
     restart_position_std_m: float = 0.05
     restart_velocity_std_mps: float = 0.3
     restart_orientation_std_rad: float = math.radians(5.0)
+    # ... but a state whose own estimate, widened by that prior, still covers the cycle's fresh fix
+    # (Mahalanobis distance within the gate, 99 % x gate_nis_scale) is widened instead of replaced:
+    # its velocity, biases and position stay, and the next cycles are judged against the wider
+    # covariance. Why: near metal the fix is as distorted as the pulses it comes from, and a restart
+    # threw away a state 2-3 cm off for a fix 7-9 cm off (a 5 cm steel ball, seed 5: 31 -> 73 mm,
+    # then a second restart at once, 167 mm), where the widened state took the next good cycles
+    # (58 -> 20 mm). A state gone far (a datasheet bench at 80 cm, seed 1: 2.8 m from its fix) still
+    # restarts from the fix: linearised about such a state the pulses cannot pull it back.
+    widen_before_restart: bool = True
     # A segment's filter (re)starts from a fix only once neither its VQF nor the source's is settling
     # (OrientationEstimator.settling: in motion, their inclination still the mean of a short stretch
     # of walking, 20 deg off at first, which leaks 3 m/s^2 of gravity into a_net). Started mid-walk
@@ -404,6 +413,7 @@ class SegmentStats:
     early_skipped: int = 0  # ... not applied: a whole cycle waiting, or their sample not logged
     filter_errors: int = 0
     reinitialisations: int = 0  # restarts from a 6-DOF fix after a run of rejected cycles
+    widenings: int = 0  # ... of those runs, the state widened instead (PipelineOptions.widen_before_restart)
     starts_held: int = 0  # cycles not used to (re)start while a VQF settled (hold_start_while_settling)
     hemisphere_flips: int = 0  # restarts on the other side of the source (PipelineOptions.hemisphere_vote)
     hemisphere_sign: int = 1  # +1: the configured hemisphere; -1: its mirror, learnt from the motion
@@ -729,12 +739,16 @@ class Pipeline:
         if seg.log:
             seg_steps = s.index - seg.log[-1].index
         # Zero velocity (PipelineOptions.zero_velocity) while the source's MTx is still too, once a
-        # cycle has passed the gate since the filter (re)started, and not while the last one failed
-        # it: a filter the pulses disagree with must widen to take them, which pinning its velocity
-        # prevents (the datasheet profile's first fixes, 3-5 cm off: the next cycle rejected at rest,
-        # with the velocity held the ones after it too, until the filter restarted; T1 walking seed
-        # 1: 49 -> 67 mm). Logged with the sample, so its re-propagation and the smoother agree.
-        still = still and self._source_still and seg.agreed and not seg.rejected_in_a_row
+        # cycle has passed the gate since the filter (re)started: a filter started from a bad fix
+        # must widen to take the next cycles, which pinning its velocity prevents (the datasheet
+        # profile's first fixes, 3-5 cm off: the next cycle rejected at rest, with the velocity held
+        # the ones after it too, until the filter restarted; T1 walking seed 1: 49 -> 67 mm). Not
+        # withheld after a rejected cycle any more (until 2026-12-24 late): near metal the rejected
+        # cycles are the distorted ones, and a still arm is then best held by its zero velocity (a
+        # 5.5 cm ball, 10 runs, 20.7 -> 18.9 mm; the datasheet rows and the clean Table I rows equal
+        # or lower by up to 0.1 mm, 3 and 5 runs). Logged with the sample, so its re-propagation and
+        # the smoother agree.
+        still = still and self._source_still and seg.agreed
         joint = seg.joint.geometry if seg.joint is not None else None
         flags = _GAP if s.gap or steps > 1 or seg_steps > 1 else 0
         f_mG = self._f_mG
@@ -874,6 +888,25 @@ class Pipeline:
         dof = max(3 * len(fix.coils_used) - 6, 1)
         return fix.residual_nis <= self.options.gate_nis_scale * chi2_gate(dof)
 
+    def _widening_covers(self, seg: _Segment, fix: MagneticFix) -> tuple[float, float, float] | None:
+        """The variances that widen a contradicted state to the restart prior, if so widened it
+        covers ``fix`` (its position within the gate of the widened prediction plus the fix's own
+        covariance); None: restart from the fix (PipelineOptions.widen_before_restart)."""
+        o = self.options
+        if not fix.ok or not o.restart_position_std_m > 0:
+            return None  # (a widening by nothing would only postpone the restart)
+        i = self._position(seg, fix.index)
+        if i is None or seg.log[i].snapshot is None:
+            return None
+        entry = seg.log[i]
+        R_gm = entry.R_global_source
+        q_G, _, cov_G = fix_to_global(fix, rotation_from_matrix(R_gm))
+        delta = q_G - R_gm @ self._r_lever - entry.snapshot.position_m
+        widen = (o.restart_position_std_m**2, o.restart_velocity_std_mps**2, o.restart_orientation_std_rad**2)
+        S = entry.snapshot.pose_covariance[:3, :3] + cov_G[:3, :3] + widen[0] * np.eye(3)
+        d2 = float(delta @ np.linalg.solve(S, delta))
+        return widen if d2 <= o.gate_nis_scale * chi2_gate(3) else None
+
     def _magnetic_options(self, hemisphere_sign: int) -> MagneticOptions:
         m = self.options.magnetic
         if hemisphere_sign > 0:
@@ -900,8 +933,9 @@ class Pipeline:
         return fix
 
     def _apply_loose(self, seg: _Segment, fields: list[PulseField], initialise: bool = False,
-                     restart: bool = False) -> Iterator[int]:
-        """The paper's way: a 6-DOF fix of the cycle compared with the inertial state at its instant."""
+                     restart: bool = False, fix: MagneticFix | None = None) -> Iterator[int]:
+        """The paper's way: a 6-DOF fix of the cycle compared with the inertial state at its instant
+        (``fix``: the cycle's, solved already without a prediction)."""
         o = self.options
         ref = self._ref_index(fields)
         i = self._position(seg, ref)
@@ -909,9 +943,10 @@ class Pipeline:
             seg.stats.late_fixes += 1
             return
         entry = seg.log[i]
-        fix = self._solve(seg, fields, entry, use_prediction=not initialise,
-                          hemisphere_sign=seg.stats.hemisphere_sign)
-        yield SOLVE_UNITS
+        if fix is None:
+            fix = self._solve(seg, fields, entry, use_prediction=not initialise,
+                              hemisphere_sign=seg.stats.hemisphere_sign)
+            yield SOLVE_UNITS
         if not fix.ok:
             return
         if restart and not self._fits_the_coils(fix):
@@ -1012,11 +1047,22 @@ class Pipeline:
             seg.stats.filter_errors += 1
             return
         self._judged(seg, accepted, float(sum(nis_values)) if nis_values else float("nan"))
+        widened = None
         if not accepted and seg.rejected_in_a_row >= o.reinit_after_rejections:
             # The state no longer explains the fields (a bad state gates out good data for ever):
-            # start again from this cycle's own 6-DOF fix, on the segment's hemisphere.
-            yield from self._apply_loose(seg, fields, initialise=True, restart=True)
-            return
+            # widen it if that covers the cycle's own 6-DOF fix, else start again from that fix, on
+            # the segment's hemisphere.
+            fix = self._solve(seg, fields, log[i0], use_prediction=False,
+                              hemisphere_sign=seg.stats.hemisphere_sign)
+            yield SOLVE_UNITS
+            widened = self._widening_covers(seg, fix) if applied and o.widen_before_restart else None
+            if widened is None:
+                yield from self._apply_loose(seg, fields, initialise=True, restart=True, fix=fix)
+                return
+            filt.add_uncertainty(*widened)
+            snapshots[i] = copy.copy(filt)
+            seg.rejected_in_a_row = 0  # the widened state gets its own chances
+            seg.stats.widenings += 1
         if not applied and seg.early_in_live:
             # the cycle failed its gate and is not applied: nor are its early pulses (the live filter
             # again the log's, which never held them, carried to now)
@@ -1028,6 +1074,8 @@ class Pipeline:
                     self.capture("pulse", seg.name, f.index, (f, noise_scale))
                 if cov_xi is not None:
                     self.capture("xi", seg.name, log[i].index, (log[i].quat_xi, cov_xi))
+                if widened is not None:
+                    self.capture("widen", seg.name, log[i].index, widened)
             yield from self._commit(seg, i, filt, snapshots, update_index=log[i].index)
         if seg.vote is not None and seg.vote.listening:
             yield from self._vote_hemisphere(seg, fields)

@@ -187,6 +187,8 @@ class SmoothedRun:
                 elif kind == "xi":
                     quat_xi, cov = data
                     apply_xi(seg.filt, quat_xi, cov)
+                elif kind == "widen":  # a contradicted state widened (PipelineOptions.widen_before_restart)
+                    seg.filt.add_uncertainty(*data)
             except FilterInputError:
                 pass
         seg.measurements = keep

@@ -454,14 +454,19 @@ class FusionFilter:
             raise FilterInputError(f"damp_velocity: factor must lie in [0, 1], got {factor!r}")
         self._v = tuple(factor * c for c in self._v)
 
-    def add_uncertainty(self, position_var_m2: float = 0.0, velocity_var_m2ps2: float = 0.0) -> None:
-        """Widen P where the inputs were not what the model assumed (a gap bridged with held samples):
-        per-axis variances added to the position and velocity errors."""
-        if not (position_var_m2 >= 0 and velocity_var_m2ps2 >= 0):
+    def add_uncertainty(self, position_var_m2: float = 0.0, velocity_var_m2ps2: float = 0.0,
+                        orientation_var_rad2: float = 0.0) -> None:
+        """Widen P where the inputs were not what the model assumed (a gap bridged with held samples,
+        a state the pulses keep contradicting): per-axis variances added to the position, velocity
+        and orientation errors. The nominal state and the stored history are left alone: to a
+        smoother the widening is process noise between this step and the next (the next step's
+        predicted P holds it, this step's filtered P does not), which is what it is."""
+        if not (position_var_m2 >= 0 and velocity_var_m2ps2 >= 0 and orientation_var_rad2 >= 0):
             raise FilterInputError("add_uncertainty: variances must be >= 0")
         P = self._P.copy()
         P[P_IDX, P_IDX] += np.eye(3) * position_var_m2
         P[V_IDX, V_IDX] += np.eye(3) * velocity_var_m2ps2
+        P[TH_IDX, TH_IDX] += np.eye(3) * orientation_var_rad2
         self._P = P
 
     def predict_unknown_motion(self, steps: int, acc_sensor_mps2, gyr_sensor_radps, f_source_global_mps2,
