@@ -888,6 +888,13 @@ class Pipeline:
         dof = max(3 * len(fix.coils_used) - 6, 1)
         return fix.residual_nis <= self.options.gate_nis_scale * chi2_gate(dof)
 
+    def _fix_global(self, fix: MagneticFix, R_global_source: np.ndarray):
+        """A fix in the global frame, the source turned by ``R_global_source``: the sensor from the
+        coil centre q_G, the lever R_GM r from the coil centre to the source MTx (the filter's p' is
+        q_G - lever_G), the sensor's orientation (a Rotation) and the 6x6 covariance."""
+        q_G, R_gs, cov_G = fix_to_global(fix, rotation_from_matrix(R_global_source))
+        return q_G, R_global_source @ self._r_lever, R_gs, cov_G
+
     def _widening_covers(self, seg: _Segment, fix: MagneticFix) -> tuple[float, float, float] | None:
         """The variances that widen a contradicted state to the restart prior, if so widened it
         covers ``fix`` (its position within the gate of the widened prediction plus the fix's own
@@ -899,9 +906,8 @@ class Pipeline:
         if i is None or seg.log[i].snapshot is None:
             return None
         entry = seg.log[i]
-        R_gm = entry.R_global_source
-        q_G, _, cov_G = fix_to_global(fix, rotation_from_matrix(R_gm))
-        delta = q_G - R_gm @ self._r_lever - entry.snapshot.position_m
+        q_G, lever_G, _, cov_G = self._fix_global(fix, entry.R_global_source)
+        delta = q_G - lever_G - entry.snapshot.position_m
         widen = (o.restart_position_std_m**2, o.restart_velocity_std_mps**2, o.restart_orientation_std_rad**2)
         S = entry.snapshot.pose_covariance[:3, :3] + cov_G[:3, :3] + widen[0] * np.eye(3)
         d2 = float(delta @ np.linalg.solve(S, delta))
@@ -954,8 +960,7 @@ class Pipeline:
             # restart from a wrong fix
             return
         R_gm = entry.R_global_source
-        lever_G = R_gm @ self._r_lever
-        q_G, R_gs_mag, cov_G = fix_to_global(fix, rotation_from_matrix(R_gm))
+        q_G, lever_G, R_gs_mag, cov_G = self._fix_global(fix, R_gm)
         if self.keep_fixes:
             self.fix_log.append((seg.name, ref, q_G))
         position_meas = q_G - lever_G  # the filter's p' is relative to the source MTx
@@ -1179,9 +1184,7 @@ class Pipeline:
         yield SOLVE_UNITS
         if not fix.ok or not self._fits_the_coils(fix):
             return  # no fix, or fields that fit no pose (metal): no evidence either way
-        R_gm = entry.R_global_source
-        lever_G = R_gm @ self._r_lever
-        q_G, _, _ = fix_to_global(fix, rotation_from_matrix(R_gm))
+        q_G, lever_G, _, _ = self._fix_global(fix, entry.R_global_source)
         yield from self._voted(seg, entry.index, q_G, lever_G, speed_mps, fix)
 
     def _voted(self, seg: _Segment, index: int, q_G: np.ndarray, lever_G: np.ndarray,

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracker.fusion.filter import N_CORE, P_IDX, TH_IDX
+from tracker.fusion.options import check_positive
 
 _RCOND = 1e-6  # eigenvalues of the normal matrix below this fraction of the largest are taken as zero
 # (singular values of the stacked rows below 1e-3 of the largest: the square root)
@@ -54,14 +55,8 @@ class JointOptions:
     memory_cycles: float = 200.0
 
     def validate(self) -> None:
-        for name in ("max_residual_m", "noise_m", "memory_cycles"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"joint.{name} must be a positive number, got {v!r}")
-        for name in ("min_cycles", "every_samples"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"joint.{name} must be a positive integer, got {v!r}")
+        check_positive("joint", self, ("max_residual_m", "noise_m", "memory_cycles"),
+                       ("min_cycles", "every_samples"))
 
 
 @dataclass(frozen=True, slots=True)

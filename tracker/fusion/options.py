@@ -21,6 +21,20 @@ from typing import Literal
 MeasurementModel = Literal["eq18", "eq20", "eq21"]
 
 
+def check_positive(prefix: str, options: object, numbers: tuple[str, ...],
+                   integers: tuple[str, ...] = ()) -> None:
+    """Refuse, by ``prefix.name``, a setting of ``options`` that must be a positive finite number
+    (``numbers``) or a positive integer (``integers``)."""
+    for name in numbers:
+        v = getattr(options, name)
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{prefix}.{name} must be a positive number, got {v!r}")
+    for name in integers:
+        v = getattr(options, name)
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"{prefix}.{name} must be a positive integer, got {v!r}")
+
+
 @dataclass(frozen=True, slots=True)
 class FilterOptions:
     # --- which measurement model of the paper (Sec. II-E) ---------------------------------------------

@@ -22,6 +22,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from tracker.fusion.options import check_positive
+
 _F3 = tuple[float, float, float]
 _RESUM_EVERY = 4096  # samples between exact re-summations of the window (34 s at 120 Hz)
 
@@ -43,13 +45,8 @@ class ZeroVelocityOptions:
     every_samples: int = 4
 
     def validate(self) -> None:
-        for name in ("window_s", "threshold", "velocity_std_mps"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"zero_velocity.{name} must be a positive number, got {v!r}")
-        if not (isinstance(self.every_samples, int) and self.every_samples >= 1):
-            raise ValueError(f"zero_velocity.every_samples must be a positive integer, "
-                             f"got {self.every_samples!r}")
+        check_positive("zero_velocity", self, ("window_s", "threshold", "velocity_std_mps"),
+                       ("every_samples",))
 
 
 class StillnessDetector:
