@@ -122,6 +122,14 @@ def test_sigterm_stops_cleanly_within_2_s(run):
     assert ("wearable/demo/alive", "put") in kinds and ("wearable/demo/alive", "delete") in kinds
 
 
+def test_the_daemon_takes_its_start_up_heap_out_of_the_garbage_collectors_scans(run):
+    """Service._freeze_heap, from `tracker run`: after start-up and again 2 s into streaming (a full
+    collection over the ~95,000 objects of the modules was a 40-55 ms stop of the data path)."""
+    frozen = [(e["stage"], e["objects"]) for e in run["logs"] if e.get("event") == "heap frozen"]
+    assert [stage for stage, _ in frozen] == ["start-up", "streaming"], frozen
+    assert 10_000 < frozen[0][1] <= frozen[1][1], frozen
+
+
 def test_coils_off_and_xm_to_config_are_the_last_commands(run):
     [path] = run["recordings"]
     r = RecordingReader(path)

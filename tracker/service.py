@@ -34,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import signal
 import time
 import traceback
@@ -66,6 +67,7 @@ RESTART_WINDOW_S = 60.0
 STOP_BUDGET_S = 1.5  # for coils off + XM to Config; the rest (recording, zenoh) follows
 BACKOFF_S = (0.25, 0.5, 1.0, 2.0, 4.0, 5.0)
 ALIGNMENT_CYCLES = 3  # pulse cycles of source magnetometer data the offset check looks at
+HEAP_FREEZE_AFTER_S = 2.0  # of streaming: the start-up's objects are in by then (Service._freeze_heap)
 
 XM_CHANNELS = (rec.XM_CHANNEL, rec.XM_HOST_CHANNEL)
 COIL_CHANNELS = (rec.COIL_CHANNEL, rec.COIL_HOST_CHANNEL)
@@ -196,7 +198,8 @@ class Service:
     ``track=False`` records without tracking (``tracker record``): no pipeline, no zenoh.
     ``record_path``: record into this file (``tracker record --out``); ``record_dir`` overrides the
     configuration's recording directory and switches recording on (``tracker run --record DIR``).
-    ``on_pose`` (tests, benchmarks) sees every published pose.
+    ``on_pose`` (tests, benchmarks) sees every published pose. ``freeze_heap``: the process is the
+    daemon's own (``tracker run``), so the service may set its garbage collector (:meth:`_freeze_heap`).
     """
 
     def __init__(
@@ -211,6 +214,7 @@ class Service:
         notifier: Notifier | None = None,
         on_pose: Callable[[Pose], None] | None = None,
         command: str = "tracker run",
+        freeze_heap: bool = False,
     ):
         self.cfg = cfg
         self.config_path = None if config_path is None else Path(config_path)
@@ -221,6 +225,7 @@ class Service:
         self.notifier = notifier or Notifier()
         self.on_pose = on_pose
         self.command = command
+        self.freeze_heap = freeze_heap
         self.log = get_logger("service", subject=cfg.zenoh.subject)
         self.counters = Counters()
         self.devices = {"xm": DeviceState(), "coil": DeviceState()}
@@ -375,6 +380,8 @@ class Service:
                 self.log.warning("MTx left the bus", did=f"{did:08X}", index=s.index)
         if not self._ready_sent:
             self._ready_sent = True
+            if self.freeze_heap:
+                asyncio.get_running_loop().call_later(HEAP_FREEZE_AFTER_S, self._freeze_heap, "streaming")
             self.notifier.ready(f"streaming: {len(s.dids)} MTx at {self.cfg.devices.rate_hz:g} Hz")
             self.log.info("streaming", mtx=len(s.dids), index=s.index)
         # MTx liveliness: a row of NaN is a device that delivered nothing
@@ -396,6 +403,21 @@ class Service:
             a.mag.append(s.mag_norm[self._source_row].copy())
             if s.index >= a.end_index and self._alignment_ready is not None:
                 self._alignment_ready.set()
+
+    def _freeze_heap(self, stage: str) -> None:
+        """Take the objects alive now out of the cyclic garbage collector's scans (gc.freeze).
+
+        Why: a full collection walks every tracked object, and after start-up those are ~95,000 (the
+        modules of numpy, scipy, zenoh and ours, nearly all immortal): 40-55 ms with the data path
+        stopped, once every 20-30 s, the daemon's longest pause by far (p50 of its collections 0.3
+        ms). Frozen, they are still freed when their last reference goes; only cycles among them are
+        never collected, and they were made once. Twice: after start-up (collected first, before any
+        device streams), and HEAP_FREEZE_AFTER_S into streaming, when the lazy imports of the first
+        fixes are in (without a collection: the data path is running)."""
+        if stage == "start-up":
+            gc.collect()
+        gc.freeze()
+        self.log.info("heap frozen", stage=stage, objects=gc.get_freeze_count())
 
     def _watchdog(self) -> None:
         if self._wd_interval is None:
@@ -512,6 +534,8 @@ class Service:
                 keys=f"{self.publisher.base}/*/pose",
             )
         self._start_recording_if_configured()
+        if self.freeze_heap:
+            self._freeze_heap("start-up")
 
     # -- recording ------------------------------------------------------------------------------------
     def _recording_wanted(self) -> Path | None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import json
 import os
 import socket
@@ -52,6 +53,10 @@ def subscriber_main(argv: list[str]) -> int:
 
     from tracker.client import session_config
 
+    # The instrument must not stall: with its cyclic collector on, a full collection (60-70 ms once
+    # the received poses had piled up) held the callback and showed as the daemon's latency maximum.
+    # Nothing here makes reference cycles; what it keeps is freed by reference counts at exit.
+    gc.disable()
     listen, out, n, timeout_s = argv[0], argv[1], int(argv[2]), float(argv[3])
     base = argv[4] if len(argv) > 4 else "wearable/demo"
     poses: list = []
@@ -238,6 +243,10 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
         daemon = subprocess.Popen(
             [sys.executable, "-m", "tracker", "run", "--config", str(cfg_path)], stderr=subprocess.PIPE
         )
+        # the rig stands for devices outside the PC, which do not pause: its heap is kept out of the
+        # full collections (58 ms each) while it streams, and given back afterwards (gc.unfreeze)
+        gc.collect()
+        gc.freeze()
         try:
             await asyncio.sleep(warmup_s + 2.0)  # start-up, first fixes
             cpu0, _ = _proc_stat(daemon.pid)
@@ -246,6 +255,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
             cpu1, rss = _proc_stat(daemon.pid)
             t1_ns = time.monotonic_ns()
         finally:
+            gc.unfreeze()
             daemon.send_signal(15)
             while daemon.poll() is None:
                 await asyncio.sleep(0.05)

@@ -58,6 +58,7 @@ def main(args: argparse.Namespace) -> int:
     configure_logging(cfg.logging.level, cfg.logging.format)
     command = "tracker run" + "".join(f" {a}" for a in sys.argv[2:]) if len(sys.argv) > 1 else "tracker run"
     service = Service(
-        cfg, config_path=args.config, record_dir=args.record, duration_s=args.duration, command=command
+        cfg, config_path=args.config, record_dir=args.record, duration_s=args.duration, command=command,
+        freeze_heap=True,
     )
     return asyncio.run(service.run())
