@@ -9,7 +9,9 @@ is one clock for every process of the machine, so latency = arrival - last byte 
 
 Figures: daemon_cpu_percent_7mtx (user + system CPU of the daemon over the streaming window, percent of
 one core), daemon_rss_mb_7mtx (its peak RSS), latency_p50_ms / p99 / max over the poses of the window
-(>= 10,000 in the full run; --quick runs a few seconds).
+(>= 10,000 in the full run; --quick runs a few seconds). The same three for the embedded default's
+size (the source and one segment: ``latency_*_ms_2mtx``, over fewer poses), whose path has no
+other segment's work in front of its pose.
 """
 
 from __future__ import annotations
@@ -330,6 +332,10 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "latency_p50_ms": med(runs7, "p50"),
         "latency_p99_ms": med(runs7, "p99"),
         "latency_max_ms": med(runs7, "max"),
+        "latency_p50_ms_2mtx": med(runs2, "p50"),
+        "latency_p99_ms_2mtx": med(runs2, "p99"),
+        "latency_max_ms_2mtx": med(runs2, "max"),
+        "poses_measured_2mtx": min(r["poses"] for r in runs2),
         "latency_p50_first_segment_ms": med(runs7, "p50_first_segment"),
         "latency_p50_last_segment_ms": med(runs7, "p50_last_segment"),
         "pty_to_daemon_read_p50_ms": med(runs7, "read_p50"),
