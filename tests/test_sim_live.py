@@ -68,3 +68,30 @@ def test_live_uses_the_board_currents_as_they_come():
     assert max(fired) <= 124 / 120 + 1e-12
     # going back replays the same numbers
     assert np.array_equal(src(124)[2][1], during)
+
+
+def test_prepared_ahead_the_stream_is_the_same_and_still_follows_the_board():
+    """LiveSource.prepare_ahead (the benchmark's rig): the current-free part computed up front for a
+    repetition and a half gives the same samples as computing it chunk by chunk while streaming, past
+    the prepared span too, with the currents still asked for sample by sample (never the future)."""
+    sc = small()
+    asked = []
+
+    def currents_at(t):
+        asked.append(np.max(t))
+        out = np.zeros((len(t), 3))
+        out[(t % 0.6 >= 0.3) & (t % 0.6 < 0.36), 1] = 1.5  # a Y pulse in every 0.6 s
+        return out
+
+    lazy = LiveSource(sc, seed=4, profile="paper", currents_at=currents_at, chunk_samples=12)
+    ahead = LiveSource(sc, seed=4, profile="paper", currents_at=currents_at, chunk_samples=12)
+    L = ahead.samples_per_loop
+    ahead.prepare_ahead(L + L // 2)
+    assert len(ahead._ahead) == 2 and not asked  # nothing of the magnetometer yet
+    for n in range(2 * L + 30):
+        a, b = lazy(n), ahead(n)
+        assert max(asked) <= n / 120 + 1e-12
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
+    assert not ahead._ahead  # both prepared repetitions were streamed from
+    assert any(np.any(currents_at(np.array([n / 120]))) for n in range(2 * L + 30))  # pulses in it

@@ -217,6 +217,10 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
         # 0.1 s physics chunks: a 1 s chunk of a 7-MTx body is ~100 ms of CPU at once, which on 2 cores
         # starves the daemon and shows as its latency (quick run: p99 147 -> 69 ms)
         rig = SimRig(sim_cfg, chunk_samples=12)
+        # ...and those chunks prepared before the stream (LiveSource.prepare_ahead): preparing one
+        # while streaming held the rig's frames back 26-44 ms, then sent them in a burst, which
+        # showed as the daemon's latency (a real XM sends every 8.3 ms); it costs the run ~20 s first
+        rig.source.prepare_ahead(round((warmup_s + stream_s + 7.0) * 120))
         emit = rig.xm._emit
         state = {"n": None}
 

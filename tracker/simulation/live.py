@@ -20,6 +20,7 @@ Coil failures of the scenario are not applied here: in live use the coil board o
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -52,9 +53,26 @@ class LiveSource:
         self.dids = self.scenario.dids
         self.imu_names = self.scenario.imu_names
         self._sim: Simulator | None = None
+        self._preps: list[PreparedChunk] = []  # the current repetition's chunks prepared ahead
         self._prep: PreparedChunk | None = None
         self._loop = -1
         self._chunk = -1
+        self._ahead: dict[int, tuple[Simulator, list[PreparedChunk]]] = {}
+
+    def prepare_ahead(self, n_samples: int) -> None:
+        """Compute now what does not depend on the coil currents for samples [0, n_samples): the
+        motion, the inertial outputs, the current-free fields and the unit-current ones, chunk by
+        chunk in order, as the stream would. Streaming them then costs only the magnetometer's
+        finishing with the board's currents: a benchmark's rig writes its frames on time instead of
+        stalling for every chunk it prepares (26 ms per 0.1 s chunk for 2 MTx, 44 ms for 7), which
+        sent them in bursts. The numbers are the same (tested); the memory is that of the chunks."""
+        L = self.samples_per_loop
+        ahead = {}
+        for loop in range(math.ceil(max(n_samples, 0) / L)):
+            sim = self._simulator(loop)
+            last = min(n_samples - loop * L, L)
+            ahead[loop] = (sim, [sim.prepare(c) for c in range(math.ceil(last / sim.chunk_samples))])
+        self._ahead = ahead
 
     def _simulator(self, loop: int) -> Simulator:
         L = None if loop == 0 else self.samples_per_loop
@@ -78,18 +96,22 @@ class LiveSource:
             raise ValueError(f"LiveSource: sample number {n} is negative")
         loop, k = divmod(int(n), self.samples_per_loop)
         if loop != self._loop or self._sim is None:
-            self._sim = self._simulator(loop)
+            self._sim, self._preps = self._ahead.pop(loop, None) or (self._simulator(loop), [])
             self._loop, self._chunk, self._prep = loop, -1, None
         c = k // self._sim.chunk_samples
         if c < self._chunk:
             # going back (a reconnect replays): rebuild this repetition from its start
-            self._sim = self._simulator(loop)
+            self._sim, self._preps = self._simulator(loop), []
             self._chunk, self._prep = -1, None
         while self._chunk < c:
             if self._prep is not None:
                 self._sim.advance(self._prep, self._prep.k1 - self._prep.k0)
             self._chunk += 1
-            self._prep = self._sim.prepare(self._chunk)
+            prepared, c_next = self._preps, self._chunk
+            if c_next < len(prepared):
+                self._prep, prepared[c_next] = prepared[c_next], None  # used once: let it go after
+            else:
+                self._prep = self._sim.prepare(c_next)
         prep = self._prep
         rel = k - prep.k0
         self._sim.advance(prep, rel + 1)
