@@ -408,8 +408,8 @@ class Service:
         """Take the objects alive now out of the cyclic garbage collector's scans (gc.freeze).
 
         Why: a full collection walks every tracked object, and after start-up those are ~95,000 (the
-        modules of numpy, scipy, zenoh and ours, nearly all immortal): 40-55 ms with the data path
-        stopped, once every 20-30 s, the daemon's longest pause by far (p50 of its collections 0.3
+        modules of numpy, scipy, zenoh and ours, nearly all immortal): 40-57 ms with the data path
+        stopped, once every 20-60 s, the daemon's longest pause by far (p50 of its collections 0.3
         ms). Frozen, they are still freed when their last reference goes; only cycles among them are
         never collected, and they were made once. Twice: after start-up (collected first, before any
         device streams), and HEAP_FREEZE_AFTER_S into streaming, when the lazy imports of the first

@@ -53,11 +53,11 @@ class LiveSource:
         self.dids = self.scenario.dids
         self.imu_names = self.scenario.imu_names
         self._sim: Simulator | None = None
-        self._preps: list[PreparedChunk] = []  # the current repetition's chunks prepared ahead
+        self._preps: list[PreparedChunk | None] = []  # this repetition's chunks prepared ahead
         self._prep: PreparedChunk | None = None
         self._loop = -1
         self._chunk = -1
-        self._ahead: dict[int, tuple[Simulator, list[PreparedChunk]]] = {}
+        self._ahead: dict[int, tuple[Simulator, list[PreparedChunk | None]]] = {}
 
     def prepare_ahead(self, n_samples: int) -> None:
         """Compute now what does not depend on the coil currents for samples [0, n_samples): the
@@ -67,7 +67,7 @@ class LiveSource:
         stalling for every chunk it prepares (26 ms per 0.1 s chunk for 2 MTx, 44 ms for 7), which
         sent them in bursts. The numbers are the same (tested); the memory is that of the chunks."""
         L = self.samples_per_loop
-        ahead = {}
+        ahead: dict[int, tuple[Simulator, list[PreparedChunk | None]]] = {}
         for loop in range(math.ceil(max(n_samples, 0) / L)):
             sim = self._simulator(loop)
             last = min(n_samples - loop * L, L)
