@@ -214,12 +214,13 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     write_ns: dict[int, int] = {}
 
     async def main() -> dict:
-        # 0.1 s physics chunks: a 1 s chunk of a 7-MTx body is ~100 ms of CPU at once, which on 2 cores
-        # starves the daemon and shows as its latency (quick run: p99 147 -> 69 ms)
-        rig = SimRig(sim_cfg, chunk_samples=12)
-        # ...and those chunks prepared before the stream (LiveSource.prepare_ahead): preparing one
-        # while streaming held the rig's frames back 26-44 ms, then sent them in a burst, which
-        # showed as the daemon's latency (a real XM sends every 8.3 ms); it costs the run ~20 s first
+        # The physics prepared before the stream (LiveSource.prepare_ahead): preparing a chunk while
+        # streaming held the rig's frames back (a 1 s chunk of 7 MTx ~100 ms of CPU at once; 0.1 s
+        # chunks, used until then, 26-44 ms each), then sent them in a burst, which showed as the
+        # daemon's latency (a real XM sends every 8.3 ms). In the default 1 s chunks: 2.4-3x less
+        # to prepare than in 0.1 s ones (7 MTx: 1.2 against 2.9 s per 10 s of samples), and the
+        # streaming of them a third cheaper (0.66 against 1.00 s)
+        rig = SimRig(sim_cfg)
         rig.source.prepare_ahead(round((warmup_s + stream_s + 7.0) * 120))
         emit = rig.xm._emit
         state = {"n": None}
