@@ -171,8 +171,9 @@ class SimRig:
 
     def __init__(self, cfg: Config, *, realtime: bool = True, chunk_samples: int | None = None):
         """``chunk_samples``: how many samples the physics computes at a time (default: 1 s). Smaller
-        chunks spread the compute (a benchmark sharing 2 cores with the daemon wants that) but draw a
-        different noise realisation: the embedded default keeps the default."""
+        chunks spread the compute while streaming, but cost more in all and draw a different noise
+        realisation; a benchmark prepares the chunks before the stream instead
+        (``self.source.prepare_ahead``, tracker.bench.daemon)."""
         check_simulation(cfg)
         self.cfg = cfg
         self.scenario = rig_scenario(cfg)
