@@ -1,4 +1,4 @@
-"""`tracker replay RECORDING`: the poses of a recording, one JSON object per line.
+"""`tracker replay RECORDING`: the poses of a recording, one JSON object per line (or CSV rows).
 
 The recording's own pipeline options (a daemon recording stores them) give the live run's poses
 bit for bit; ``--method`` re-runs the same bytes through another fusion method.
@@ -6,27 +6,41 @@ bit for bit; ``--method`` re-runs the same bytes through another fusion method.
 
 from __future__ import annotations
 
+import io
 import sys
 from pathlib import Path
 
 from drivers.recording import RecordingReader
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS, method_options
+from tracker.pose_csv import PoseCsvWriter
 from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, pipeline_inputs, run_records
 from tracker.smoothing import smoothed_poses
 
 NAME = "replay"
-HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each"
+HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each (or CSV)"
+FORMATS = ("jsonl", "csv")
 
 
 def add_arguments(p) -> None:
     p.add_argument("recording", type=Path, help="an MCAP recording")
     p.add_argument("--out", type=Path, default=None, help="write the poses here (default: stdout)")
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="jsonl (the zenoh payloads, one per line) or csv (tracker.pose_csv: a header, one "
+                        "row per pose, the covariance as six standard deviations); default: csv for an "
+                        "--out ending in .csv, else jsonl")
     p.add_argument("--method", choices=sorted(METHODS), default=None,
                    help="fusion method (default: the one the recording was made with, else the default)")
     p.add_argument("--smooth", action="store_true",
                    help="RTS-smoothed poses (offline: each pose sees about 6 s of the future)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def output_format(out: Path | None, asked: str | None) -> str:
+    """The --format asked for, else what --out's suffix says (.csv), else jsonl."""
+    if asked is not None:
+        return asked
+    return "csv" if out is not None and out.suffix.lower() == ".csv" else "jsonl"
 
 
 def main(args) -> int:
@@ -41,10 +55,13 @@ def main(args) -> int:
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
         return 2
+    fmt = output_format(args.out, args.format)
     show = not args.quiet and sys.stderr.isatty()
     # a progress bar needs the length: one more pass over the XM channel, only when one is shown
     total = sum(1 for _ in reader.messages(XM_CHANNEL)) if show else 0
     out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
+    text = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True) if fmt == "csv" else None
+    csv_out = PoseCsvWriter(text) if text is not None else None
     n = 0
     try:
         records = reader.messages(*INPUT_CHANNELS)
@@ -53,13 +70,18 @@ def main(args) -> int:
         else:
             poses = run_records(records, pipeline)
         for pose in poses:
-            out.write(encode_pose_json(pose) + b"\n")
+            if csv_out is not None:
+                csv_out.write(pose)
+            else:
+                out.write(encode_pose_json(pose) + b"\n")
             n += 1
             if show and n % 600 == 0:
                 done = min(1.0, pipeline.samples / max(total, 1))
                 bar = "#" * int(30 * done)
                 print(f"\r[{bar:<30s}] {100 * done:5.1f} %  {n} poses", end="", file=sys.stderr, flush=True)
     finally:
+        if text is not None:
+            text.detach()  # the stream stays ours to close (stdout: to keep)
         if args.out:
             out.close()
         else:
