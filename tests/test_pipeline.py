@@ -16,7 +16,14 @@ from tracker.evaluation.table import pipeline_for_sim, records_of, run_scenario
 from tracker.magnetic.demodulation import PulseFlags
 from tracker.magnetic.options import MagneticOptions
 from tracker.payloads import encode_pose_json
-from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
+from tracker.pipeline import (
+    DEFAULT_METHOD,
+    METHODS,
+    Pipeline,
+    PipelineOptions,
+    method_options,
+    without_method,
+)
 from tracker.pose import PoseFlags
 from tracker.replay import XM_CHANNEL, InputDecoder, options_for_profile, run_records
 from tracker.simulation.generate import generate
@@ -148,6 +155,23 @@ def test_the_tight_walk_method_sets_its_demodulation_and_keeps_the_rest_of_the_m
     assert tight.mag_noise_T == 7e-9 and tight.baseline_pre_s == 0.12
     for name in ("paper", "tight"):
         assert method_options(name, base).magnetic == base.magnetic
+
+
+def test_a_method_on_another_methods_options_is_that_method_as_defined():
+    """``tracker replay --method NAME`` on a daemon's recording: its options (the embedded default's
+    tight-still) with NAME are the options a daemon configured with NAME would have recorded. Until
+    2026-12-24 NAME kept the recorded method's other choices (the paper's method replayed with the
+    zero-velocity updates, the early pulses and the walk-weighted demodulation)."""
+    from tracker.config import load_config
+    from tracker.service import pipeline_options
+
+    cfg = load_config()
+    recorded = pipeline_options(cfg)
+    assert recorded.zero_velocity is not None and recorded.early_pulses  # the default's own choices
+    for name in METHODS:
+        configured = pipeline_options(replace(cfg, tracking=replace(cfg.tracking, method=name)))
+        assert method_options(name, without_method(recorded)) == configured, name
+    assert without_method(recorded).magnetic.mag_noise_T == recorded.magnetic.mag_noise_T  # configuration
 
 
 def test_walk_weighted_demodulation_cuts_the_causal_error_of_a_walking_arm():

@@ -381,6 +381,28 @@ METHODS["tight-joint"] = dict(METHODS["tight-still"], joint=JointOptions())
 DEFAULT_METHOD = "tight-still"
 
 
+def without_method(options: PipelineOptions) -> PipelineOptions:
+    """``options`` with every field that some method of METHODS sets put back to its default.
+
+    What is left is the configuration (rates, geometry, noise figures, calibration), on which
+    :func:`method_options` builds any method as that method defines it, whichever method made
+    ``options``. Why: a method names only the fields it changes from PipelineOptions(), so on a base
+    that another method made it would inherit that method's others (the paper's method on a
+    ``tight-still`` recording kept the zero-velocity updates, the early pulses and the walk-weighted
+    demodulation)."""
+    default, top, in_filter, in_magnetic = PipelineOptions(), set(), set(), set()
+    for changes in METHODS.values():
+        top |= set(changes) - {"filter", "magnetic"}
+        in_filter |= set(changes.get("filter", {}))
+        in_magnetic |= set(changes.get("magnetic", {}))
+    return replace(
+        options,
+        filter=replace(options.filter, **{k: getattr(default.filter, k) for k in in_filter}),
+        magnetic=replace(options.magnetic, **{k: getattr(default.magnetic, k) for k in in_magnetic}),
+        **{k: getattr(default, k) for k in top},
+    )
+
+
 @dataclass(slots=True)
 class _Logged:
     """What sample k left behind, for re-propagation and for fixes that refer back to k."""

@@ -21,7 +21,7 @@ from pathlib import Path
 from drivers.coil_stream import CoilEventStream
 from drivers.recording import RecordingReader
 from drivers.xbus_stream import XbusSampleStream
-from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options
+from tracker.pipeline import DEFAULT_METHOD, Pipeline, PipelineOptions, method_options, without_method
 from tracker.pose import Pose
 from tracker.simulation.profiles import PROFILES, get_profile
 
@@ -84,8 +84,13 @@ def options_for_profile(options: PipelineOptions, profile: str) -> PipelineOptio
     return replace(options, magnetic=mag, acc_lag_s=lag_s(prof.acc), gyr_lag_s=lag_s(prof.gyr))
 
 
-def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | None = None) -> Pipeline:
-    """A pipeline set up from a recording's metadata: which DID is the source, which are segments."""
+def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | None = None,
+                           method: str | None = None) -> Pipeline:
+    """A pipeline set up from a recording's metadata: which DID is the source, which are segments.
+
+    ``options``: these instead of the recording's own (a daemon's) or the default method's (any other).
+    ``method``: that fusion method as it is defined (tracker eval's), on those options' configuration
+    (tracker.pipeline.without_method: none of the recorded method's choices carried over)."""
     meta = reader.metadata
     try:
         dids = [int(d, 0) if isinstance(d, str) else int(d) for d in _json_value(meta, "dids")]
@@ -112,6 +117,8 @@ def pipeline_for_recording(reader: RecordingReader, options: PipelineOptions | N
                 # the simulated MTx's figures, as tracker eval configures them (arm walking: 16.5 mm
                 # with the defaults' 50 nT magnetometer, 13.8 with the paper profile's 6 nT)
                 options = options_for_profile(options, meta["profile"])
+    if method is not None:
+        options = method_options(method, without_method(options))
     # a simulated recording says which hemisphere its mounting implies: it replaces the default one
     # (as the daemon's simulated rig does, tracker.service.pipeline_options), never a chosen one
     hemisphere = _json_value(meta, "hemisphere", None)

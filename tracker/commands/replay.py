@@ -12,7 +12,7 @@ from pathlib import Path
 
 from drivers.recording import RecordingReader
 from tracker.payloads import encode_pose_json
-from tracker.pipeline import METHODS, method_options
+from tracker.pipeline import METHODS
 from tracker.pose_csv import PoseCsvWriter
 from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, pipeline_inputs, run_records
 from tracker.smoothing import smoothed_poses
@@ -30,7 +30,8 @@ def add_arguments(p) -> None:
                         "row per pose, the covariance as six standard deviations); default: csv for an "
                         "--out ending in .csv, else jsonl")
     p.add_argument("--method", choices=sorted(METHODS), default=None,
-                   help="fusion method (default: the one the recording was made with, else the default)")
+                   help="fusion method, as tracker eval defines it, on the recording's configuration "
+                        "(default: the one the recording was made with, else the default)")
     p.add_argument("--smooth", action="store_true",
                    help="RTS-smoothed poses (offline: each pose sees about 6 s of the future)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -49,9 +50,7 @@ def main(args) -> int:
         return 2
     try:
         reader = RecordingReader(args.recording)
-        pipeline = pipeline_for_recording(reader)
-        if args.method is not None:
-            pipeline = pipeline_for_recording(reader, method_options(args.method, pipeline.options))
+        pipeline = pipeline_for_recording(reader, method=args.method)
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
         return 2
