@@ -2,6 +2,7 @@ import os
 from pathlib import Path
 
 import pytest
+import structlog
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -20,3 +21,13 @@ def broad_dir() -> Path:
     if not (BROAD_DIR / "data_mat").is_dir():
         pytest.skip(f"BROAD data not found at {BROAD_DIR}")
     return BROAD_DIR
+
+
+@pytest.fixture(autouse=True)
+def _logging_left_as_found():
+    """Logging is configured for the whole process (tracker.logs.configure_logging, the daemon's
+    choice): a test that configures it (a command's main, a SIGHUP reload) binds it to the stream
+    pytest captured for that test, which is closed after it, and a later in-process service's first
+    line then failed with "I/O operation on closed file". Each test starts from structlog's defaults."""
+    yield
+    structlog.reset_defaults()

@@ -52,7 +52,11 @@ class PoseCsvWriter:
 
     def __init__(self, stream: TextIO):
         self._writer = csv.writer(stream, lineterminator="\n")
+        # the csv module quotes a field with the row terminator's characters only, and readers end a
+        # row at a bare CR too: a segment name with one is quoted (with the whole row)
+        self._quoted = csv.writer(stream, lineterminator="\n", quoting=csv.QUOTE_ALL)
         self._writer.writerow(COLUMNS)
 
     def write(self, pose: Pose) -> None:
-        self._writer.writerow(pose_row(pose))
+        row = pose_row(pose)
+        (self._quoted if "\r" in row[0] else self._writer).writerow(row)
