@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import zenoh
 from faults_support import sim_config, started, stop
@@ -33,9 +34,11 @@ def test_status_of_a_running_daemon_from_another_process(tmp_path):
     async def main():
         task = await started(svc)
         await asyncio.sleep(1.5)  # a status of the streaming daemon (it refreshes it every second)
-        as_json = await asyncio.to_thread(_status_cli, "--connect", endpoint, "--json")
-        as_text = await asyncio.to_thread(_status_cli, "demo", "--connect", endpoint)
-        other = await asyncio.to_thread(_status_cli, "nobody", "--connect", endpoint, "--timeout", "0.5")
+        as_json, as_text, other = await asyncio.gather(  # three clients at once
+            asyncio.to_thread(_status_cli, "--connect", endpoint, "--json"),
+            asyncio.to_thread(_status_cli, "demo", "--connect", endpoint),
+            asyncio.to_thread(_status_cli, "nobody", "--connect", endpoint, "--timeout", "0.5"),
+        )
         return await stop(svc, task), as_json, as_text, other
 
     rc, as_json, as_text, other = asyncio.run(main())
@@ -93,9 +96,9 @@ def test_unhealthy_answers_fail_and_say_why_and_the_healthy_ones_still_print():
             session.declare_queryable(key, lambda q, key=key, make=make: q.reply(key, make()))
             for key, make in answers.items()
         ]
-        everyone = _status_cli("--connect", endpoint, "--json")
-        one = _status_cli("ok", "--connect", endpoint)
-        text = _status_cli("old", "--connect", endpoint)
+        with ThreadPoolExecutor(3) as pool:  # three clients at once
+            everyone, one, text = pool.map(lambda a: _status_cli(*a, "--connect", endpoint),
+                                           (("--json",), ("ok",), ("old",)))
         for q in queryables:
             q.undeclare()
     assert everyone.returncode == 1
