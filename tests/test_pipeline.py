@@ -172,6 +172,14 @@ def test_a_method_on_another_methods_options_is_that_method_as_defined():
         configured = pipeline_options(replace(cfg, tracking=replace(cfg.tracking, method=name)))
         assert method_options(name, without_method(recorded)) == configured, name
     assert without_method(recorded).magnetic.mag_noise_T == recorded.magnetic.mag_noise_T  # configuration
+    # a simulated recording (the default method on its profile's figures): NAME as tracker eval runs it
+    from tracker.replay import PROFILES
+
+    for profile in PROFILES:
+        simulated = options_for_profile(method_options(DEFAULT_METHOD), profile)
+        for name in METHODS:
+            evaluated = options_for_profile(method_options(name), profile)
+            assert method_options(name, without_method(simulated)) == evaluated, (profile, name)
 
 
 def test_walk_weighted_demodulation_cuts_the_causal_error_of_a_walking_arm():
