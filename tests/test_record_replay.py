@@ -206,3 +206,22 @@ def test_tracker_record_then_replay(tmp_path):
     pl = pipeline_for_recording(rd)
     assert pl.source_did == 0x00300100 and pl.segment_names == {0x00300101: "upper_arm"}
 
+
+
+def test_replay_of_a_cut_recording_says_where_it_ends_and_of_a_raw_capture_what_it_is(tmp_path, capsys):
+    """A recording cut short (a crash, a copy interrupted) replays up to the cut and says so, even
+    with --quiet; a file that is no recording (a raw Xbus capture) is refused with what it starts with."""
+    from regression_support import DAMAGED, RECORDING
+
+    from tracker.cli import main as cli_main
+
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(RECORDING.read_bytes()[:30_000])
+    assert cli_main(["replay", str(cut), "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    poses = [json.loads(line) for line in out.splitlines()]
+    assert poses and poses[-1]["index"] > poses[0]["index"]
+    assert f"tracker replay: {cut} ends early after " in err and "claims" in err
+    assert cli_main(["replay", str(DAMAGED)]) == 2
+    err = capsys.readouterr().err
+    assert "not a recording that can be read" in err and "not an MCAP file: starts with" in err

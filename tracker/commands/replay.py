@@ -50,6 +50,8 @@ def main(args) -> int:
         return 2
     try:
         reader = RecordingReader(args.recording)
+        if reader.truncated and not reader.channels:
+            raise ValueError(f"{args.recording}: not a recording that can be read ({reader.error})")
         pipeline = pipeline_for_recording(reader, method=args.method)
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
@@ -87,6 +89,9 @@ def main(args) -> int:
             out.flush()
     if show:
         print(file=sys.stderr)
+    if reader.truncated:  # a crash or a copy cut short: what came before is all replayed (even --quiet)
+        print(f"tracker replay: {args.recording} ends early after {len(reader)} messages ({reader.error}); "
+              f"the poses go up to there", file=sys.stderr)
     if not args.quiet:
         stats = {name: vars(s) | {"last_fix": None} for name, s in pipeline.segment_stats().items()}
         print(f"tracker replay: {n} poses from {pipeline.samples} samples; {stats}", file=sys.stderr)
