@@ -170,23 +170,28 @@ def options_to_json(options: PipelineOptions) -> dict:
     return clean(to_table(options))
 
 
+_ORIGIN = np.zeros(3)
+_ORIGIN.flags.writeable = False
+_SOURCE_COVARIANCE = np.zeros((6, 6))
+_SOURCE_COVARIANCE[3:, 3:] = np.nan
+_SOURCE_COVARIANCE.flags.writeable = False
+
+
 def source_pose(pose: Pose) -> Pose:
     """The source's pose from a segment pose of the same sample: at the origin by definition, oriented
-    by the source MTx. Position covariance 0 (exact); orientation covariance unknown (NaN -> null)."""
-    cov = np.zeros((6, 6))
-    cov[3:, 3:] = np.nan
+    by the source MTx. Position covariance 0 (exact); orientation covariance unknown (NaN -> null).
+    The constant parts are shared, read-only arrays (made once, not at every sample)."""
     q = np.asarray(pose.quat_global_source, dtype=float)
-    zero = np.zeros(3)
     return Pose(
         segment=SOURCE_SEGMENT,
         index=pose.index,
         time_s=pose.time_s,
-        position_m=zero,
-        position_source_m=zero,
-        velocity_mps=zero,
+        position_m=_ORIGIN,
+        position_source_m=_ORIGIN,
+        velocity_mps=_ORIGIN,
         quat_global_sensor=q,
         quat_global_source=q,
-        covariance=cov,
+        covariance=_SOURCE_COVARIANCE,
         flags=pose.flags & (PoseFlags.GAP | PoseFlags.SOURCE_LOST),
         host_time_ns=pose.host_time_ns,
     )
@@ -303,12 +308,16 @@ class Service:
                 self._fault(f"coil {item.kind.name.lower()}: {item.detail}")
             if pipeline is None:
                 continue
+            pose = None
             try:
                 # each pose goes out as soon as its segment is done, not after the sample's last one
                 for pose in pipeline.feed_iter(item):
                     self._publish(pose, t_ns)
             except Exception as exc:  # a bug, or input the pipeline cannot take
                 self._pipeline_error(exc, type(item).__name__)
+            if pose is not None:
+                # the source's pose after the sample's last segment: no segment's waits for it
+                self._publish_source(pose)
         if pipeline is not None:
             self._run_deferred(pipeline)
             if self.smoother is not None:
@@ -351,14 +360,17 @@ class Service:
         pub = self.publisher
         if pub is not None:
             pub.publish_pose(pose)
-            if pose.index != self._last_source_index:
-                self._last_source_index = pose.index
-                pub.publish_pose(source_pose(pose))
         r = self.recorder
         if r is not None and r.include_poses:
             r.write_encoded_json(rec.POSES_CHANNEL, t_ns, encode_pose_json(pose))
         if self.on_pose is not None:
             self.on_pose(pose)
+
+    def _publish_source(self, pose: Pose) -> None:
+        """The source's pose of ``pose``'s sample, once per sample."""
+        if self.publisher is not None and pose.index != self._last_source_index:
+            self._last_source_index = pose.index
+            self.publisher.publish_pose(source_pose(pose))
 
     def _on_sample(self, s: BusSample) -> None:
         c = self.counters
