@@ -5,7 +5,10 @@ tests/regression/ holds byte streams that stay fixed, and the output expected fr
   XM with two MTx and the coil board, their bytes and the pipeline options); expected the poses of
   ``tracker replay`` with its own options (``default-6s.recorded.csv``) and with ``--method paper``
   (``default-6s.paper.csv``), every sixth pose (tracker.pose_csv's columns);
-- ``xm-damaged.bin``: that recording's Xbus Master bytes damaged at 1 % of them from the first MTData
+- ``walk7-4s.mcap``: 4 s of the daemon with seven MTx (the source and six segments on the simulated
+  rig's ``walk``, as ``tracker bench`` runs it): the segments' deferred work shared out sample by
+  sample; expected ``walk7-4s.recorded.csv``, every 13th pose (so every segment's turn comes);
+- ``xm-damaged.bin``: the default recording's Xbus Master bytes damaged at 1 % of them from the first MTData
   on (bytes flipped, garbage and false preambles inserted, runs cut out; the start-up replies intact,
   so that MTData is parsed with the Configuration); expected ``tracker decode``'s frame lines (their
   SHA-256 and every tenth of them) and its summary line (``xm-damaged.decode.json``).
@@ -28,26 +31,35 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent / "regression"
+# name -> (methods replayed: "recorded" is the recording's own options; the stride of the sampled poses)
+RECORDINGS = {
+    "default-6s": (("recorded", "paper"), 6),  # 20 Hz: a change in the filter carries on after it
+    "walk7-4s": (("recorded",), 13),  # six segments interleaved: 13 visits each in turn
+}
 RECORDING = HERE / "default-6s.mcap"
 DAMAGED = HERE / "xm-damaged.bin"
 DECODE_EXPECTED = HERE / "xm-damaged.decode.json"
-METHODS = ("recorded", "paper")  # the recording's own options, and the paper's method on its bytes
-POSE_STRIDE = 6  # 20 Hz: a change anywhere in the filter carries on into the poses after it
 FRAME_STRIDE = 10
 DAMAGE_SEED = 2026_12_24
+CASES = [(name, method) for name, (methods, _) in RECORDINGS.items() for method in methods]
 
 
-def expected_poses_path(method: str) -> Path:
-    return HERE / f"default-6s.{method}.csv"
+def recording_path(name: str) -> Path:
+    return HERE / f"{name}.mcap"
 
 
-def replay_rows(method: str) -> list[list[str]]:
-    """tracker replay of RECORDING as CSV rows (header first), ``method`` "recorded" or a method name."""
+def expected_poses_path(name: str, method: str) -> Path:
+    return HERE / f"{name}.{method}.csv"
+
+
+def replay_rows(name: str, method: str) -> list[list[str]]:
+    """tracker replay of recording ``name`` as CSV rows (header first), ``method`` "recorded" or a
+    method's name (``--method``)."""
     from drivers.recording import RecordingReader
     from tracker.pose_csv import PoseCsvWriter
     from tracker.replay import INPUT_CHANNELS, pipeline_for_recording, run_records
 
-    reader = RecordingReader(RECORDING)
+    reader = RecordingReader(recording_path(name))
     pipeline = pipeline_for_recording(reader, method=None if method == "recorded" else method)
     buf = io.StringIO()
     writer = PoseCsvWriter(buf)
@@ -56,11 +68,11 @@ def replay_rows(method: str) -> list[list[str]]:
     return list(csv.reader(io.StringIO(buf.getvalue())))
 
 
-def sampled(rows: list[list[str]]) -> list[list[str]]:
-    """The header, every POSE_STRIDE-th pose and the last."""
+def sampled(rows: list[list[str]], stride: int) -> list[list[str]]:
+    """The header, every ``stride``-th pose and the last."""
     body = rows[1:]
-    keep = body[::POSE_STRIDE]
-    if body and (len(body) - 1) % POSE_STRIDE:
+    keep = body[::stride]
+    if body and (len(body) - 1) % stride:
         keep.append(body[-1])
     return [rows[0], *keep]
 
@@ -110,10 +122,30 @@ def damage(data: bytes, seed: int = DAMAGE_SEED, rate: float = 0.01) -> bytes:
     return bytes(out)
 
 
+def _walk7_config(tmp: Path):
+    """The embedded default with the rig's ``walk`` and six segments (tracker.bench.daemon's layout)."""
+    import dataclasses
+
+    from tracker.bench.daemon import SEGMENT_DIDS, SEGMENT_NAMES
+    from tracker.config import DeviceId, load_config
+
+    f = tmp / "walk7.toml"
+    f.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:7455"]\n[recording]\ninclude_poses = false\n'
+                 '[logging]\nlevel = "warning"\n')
+    cfg = load_config(f)
+    devices = dataclasses.replace(cfg.devices, expected_mtx=7, segments={
+        DeviceId(d): n for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True)})
+    return dataclasses.replace(cfg, devices=devices,
+                               simulation=dataclasses.replace(cfg.simulation, scenario="walk"))
+
+
 def record_inputs() -> None:
-    """A new RECORDING from the embedded default daemon, and its damaged XM bytes."""
+    """New recordings from the daemon on the simulated devices, and the default one's damaged XM bytes."""
+    import asyncio
+
     from drivers.recording import RecordingReader
     from tracker.replay import XM_CHANNEL
+    from tracker.service import Service
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "regression.toml"
@@ -123,14 +155,18 @@ def record_inputs() -> None:
                         "--record", str(Path(tmp) / "rec")], check=True, capture_output=True)
         (made,) = (Path(tmp) / "rec").glob("*.mcap")
         RECORDING.write_bytes(made.read_bytes())
+        svc = Service(_walk7_config(Path(tmp)), record_path=recording_path("walk7-4s"), duration_s=4.0)
+        if asyncio.run(svc.run()) != 0:
+            raise RuntimeError("the seven-MTx daemon did not run cleanly")
     xm = b"".join(data for _, _, data in RecordingReader(RECORDING).messages(XM_CHANNEL))
     DAMAGED.write_bytes(damage(xm))
 
 
 def write_expected() -> None:
-    for method in METHODS:
-        with expected_poses_path(method).open("w", newline="") as f:
-            csv.writer(f, lineterminator="\n").writerows(sampled(replay_rows(method)))
+    for name, method in CASES:
+        with expected_poses_path(name, method).open("w", newline="") as f:
+            rows = sampled(replay_rows(name, method), RECORDINGS[name][1])
+            csv.writer(f, lineterminator="\n").writerows(rows)
     DECODE_EXPECTED.write_text(json.dumps(decode_digest(decode_lines(DAMAGED)), indent=1) + "\n")
 
 

@@ -15,10 +15,11 @@ import math
 
 import pytest
 from regression_support import (
+    CASES,
     DAMAGED,
     DECODE_EXPECTED,
     FRAME_STRIDE,
-    METHODS,
+    RECORDINGS,
     decode_digest,
     decode_lines,
     expected_poses_path,
@@ -42,12 +43,12 @@ def _close(column: str, got: str, want: str) -> bool:
     return abs(a - b) <= ABS_TOL.get(column, DEFAULT_ABS_TOL)
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_the_stored_recording_replays_to_the_stored_poses(method):
-    path = expected_poses_path(method)
+@pytest.mark.parametrize(("name", "method"), CASES)
+def test_the_stored_recording_replays_to_the_stored_poses(name, method):
+    path = expected_poses_path(name, method)
     with path.open(newline="") as f:
         want = list(csv.reader(f))
-    got = sampled(replay_rows(method))
+    got = sampled(replay_rows(name, method), RECORDINGS[name][1])
     assert got[0] == want[0], f"{path.name}: the CSV columns changed; regenerate: {REGENERATE}"
     assert len(got) == len(want), (
         f"{path.name}: {len(got) - 1} sampled poses instead of {len(want) - 1}; regenerate: {REGENERATE}")
