@@ -237,3 +237,25 @@ def test_progress_lines_and_bar():
     assert bar.getvalue().startswith("\r[###############...............] 1/2") and "\n" not in bar.getvalue()
     p.done("y")
     assert bar.getvalue().count("\r") == 2 and bar.getvalue().endswith("\n")
+
+
+def test_a_repetition_is_simulated_once_for_all_the_runs_made_of_it(monkeypatch):
+    """run_scenario keeps the last few simulations (tracker.evaluation.table.simulated_run): the same
+    repetition with other options is not simulated again, and no run can change it for the next."""
+    from collections import OrderedDict
+
+    import tracker.evaluation.table as table
+    from tracker.simulation.scenario import load_scenario
+
+    made = []
+    real = table.generate
+    monkeypatch.setattr(table, "generate", lambda *a, **k: made.append(a) or real(*a, **k))
+    monkeypatch.setattr(table, "_SIMULATED", OrderedDict())
+    sc = load_scenario("t1_rotation")
+    first = table.simulated_run(sc, 3, "paper")
+    assert table.simulated_run(load_scenario("t1_rotation"), 3, "paper") is first and len(made) == 1
+    with pytest.raises(ValueError, match="read-only"):
+        first[0].acc_mps2[0, 0, 0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        first[0].truth["source"].position_m[0, 0] = 1.0
+    assert table.simulated_run(sc, 4, "paper")[0].seed == 4 and len(made) == 2

@@ -15,7 +15,9 @@ truth at the sample each fix refers to.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+import pickle
+from collections import OrderedDict
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -84,6 +86,40 @@ def pipeline_for_sim(res: SimResult, options: PipelineOptions) -> Pipeline:
     return Pipeline(res.dids[0], segments, options)
 
 
+_SIMULATED: OrderedDict[bytes, tuple[SimResult, list[tuple[str, int, bytes]]]] = OrderedDict()
+_SIMULATED_KEPT = 4
+
+
+def _read_only(obj) -> None:
+    """Every array of a SimResult (and of its truth's frames) made read-only."""
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+        elif isinstance(value, dict):
+            for frame in value.values():
+                _read_only(frame)
+
+
+def simulated_run(sc: Scenario, seed: int, profile: str) -> tuple[SimResult, list[tuple[str, int, bytes]]]:
+    """generate(sc, seed, profile) and its devices' byte records, the last few kept.
+
+    Why: a test or an evaluation that runs one repetition with several options (gated and ungated,
+    two methods, a parameter swept) simulated it again for each, 0.9 s of a run's 2.3 s (27 of the
+    39 simulations in the tests that call run_scenario). The result is the same object each time, its
+    arrays read-only, so no caller can change what the next one gets."""
+    key = pickle.dumps((sc, seed, profile))
+    kept = _SIMULATED.get(key)
+    if kept is None:
+        res = generate(sc, seed=seed, profile=profile, keep_internal=False)
+        _read_only(res)
+        kept = _SIMULATED[key] = (res, records_of(res))
+        while len(_SIMULATED) > _SIMULATED_KEPT:
+            _SIMULATED.popitem(last=False)
+    _SIMULATED.move_to_end(key)
+    return kept
+
+
 def run_scenario(scenario: str | Scenario, seed: int, profile: str, options: PipelineOptions,
                  keep_series: bool = False, smooth: bool = False, gate=None,
                  schedule: NamedSchedule | None = None) -> list[RunResult]:
@@ -101,13 +137,13 @@ def run_scenario(scenario: str | Scenario, seed: int, profile: str, options: Pip
         sc = load_scenario(scenario)
     if schedule is not None:
         sc = schedule.applied_to(sc)
-    res = generate(sc, seed=seed, profile=profile, keep_internal=False)
+    res, records = simulated_run(sc, seed, profile)
     pipeline = pipeline_for_sim(res, options)
     segments = pipeline.segment_names
     pipeline.keep_fixes = True
     smoother = SmoothedRun(pipeline) if smooth else None
     poses = []
-    for item in pipeline_inputs(records_of(res)):
+    for item in pipeline_inputs(records):
         if gate is not None and not gate.admit(item):
             continue
         out = smoother.feed(item) if smoother is not None else pipeline.feed(item)
