@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tracker.pose import Pose, PoseFlags
+from tracker.pose import Pose, PoseFlags, flag_names
 
 JSON_VERSION = 1
 FRAME = "global:x=north,y=west,z=up"
@@ -54,17 +54,6 @@ class PayloadError(ValueError):
 # ----------------------------------------------------------------------------------------------------
 # JSON
 # ----------------------------------------------------------------------------------------------------
-
-_FLAG_NAMES: dict[int, list[str]] = {}
-
-
-def _flag_names(flags: int) -> list[str]:
-    names = _FLAG_NAMES.get(flags)
-    if names is None:
-        names = [f.name for f in PoseFlags if f and f & flags]
-        _FLAG_NAMES[flags] = names
-    return names
-
 
 def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
@@ -92,7 +81,7 @@ def pose_to_json_dict(pose: Pose) -> dict:
         "since_magnetic_s": _finite_or_none(float(pose.since_magnetic_s)),
         "innovation_nis": _finite_or_none(float(pose.innovation_nis)),
         "flags": flags,
-        "flag_names": _flag_names(flags),
+        "flag_names": flag_names(flags),
         "host_time_ns": int(pose.host_time_ns),
     }
 
@@ -139,7 +128,7 @@ def _encode_pose_json_orjson(pose: Pose) -> bytes:
             "since_magnetic_s": _finite_or_none(float(pose.since_magnetic_s)),
             "innovation_nis": _finite_or_none(float(pose.innovation_nis)),
             "flags": flags,
-            "flag_names": _flag_names(flags),
+            "flag_names": flag_names(flags),
             "host_time_ns": int(pose.host_time_ns),
         },
         option=orjson.OPT_SERIALIZE_NUMPY,
@@ -364,8 +353,9 @@ class Status:
     host_time_ns: int = 0
 
 
-def encode_status(status: Status) -> bytes:
-    d = {
+def status_to_json_dict(status: Status) -> dict:
+    """The status document (JSON values; non-finite numbers as None)."""
+    return {
         "v": JSON_VERSION,
         "type": "status",
         "subject": status.subject,
@@ -380,7 +370,10 @@ def encode_status(status: Status) -> bytes:
         "recording": status.recording,
         "host_time_ns": int(status.host_time_ns),
     }
-    return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+
+
+def encode_status(status: Status) -> bytes:
+    return json.dumps(status_to_json_dict(status), separators=(",", ":"), allow_nan=False).encode()
 
 
 def decode_status(data: bytes | bytearray | memoryview | str) -> Status:

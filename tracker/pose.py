@@ -25,6 +25,19 @@ class PoseFlags(IntFlag):
     SMOOTHED = 256  # produced by the RTS backward pass, not causal
 
 
+_FLAG_NAMES: dict[int, list[str]] = {}
+
+
+def flag_names(flags: int) -> list[str]:
+    """The names of the flags set in ``flags``, in PoseFlags' order (cached per value: a list shared
+    by every caller, not to be changed)."""
+    names = _FLAG_NAMES.get(flags)
+    if names is None:
+        names = [f.name for f in PoseFlags if f and f & flags]
+        _FLAG_NAMES[flags] = names
+    return names
+
+
 @dataclass(frozen=True, slots=True)
 class Pose:
     segment: str

@@ -13,7 +13,7 @@ import csv
 import math
 from typing import TextIO
 
-from tracker.pose import Pose, PoseFlags
+from tracker.pose import Pose, flag_names
 
 COLUMNS = (
     "segment", "index", "time_s",
@@ -37,13 +37,13 @@ def pose_row(pose: Pose) -> list[str]:
     """One pose's fields in the order of COLUMNS."""
     cov = pose.covariance
     sds = [math.sqrt(v) if v >= 0 else math.nan for v in (float(cov[i][i]) for i in range(6))]
-    flags = PoseFlags(int(pose.flags))
+    flags = int(pose.flags)
     return [
         pose.segment, str(int(pose.index)), _number(pose.time_s),
         *map(_number, (*pose.position_m, *pose.position_source_m, *pose.velocity_mps)),
         *map(_number, (*pose.quat_global_sensor, *pose.quat_global_source, *sds)),
         _number(pose.since_magnetic_s), _number(pose.innovation_nis),
-        str(int(flags)), "|".join(f.name for f in PoseFlags if f and f & flags),
+        str(flags), "|".join(flag_names(flags)),
     ]  # fmt: skip
 
 

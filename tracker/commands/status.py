@@ -17,7 +17,7 @@ import time
 import zenoh
 
 from tracker.client import DEFAULT_CONNECT, PoseClient
-from tracker.payloads import PayloadError, Status, decode_status, encode_status
+from tracker.payloads import PayloadError, Status, decode_status, status_to_json_dict
 
 NAME = "status"
 HELP = "ask the running daemons for their status (exit 0 streaming, 1 not streaming, 69 no answer)"
@@ -111,7 +111,7 @@ def main(args: argparse.Namespace) -> int:
         found = problems(status, age_s)
         rc = rc or int(bool(found))
         if args.json:
-            d = {"key": key, **json.loads(encode_status(status))}
+            d = {"key": key, **status_to_json_dict(status)}
             if age_s is not None:
                 d["age_s"] = round(age_s, 3)
             d["problems"] = found

@@ -13,6 +13,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading
+from tracker.pose import flag_names
 
 NAME = "sub"
 HELP = "subscribe to poses on zenoh and print them (live table on a terminal, JSON lines when piped)"
@@ -48,7 +49,7 @@ def _table(latest: dict[str, Reading], counts: dict[str, int], elapsed_s: float)
         except ValueError:  # a zero quaternion from a lost sensor
             ypr = (np.nan, np.nan, np.nan)
         sd_mm = 1e3 * np.sqrt(np.trace(r.covariance[:3, :3]))
-        flags = ",".join(f.name for f in type(r.pose.flags) if f and f & r.pose.flags) if r.pose else ""
+        flags = ",".join(flag_names(r.pose.flags)) if r.pose else ""
         rate = counts[key] / elapsed_s if elapsed_s > 0 else 0.0
         p = r.position_m
         lines.append(
