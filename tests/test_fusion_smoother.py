@@ -243,3 +243,27 @@ def test_refuses_broken_records():
     with pytest.raises(ValueError, match="window_steps"):
         ChunkedSmoother(0, 1)
     assert rts_smooth([]) == []
+
+
+def test_a_transition_over_several_steps_is_smoothed_through():
+    """A record whose transition spans a gap (StepRecord.span; FusionFilter.predict_unknown_motion
+    makes one) smooths like the same chain numbered step by step; a jump without a span is refused."""
+    _, _, _, _, _, records = linear_run(40)
+    jumped = records[:20] + [StepRecord(r.step + 9, r.transition, r.prior, r.P_prior, r.post, r.P_post,
+                                        r.correction, span=10 if i == 20 else 1)
+                             for i, r in enumerate(records[20:], start=20)]
+    whole, through = rts_smooth(records), rts_smooth(jumped)
+    assert [s.step for s in through] == [r.step for r in jumped]
+    for a, b in zip(whole, through, strict=True):
+        assert np.array_equal(a.error, b.error) and np.array_equal(a.covariance, b.covariance)
+    with pytest.raises(ValueError, match="consecutive"):
+        rts_smooth(records[:21] + jumped[21:])  # a jump of 10 with no span
+    u = ((0.0, 0.0, 9.81), (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))
+    f = FusionFilter(120.0, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0], options=FilterOptions(store_history=True))
+    for _ in range(5):
+        f.predict(*u)
+    f.predict_unknown_motion(50, *u, 1e-4, 0.0625, 1e-3)
+    for _ in range(5):
+        f.predict(*u)
+    assert [r.step for r in f.history] == [1, 2, 3, 4, 5, 55, 56, 57, 58, 59, 60]
+    assert [s.step for s in rts_smooth(f.history)] == [r.step for r in f.history]

@@ -66,3 +66,24 @@ def test_the_live_smoothed_stream_is_the_smoothers_own_later_and_better(sim, met
 def test_a_negative_horizon_is_refused(sim):
     with pytest.raises(ValueError, match="horizon_s"):
         SmoothedRun(pipeline_for_sim(sim, pipeline_options("tight-early", "paper")), horizon_s=-1.0)
+
+
+def test_smoothing_goes_on_across_a_gap_of_unknown_motion(sim):
+    """A link lost for 0.42 s while the arm moves (50 samples, past PipelineOptions.gap_unknown_after_s):
+    the filter bridges it as one transition of unknown motion (FusionFilter.predict_unknown_motion),
+    whose record spans the gap; the smoother runs backwards through it (it raised "records must be
+    consecutive steps" until 2026-12-24, and the live stream stayed dead after it)."""
+    from drivers.samples import BusSample
+
+    options = pipeline_options("tight-still", "paper")
+    k0 = int(sim.index[0])
+    gap = range(k0 + 1450, k0 + 1500)
+    decoder = InputDecoder()
+    items = [item for ch, t, data in records_of(sim) for item in decoder.feed(ch, data, t)
+             if not (isinstance(item, BusSample) and item.index in gap)]
+    causal = [p for p in pipeline_for_sim(sim, options).run(items) if p.segment == "upper_arm"]
+    smoothed = [p for p in SmoothedRun(pipeline_for_sim(sim, options)).run(items) if p.segment == "upper_arm"]
+    after = [p.index for p in causal if p.index > gap[-1]]
+    assert after and set(after) <= {p.index for p in smoothed}  # the last sample's too
+    assert not any(p.index in gap for p in causal + smoothed)
+    assert _rms_mm(sim, smoothed) < 0.8 * _rms_mm(sim, causal)

@@ -116,7 +116,8 @@ class SmoothedRun:
     def finish(self) -> list[Pose]:
         out = self._run_until(None)
         for name, seg in self._segments.items():
-            if seg.smoother is not None:
+            if seg.smoother is not None:  # the filter's last step too: the recording's end is final
+                out += self._poses(name, seg, self._drain(seg, final=True))
                 out += self._poses(name, seg, seg.smoother.flush())
                 seg.smoother = None
         return out
@@ -198,7 +199,8 @@ class SmoothedRun:
         hist = seg.filt._history  # noqa: SLF001 - the filter's own ring, drained as it fills
         out: list[SmoothedStep] = []
         while hist and (final or len(hist) > 1):
-            out += seg.smoother.push(StepRecord(*hist.popleft()))
+            out += seg.smoother.push(StepRecord(*hist[0]))
+            hist.popleft()  # only once taken: a refused record is not lost
         return out
 
     def _poses(self, name: str, seg: _Segment, steps: list[SmoothedStep]) -> list[Pose]:

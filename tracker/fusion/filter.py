@@ -97,7 +97,9 @@ class StepRecord:
     ``P_prior`` are after the predict to this step, ``post`` and ``P_post`` after the update(s) at it
     (the same objects when there was none). ``correction`` is the error state injected at this step
     (None without update): the smoother's dx_k|k is zero after the reset, dx_k|k-1 is minus it.
-    All over the 15 core states: the magnetic ones are white and have no history.
+    ``span`` is how many samples the transition covers: 1 but for a gap of unknown motion bridged as
+    one transition (FusionFilter.predict_unknown_motion), whose record's step is the previous one's
+    plus the gap. All over the 15 core states: the magnetic ones are white and have no history.
     """
 
     step: int
@@ -107,6 +109,7 @@ class StepRecord:
     post: NominalState
     P_post: np.ndarray
     correction: np.ndarray | None
+    span: int = 1
 
 
 def reset_jacobian(dtheta_hat: np.ndarray) -> np.ndarray:
@@ -498,6 +501,7 @@ class FusionFilter:
             nominal = self.nominal
             rec = self._history[-1]
             rec[0], rec[1], rec[2], rec[3], rec[4], rec[5] = self._step, G @ rec[1], nominal, P, nominal, P
+            rec.append(steps)  # StepRecord.span: one transition over the whole gap
 
     # ------------------------------------------------------------------------------------------------
     # Measurement update

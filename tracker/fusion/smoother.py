@@ -85,10 +85,10 @@ def inject(nominal: NominalState, dx: np.ndarray) -> NominalState:
 def _check(records: Sequence[StepRecord]) -> None:
     for i in range(1, len(records)):
         prev, rec = records[i - 1], records[i]
-        if rec.step != prev.step + 1:
+        if rec.step != prev.step + rec.span:
             raise ValueError(
-                f"smoother: records must be consecutive steps; step {rec.step} follows {prev.step} "
-                f"(record {i})"
+                f"smoother: records must be consecutive steps; step {rec.step} (a transition over "
+                f"{rec.span}) follows {prev.step} (record {i})"
             )
         if rec.transition is None:
             raise ValueError(
