@@ -233,3 +233,21 @@ def test_joint_gate():
     assert not joint_gate([1.0, float("nan")], [3, 3])
     with pytest.raises(ValueError, match="one dof per NIS"):
         joint_gate([1.0], [3, 3])
+
+
+def test_the_joint_gates_excess_is_its_tightest_tests_ratio():
+    """The soft gate scales a rejected cycle's noise by joint_gate_excess: one gross pulse diluted by two
+    good ones fails the per-pulse test only, and its excess (hence its noise) must still be above 1
+    (it was the sum's ratio, 0.92 for these NIS, until 2026-12-24: more weight than an accepted cycle)."""
+    from tracker.fusion.gating import joint_gate_excess
+
+    one_gross = [19.0, 0.5, 0.5]
+    assert sum(one_gross) < chi2_gate(9) and not joint_gate(one_gross, [3, 3, 3])
+    assert joint_gate_excess(one_gross, [3, 3, 3]) == pytest.approx(19.0 / chi2_gate(3, 0.999))
+    assert 19.0 / chi2_gate(3, 0.999) > 1.0
+    spread = [9.0, 9.0, 9.0]  # each pulse passes, the sum does not
+    assert joint_gate_excess(spread, [3, 3, 3]) == pytest.approx(27.0 / chi2_gate(9))
+    assert not joint_gate(spread, [3, 3, 3])
+    assert joint_gate_excess([2.0, 3.0, 1.0], [3, 3, 3]) < 1.0 and joint_gate([2.0, 3.0, 1.0], [3, 3, 3])
+    assert joint_gate_excess(one_gross, [3, 3, 3], per_update_probability=None) < 1.0
+    assert joint_gate_excess([1.0, float("nan"), 1.0], [3, 3, 3]) == math.inf

@@ -36,7 +36,7 @@ import numpy as np
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from tracker.coil_model import CoilSet
 from tracker.fusion.filter import N_CORE, TH_IDX, V_IDX, FilterInputError, FusionFilter
-from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate
+from tracker.fusion.gating import DisturbanceMonitor, chi2_gate, joint_gate_excess
 from tracker.fusion.hemisphere import HemisphereVote, HemisphereVoteOptions
 from tracker.fusion.joint import JointFit, JointGeometry, JointOptions, joint_measurement
 from tracker.fusion.options import FilterOptions
@@ -1054,14 +1054,15 @@ class Pipeline:
             noise_scale = 1.0
             filt, snapshots, i, nis_values, dofs = yield from run_cycle(noise_scale)
             scaled = [v / o.gate_nis_scale for v in nis_values]
-            accepted = bool(nis_values) and (not o.gate or joint_gate(scaled, dofs))
+            excess = joint_gate_excess(scaled, dofs) if nis_values and o.gate else 0.0
+            accepted = bool(nis_values) and excess <= 1.0
             applied = accepted
-            if not accepted and nis_values and o.gate and o.soft_gate:
+            if not accepted and nis_values and o.gate and o.soft_gate and math.isfinite(excess):
                 # Rejected, but applied with its noise scaled by how far it failed the gate: a cycle
                 # that metal distorts by a few per cent still holds the position better than 0.6 s more
                 # of prediction, whose velocity the previous cycles may have bent (the gated filter of
                 # arm_abduction_metal drifted by 0.1-0.3 m in each run of rejections).
-                noise_scale = (sum(scaled) / chi2_gate(sum(dofs))) ** o.soft_gate_power
+                noise_scale = excess ** o.soft_gate_power  # > 1: above the noise of an accepted cycle
                 hold_velocity = o.soft_gate_hold_velocity and (
                     _velocity_std_mps(log[i0].snapshot) <= o.soft_gate_hold_max_velocity_std_mps)
                 filt, snapshots, i, _, _ = yield from run_cycle(noise_scale, hold_velocity)

@@ -55,21 +55,24 @@ def nis(innovation, S) -> float:
     return float(y @ y)
 
 
-def joint_gate(
+def joint_gate_excess(
     nis_values,
     dofs,
     probability: float = DEFAULT_GATE_PROBABILITY,
     per_update_probability: float | None = 0.999,
-) -> bool:
-    """Whether a group of sequential updates (e.g. one cycle's three pulses) passes as a whole.
+) -> float:
+    """How far a group of sequential updates (e.g. one cycle's three pulses) is from passing as a whole:
+    the largest ratio of a test's statistic to its threshold, so the group passes when it is at most 1
+    (inf for a NIS that is not finite and non-negative). A soft gate scales a rejected group's noise by
+    it; taking the largest keeps that scale above 1 for a group the per-update test alone rejects.
 
     Why: one pulse's 3-vector can partly be explained by a position or orientation error, so a field
     distorted by metal passes a per-pulse gate now and then, and one such pulse bends the state. The
     stacked measurement cannot hide so easily. Its joint NIS needs no stacking: applied sequentially
     to a consistent filter, the innovations are independent (the prediction-error decomposition), so
-    sum(nis_i) is chi-square with sum(dof_i) degrees of freedom. The test: the sum under
+    sum(nis_i) is chi-square with sum(dof_i) degrees of freedom. The tests: the sum against
     chi2_gate(sum dofs, probability) and, against one gross outlier diluted by good ones, every nis_i
-    under chi2_gate(dof_i, per_update_probability) (None: no per-update test). False alarms of a
+    against chi2_gate(dof_i, per_update_probability) (None: no per-update test). False alarms of a
     consistent filter: about 1 % + n x 0.1 %.
     """
     values = [float(v) for v in nis_values]
@@ -77,12 +80,22 @@ def joint_gate(
     if len(values) != len(dof_list) or not values:
         raise ValueError(f"joint_gate: need one dof per NIS value, got {len(values)} and {len(dof_list)}")
     if not all(math.isfinite(v) and v >= 0 for v in values):
-        return False
-    if per_update_probability is not None and any(
-        v > chi2_gate(d, per_update_probability) for v, d in zip(values, dof_list, strict=True)
-    ):
-        return False
-    return sum(values) <= chi2_gate(sum(dof_list), probability)
+        return math.inf
+    excess = sum(values) / chi2_gate(sum(dof_list), probability)
+    if per_update_probability is not None:
+        excess = max(excess, *(v / chi2_gate(d, per_update_probability)
+                               for v, d in zip(values, dof_list, strict=True)))
+    return excess
+
+
+def joint_gate(
+    nis_values,
+    dofs,
+    probability: float = DEFAULT_GATE_PROBABILITY,
+    per_update_probability: float | None = 0.999,
+) -> bool:
+    """Whether a group of sequential updates passes as a whole (:func:`joint_gate_excess` at most 1)."""
+    return joint_gate_excess(nis_values, dofs, probability, per_update_probability) <= 1.0
 
 
 class DisturbanceMonitor:
