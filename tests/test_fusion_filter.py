@@ -274,7 +274,7 @@ def test_update_refuses_bad_input():
 
 def test_gate_rejects_outlier_and_keeps_state():
     q = [1.0, 0.0, 0.0, 0.0]
-    gated = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], q, options=FilterOptions(gate_chi2=16.8))
+    gated = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], q, options=FilterOptions(gate_probability=0.99))
     gated.predict([0, 0, 9.81], [0, 0, 0], [0, 0, 9.81])
     snap = snapshot(gated)
     result = gated.update([0.8, 0.0, 0.2], q, q)  # 50 cm off: metal near the sensor
@@ -287,6 +287,14 @@ def test_gate_rejects_outlier_and_keeps_state():
     # the paper's method: no gate, the same outlier is taken
     open_ = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], q)
     assert open_.update([0.8, 0.0, 0.2], q, q).accepted
+    # a 3-vector is gated at its own 99 % (11.34), not the fix's 16.8: a position measurement 3.7
+    # sigma off along each axis (NIS 14) is refused
+    from tracker.fusion.filter import P_IDX
+    H = np.zeros((3, 15))
+    H[:, P_IDX] = np.eye(3)
+    std = np.sqrt(np.diag(gated.covariance[P_IDX, P_IDX]) + 1e-4)
+    off = gated.update_linear(std * math.sqrt(14.0 / 3.0), H, np.eye(3) * 1e-4)
+    assert off.dof == 3 and 11.34 < off.nis < 16.8 and not off.accepted
 
 
 @pytest.mark.parametrize("model", MODELS)

@@ -16,8 +16,6 @@ from tracker.fusion import FilterOptions, FusionFilter
 from tracker.fusion.gating import (
     DisturbanceMonitor,
     chi2_gate,
-    compass_disturbed,
-    field_norm_and_dip,
     joint_gate,
     nis,
 )
@@ -99,48 +97,6 @@ def test_monitor_refuses_bad_settings_and_resets():
 
 
 # Enschede 2006 (magnetic.md section 4): 48.9 uT, dip 67.3 deg; G is X north, Y west, Z up.
-EARTH_T = 48.9e-6
-DIP_DEG = 67.3
-H_G = EARTH_T * np.array([math.cos(math.radians(DIP_DEG)), 0.0, -math.sin(math.radians(DIP_DEG))])
-
-
-def test_compass_check_accepts_the_earth_field_in_any_orientation():
-    for seed in range(20):
-        R = Rotation.random(random_state=seed).as_matrix()
-        assert not compass_disturbed(R.T @ H_G, R, EARTH_T, DIP_DEG)
-        norm, dip = field_norm_and_dip(R.T @ H_G, R)
-        assert norm == pytest.approx(EARTH_T, rel=1e-12) and dip == pytest.approx(DIP_DEG, abs=1e-9)
-        # a heading error of the sensor orientation does not matter: norm and dip ignore heading
-        R_wrong_heading = Rotation.from_euler("z", 0.3 * seed).as_matrix() @ R
-        assert not compass_disturbed(R.T @ H_G, R_wrong_heading, EARTH_T, DIP_DEG)
-
-
-def test_compass_check_flags_norm_and_dip_distortions():
-    R = Rotation.from_rotvec([0.3, -0.5, 1.1]).as_matrix()
-    assert compass_disturbed(R.T @ (1.08 * H_G), R, EARTH_T, DIP_DEG)  # +8 % norm
-    assert not compass_disturbed(R.T @ (1.03 * H_G), R, EARTH_T, DIP_DEG)  # +3 %: inside 5 %
-    tilt = Rotation.from_euler("y", -6.0, degrees=True).as_matrix()  # dip 67.3 -> 61.3 deg, same norm
-    h = tilt @ H_G
-    assert field_norm_and_dip(R.T @ h, R)[1] == pytest.approx(DIP_DEG - 6.0, abs=1e-9)
-    assert compass_disturbed(R.T @ h, R, EARTH_T, DIP_DEG)
-    assert not compass_disturbed(R.T @ h, R, EARTH_T, DIP_DEG, dip_tolerance_deg=7.0)
-    # a magnet's 20 uT from the west: norm +8 %; a 10 uT one: norm +2 %, dip -2.6 deg, both inside
-    assert compass_disturbed(R.T @ (H_G + [0, 20e-6, 0]), R, EARTH_T, DIP_DEG)
-    assert not compass_disturbed(R.T @ (H_G + [0, 10e-6, 0]), R, EARTH_T, DIP_DEG)
-    assert compass_disturbed(np.full(3, np.nan), R, EARTH_T, DIP_DEG)
-
-
-def test_compass_check_refuses_bad_configuration():
-    with pytest.raises(ValueError, match="expected_norm_T"):
-        compass_disturbed(H_G, np.eye(3), 0.0, DIP_DEG)
-    with pytest.raises(ValueError, match="expected_dip_deg"):
-        compass_disturbed(H_G, np.eye(3), EARTH_T, 95.0)
-    with pytest.raises(ValueError, match="rotation"):
-        compass_disturbed(H_G, 2 * np.eye(3), EARTH_T, DIP_DEG)
-    with pytest.raises(ValueError, match="3-vector"):
-        compass_disturbed(np.zeros(4), np.eye(3), EARTH_T, DIP_DEG)
-
-
 def run_disturbed(policy: str, disturbed_s: tuple[float, float] | None):
     """Per-pulse tracking (test_fusion_tight's setting, white IMU noise added) with the fields of a time
     span distorted as metal near the source does: each pulse's field scaled by 1.15 and turned by 8 deg.

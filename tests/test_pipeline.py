@@ -140,6 +140,28 @@ def test_nan_rows_flag_the_segment_and_nothing_raises(sim):
     assert max(have) == len(res.index) - 1  # it carried on to the end
 
 
+def test_an_earth_field_off_its_reference_flags_the_compass(sim):
+    """PoseFlags.COMPASS_DISTURBED: the earth field in the samples a VQF uses is off the reference it
+    holds (norm by 30 %), at the segment's MTx or at the source's; never on the clean abduction, and
+    counted per segment (it was never raised until 2026-12-24)."""
+    def flagged(windows):
+        res = replace(sim, mag_norm=sim.mag_norm.copy())
+        for row, start in windows:
+            res.mag_norm[start:start + 300, row] *= 1.3  # metal near that MTx, coil fields and all
+        pl = _pipeline(res)
+        on = [p.index - int(res.index[0]) for p in run_records(records_of(res), pl)
+              if p.flags & PoseFlags.COMPASS_DISTURBED]
+        return on, pl.segment_stats()["upper_arm"].compass_disturbed_samples
+
+    assert flagged([]) == ([], 0)
+    on, counted = flagged([(1, 1200), (0, 2200)])  # the segment's MTx, then the source's
+    # cleared once VQF found the field at its reference for 0.5 s of the pulse-off samples (~40 %)
+    for start in (1200, 2200):
+        inside = [i for i in on if start <= i < start + 300 + 240]
+        assert len(inside) > 200, (start, inside[:3])
+    assert len(on) == len([i for i in on if 1200 <= i < 1740 or 2200 <= i < 2740]) <= counted
+
+
 def test_tight_coupling_beats_the_papers_method_on_a_moving_arm():
     o_paper = options_for_profile(method_options("paper"), "paper")
     o_tight = options_for_profile(method_options("tight"), "paper")

@@ -515,6 +515,7 @@ class OrientationEstimator:
             self._begin_settling()
         self._n_updates = 0
         self._n_mag_used = 0
+        self._compass_confirmed = False  # VQF's disturbance detector has once been clear (compass_disturbed)
         self._calm_n = max(2, int(round(_CALM_S * self.rate_hz)))
 
     def update(
@@ -674,8 +675,20 @@ class OrientationEstimator:
 
     @property
     def mag_disturbed(self) -> bool:
-        """VQF's verdict that the earth-field norm or dip is off (the pose's COMPASS_DISTURBED)."""
+        """VQF's verdict that the earth-field norm or dip is off (also before it holds a reference)."""
         return bool(self._vqf.getMagDistDetected())
+
+    @property
+    def compass_disturbed(self) -> bool:
+        """The earth field of the magnetometer samples it uses is off the reference VQF holds (norm by
+        more than ``mag_norm_rel_threshold`` or dip by more than ``mag_dip_threshold_deg``): the pose's
+        COMPASS_DISTURBED. False until VQF's detector has once found the field at its reference (it
+        starts out "disturbed", for the first second or so of a run: nothing confirmed yet, which is
+        not metal). Read once per sample by the pipeline."""
+        if not self._vqf.getMagDistDetected():
+            self._compass_confirmed = True
+            return False
+        return self._compass_confirmed
 
     @property
     def mag_reference(self) -> tuple[float, float]:

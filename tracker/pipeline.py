@@ -68,6 +68,7 @@ _GAP = PoseFlags.GAP.value
 _SENSOR_LOST = PoseFlags.SENSOR_LOST.value
 _SOURCE_LOST = PoseFlags.SOURCE_LOST.value
 _PREDICTION_ONLY = PoseFlags.PREDICTION_ONLY.value
+_COMPASS_DISTURBED = PoseFlags.COMPASS_DISTURBED.value
 _BASELINE_UNSTABLE = PulseFlags.BASELINE_UNSTABLE
 _PROVISIONAL = PulseFlags.PROVISIONAL
 _UNUSABLE_BUT_BASELINE = UNUSABLE_PULSE & ~PulseFlags.BASELINE_UNSTABLE
@@ -443,6 +444,7 @@ class SegmentStats:
     periodic_xi_skipped: int = 0  # live: ... skipped, VQF's gyro bias not yet known well enough
     zero_velocity_applied: int = 0  # live: zero-velocity measurements (PipelineOptions.zero_velocity)
     joint_applied: int = 0  # live: joint-model position measurements (PipelineOptions.joint)
+    compass_disturbed_samples: int = 0  # its or the source's MTx's earth field off VQF's reference
     last_fix: MagneticFix | None = None
 
 
@@ -513,6 +515,7 @@ class Pipeline:
             o.joint.validate()
         self._source_stillness = _stillness_detector(o, o.filter.source_acc_noise_density)
         self._source_still = False
+        self._source_compass = False  # the source MTx's earth field off its reference (COMPASS_DISTURBED)
         self._zero_velocity_R = (np.eye(3) * o.zero_velocity.velocity_std_mps**2
                                  if o.zero_velocity is not None else None)
         self._source_bias_learned = False  # its VQF's gyro-bias sigma has been within the limit
@@ -694,6 +697,7 @@ class Pipeline:
                 self._source_heading_std_rad = 0.0 if self._source_bias_learned else min(
                     _MAX_HEADING_STD_RAD, sigma * self._source_orientation.tau_mag_s / max(fraction, 1e-3))
             self._lever_G, self._lever_vel_G = coil_centre_offset(R_gm, w_m, self._r_lever)
+            self._source_compass = self._source_orientation.compass_disturbed
             if self._source_stillness is not None:
                 self._source_still = self._source_stillness.update(
                     raw.acc_mps2[src].tolist(), raw.gyr_radps[src].tolist(),
@@ -773,6 +777,11 @@ class Pipeline:
         still = still and self._source_still and seg.agreed
         joint = seg.joint.geometry if seg.joint is not None else None
         flags = _GAP if s.gap or steps > 1 or seg_steps > 1 else 0
+        # the earth field off its reference at this MTx or the source's (metal near either: their
+        # headings, so Xi and the source's orientation, are then suspect)
+        if seg.orientation.compass_disturbed or self._source_compass:
+            flags |= _COMPASS_DISTURBED
+            seg.stats.compass_disturbed_samples += 1
         f_mG = self._f_mG
         if seg.vote is not None and seg.vote.listening:
             a_net = (matrix_from_quat(q_xi) @ f_s - np.array(f_mG)).tolist()
@@ -1041,9 +1050,10 @@ class Pipeline:
                 if j is None:
                     continue
                 i = yield from self._advance(seg, filt, i, j, snapshots)
-                result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
-                                     pulse_current_a(f, o.magnetic), self.tight_options(filt),
-                                     noise_scale=noise_scale, hold_velocity=hold_velocity)
+                R_gm = log[j].R_global_source
+                result = apply_pulse(filt, f, R_gm, self._r_lever, self.coils, pulse_current_a(f, o.magnetic),
+                                     self.tight_options(filt), noise_scale=noise_scale,
+                                     hold_velocity=hold_velocity)
                 nis_values.append(result.nis)
                 dofs.append(result.dof)
                 snapshots[j] = copy.copy(filt)
@@ -1128,9 +1138,9 @@ class Pipeline:
                 continue
             filt = copy.copy(log[j].snapshot)
             try:
-                result = apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
-                                     pulse_current_a(f, o.magnetic), self.tight_options(filt),
-                                     gate_chi2=gate)
+                R_gm = log[j].R_global_source
+                result = apply_pulse(filt, f, R_gm, self._r_lever, self.coils, pulse_current_a(f, o.magnetic),
+                                     self.tight_options(filt), gate_chi2=gate)
                 yield PULSE_UPDATE_UNITS
                 if not result.accepted:
                     # as a rejected cycle is (soft_gate): applied, its noise scaled by how far it
@@ -1142,8 +1152,8 @@ class Pipeline:
                     filt = copy.copy(log[j].snapshot)
                     hold = o.soft_gate_hold_velocity and (
                         _velocity_std_mps(filt) <= o.soft_gate_hold_max_velocity_std_mps)
-                    apply_pulse(filt, f, log[j].R_global_source, self._r_lever, self.coils,
-                                pulse_current_a(f, o.magnetic), self.tight_options(filt),
+                    apply_pulse(filt, f, R_gm, self._r_lever, self.coils, pulse_current_a(f, o.magnetic),
+                                self.tight_options(filt),
                                 noise_scale=(result.nis / gate) ** o.soft_gate_power, hold_velocity=hold)
                     yield PULSE_UPDATE_UNITS
                 i, scratch = j, {}
@@ -1230,7 +1240,11 @@ class Pipeline:
         per pulse: on the dipole's r^-3, a relative speed v over a pulse of T changes the field by
         3 v T / r, whose spread around the pulse's middle is that over sqrt(12). Added to the pulse's
         noise (as a relative field error), so a fast swing (the thigh at ~1.5 m/s: 17 %) is trusted
-        for what it is worth instead of failing the gate cycle after cycle."""
+        for what it is worth instead of failing the gate cycle after cycle. r is the filter's p', to
+        the source MTx, not to the coils' centre (``source_imu_offset_m`` away): a heuristic that
+        leaves out the field's turning under a transverse motion, and the coils' centre measured no
+        better (2026-12-24, `tracker eval --repetitions 10`: within 0.1 mm on eight rows, T1 walking
+        16.21 -> 16.43 mm; tight-walk's bench seed 1 diverged, 2399 mm)."""
         o = self.options
         r = float(np.linalg.norm(filt.position_m))
         pulse_s = self._armed.schedule.pulse_s if self._armed is not None else 0.06

@@ -18,7 +18,7 @@ class PoseFlags(IntFlag):
     UPDATE_REJECTED = 2  # the last magnetic update failed its chi-square gate
     MAGNETIC_MISSING = 4  # a pulse cycle expected but not usable (pulses missing, saturated, coil failed)
     MAGNETIC_DISTURBANCE = 8  # a run of rejected updates: metal near the sensor or the source
-    COMPASS_DISTURBED = 16  # earth-field norm or dip off in the pulse-off samples
+    COMPASS_DISTURBED = 16  # earth field off its reference (norm or dip) at this MTx or the source's
     GAP = 32  # samples were missing before this one
     SENSOR_LOST = 64  # this segment's MTx delivers nothing
     SOURCE_LOST = 128  # the source MTx delivers nothing

@@ -1115,6 +1115,7 @@ class Service:
             counters["updates_accepted"] = sum(s.updates_accepted for s in stats)
             counters["rejected_updates"] = sum(s.updates_rejected for s in stats)
             counters["fixes_failed"] = sum(s.fixes_failed for s in stats)
+            counters["compass_disturbed_samples"] = sum(s.compass_disturbed_samples for s in stats)
         if self.recorder is not None:
             counters["recorded_messages"] = self.recorder.messages
         faults = tuple(text for t, text in self._faults if now - t < 60.0)

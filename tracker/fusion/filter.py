@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from tracker.fusion.gating import chi2_gate
 from tracker.fusion.options import FilterOptions
 from tracker.pose import Pose, PoseFlags
 from tracker.so3 import exp_so3, exp_so3_rows, log_so3, quat_from_matrix, skew
@@ -623,7 +624,8 @@ class FusionFilter:
         y = np.dot(L_inv, z)
         nis = float(np.dot(y, y))
         self._last_nis = nis
-        gate = self.options.gate_chi2
+        p_gate = self.options.gate_probability
+        gate = chi2_gate(dof, p_gate) if p_gate is not None else None
         if gate is not None and nis > gate:
             self._last_accepted = False
             self._rejected += 1

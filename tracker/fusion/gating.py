@@ -4,8 +4,8 @@ Why: a fix or pulse distorted by metal near the sensor or the source is not nois
 taking it bends the state. The joint chi-square test of the innovation (nu^T S^-1 nu against the 99 %
 quantile for its degrees of freedom, magnetic.md section 5) rejects single outliers; a run of them
 means a disturbance, which the pose quality must show (PoseFlags.MAGNETIC_DISTURBANCE) while the
-filter keeps predicting. The earth field seen in the pulse-off samples checks the compass separately
-(PoseFlags.COMPASS_DISTURBED): its norm and dip angle are site constants.
+filter keeps predicting. (The compass is checked apart from this, by each MTx's VQF on its pulse-off
+samples: OrientationEstimator.compass_disturbed, PoseFlags.COMPASS_DISTURBED.)
 
 Frames: global G is X north, Y west, Z up; R_GS maps sensor-frame vectors into G.
 """
@@ -150,57 +150,3 @@ class DisturbanceMonitor:
         self._recent.clear()
         self._run_accepted = 0
         self.disturbed = False
-
-
-def field_norm_and_dip(field_sensor_T, R_global_sensor) -> tuple[float, float]:
-    """|h| (T) and the dip angle (deg, positive below the horizon) of a sensor-frame field.
-
-    h = R_GS h_S in G (Z up): dip = atan2(-h_z, |h_xy|). Needs only the tilt of R_GS, not its heading.
-    """
-    h_s = np.asarray(field_sensor_T, dtype=float).reshape(-1)
-    R = np.asarray(R_global_sensor, dtype=float)
-    if h_s.shape != (3,) or R.shape != (3, 3):
-        raise ValueError(f"field_norm_and_dip: need a 3-vector and a 3x3 matrix, got {h_s.shape}, {R.shape}")
-    h = R @ h_s
-    return float(np.linalg.norm(h)), math.degrees(math.atan2(-h[2], math.hypot(h[0], h[1])))
-
-
-def compass_disturbed(
-    baseline_field_T,
-    R_global_sensor,
-    expected_norm_T: float,
-    expected_dip_deg: float,
-    norm_tolerance_frac: float = 0.05,
-    dip_tolerance_deg: float = 4.0,
-) -> bool:
-    """Whether the pulse-off baseline field (sensor frame, T) is not the site's earth field.
-
-    True when | |h| - expected_norm_T | > norm_tolerance_frac * expected_norm_T or the dip differs from
-    expected_dip_deg by more than dip_tolerance_deg (Enschede 2006: 48.9 uT, 67.3 deg). A baseline
-    that is not finite counts as disturbed: it cannot vouch for the compass. The dip needs R_GS's tilt,
-    which the accelerometers give without the magnetometer, so the check is not circular. Bad
-    configuration (non-positive norm or tolerances, a non-rotation R_GS) raises ValueError.
-    """
-    if not (math.isfinite(expected_norm_T) and expected_norm_T > 0):
-        raise ValueError(f"compass_disturbed: expected_norm_T must be positive, got {expected_norm_T!r}")
-    if not (math.isfinite(expected_dip_deg) and -90.0 <= expected_dip_deg <= 90.0):
-        raise ValueError(
-            f"compass_disturbed: expected_dip_deg must be in [-90, 90], got {expected_dip_deg!r}"
-        )
-    if not (norm_tolerance_frac > 0 and dip_tolerance_deg > 0):
-        raise ValueError(
-            "compass_disturbed: tolerances must be positive, "
-            f"got {norm_tolerance_frac!r}, {dip_tolerance_deg!r}"
-        )
-    R = np.asarray(R_global_sensor, dtype=float)
-    if R.shape != (3, 3) or not np.isfinite(R).all() or np.abs(R @ R.T - np.eye(3)).max() > 1e-6:
-        raise ValueError("compass_disturbed: R_global_sensor must be a finite 3x3 rotation matrix")
-    h_s = np.asarray(baseline_field_T, dtype=float).reshape(-1)
-    if h_s.shape != (3,):
-        raise ValueError(f"compass_disturbed: baseline_field_T must be a 3-vector, got shape {h_s.shape}")
-    if not np.isfinite(h_s).all():
-        return True
-    norm, dip = field_norm_and_dip(h_s, R)
-    if abs(norm - expected_norm_T) > norm_tolerance_frac * expected_norm_T:
-        return True
-    return abs(dip - expected_dip_deg) > dip_tolerance_deg

@@ -72,9 +72,11 @@ class FilterOptions:
     initial_gyr_bias_std: float = math.radians(1.0)  # rad/s
 
     # --- innovation gate --------------------------------------------------------------------------
-    # nu^T S^-1 nu above this rejects the update (16.8: 99 % for 6 degrees of freedom). None: off,
-    # as in the paper.
-    gate_chi2: float | None = None
+    # an update whose NIS nu^T S^-1 nu lies above this quantile of the chi-square law of its own
+    # degrees of freedom is rejected (0.99: 16.8 for a 6-DOF fix, 11.3 for a 3-vector). None: off,
+    # as in the paper. (A single threshold, gate_chi2 until 2026-12-24, gated every kind of update
+    # as if it had the fix's 6 degrees of freedom.)
+    gate_probability: float | None = None
 
     # --- storage for a Rauch-Tung-Striebel smoother (issue 7) --------------------------------------
     store_history: bool = False  # keep per step: transition A, nominal and P before and after update
@@ -89,12 +91,13 @@ class FilterOptions:
             )
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("measurement_model", "store_history", "gate_chi2", "history_max_steps"):
+            if f.name in ("measurement_model", "store_history", "gate_probability", "history_max_steps"):
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"filter options: {f.name} must be a positive number, got {value!r}")
-        if self.gate_chi2 is not None and not (math.isfinite(self.gate_chi2) and self.gate_chi2 > 0):
-            raise ValueError(f"filter options: gate_chi2 must be positive or None, got {self.gate_chi2!r}")
+        p = self.gate_probability
+        if p is not None and not (isinstance(p, (int, float)) and 0.0 < p < 1.0):
+            raise ValueError(f"filter options: gate_probability must lie in (0, 1) or be None, got {p!r}")
         if not (isinstance(self.history_max_steps, int) and self.history_max_steps >= 1):
             raise ValueError(
                 f"filter options: history_max_steps must be >= 1, got {self.history_max_steps!r}"

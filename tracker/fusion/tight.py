@@ -200,7 +200,7 @@ def apply_pulse(
     """Update ``filt`` (a FusionFilter at sample ``field.index``) with one pulse's field.
 
     gate_chi2: reject (without touching the filter) when the innovation's NIS exceeds it, e.g.
-    gating.chi2_gate(3) = 11.34; the filter's own options.gate_chi2 applies as well.
+    gating.chi2_gate(3) = 11.34; the filter's own options.gate_probability applies as well.
     noise_scale: the pulse's R times this (a down-weighted pulse of a cycle that failed the gate).
     hold_velocity: the pulse corrects all but the velocity (FusionFilter.update_linear's hold).
     """

@@ -109,8 +109,11 @@ class MagneticOptions:
     prediction_sigma_m: float = 0.05
     """Position uncertainty assumed for a prediction given without covariance (m, per axis)."""
     prediction_confidence: float = 3.0
-    """A prediction decides the hemisphere when its distance from the hemisphere boundary (the plane
-    through the source normal to the line of sight) exceeds this many sigma."""
+    """A prediction decides the hemisphere when its Mahalanobis distance to one candidate is shorter
+    than to the mirror candidate by more than this. For a prediction on the line of sight that
+    difference is twice its distance from the boundary plane (through the source, normal to the line
+    of sight) in sigma, so the default 3 lets a prediction 1.5 sigma from the plane decide (wrong
+    side: 7 %): nearer the plane the configured hemisphere, which cannot see the motion, decides."""
     max_nfev: int = 100
     """Evaluation limit of the least-squares refinement."""
     max_residual_nis: float = 1e4

@@ -13,9 +13,10 @@ frame), seen in the sensor frame (R = R_source_sensor maps sensor-frame vectors 
    with the chosen coil model (exact loops by default) and the calibrated gains and axes, started from
    the closed form. Parameters: q and a rotation vector delta with R = Exp(delta) R0 (a source-frame,
    "left" perturbation). Residuals are whitened by each pulse's covariance.
-3. Covariance (cov6, over q in m and the source-frame rotation-vector error in rad, R_true =
-   Exp(e) R_est) = (J^T J)^-1 of the whitened Jacobian at the solution: the Cramer-Rao bound of the
-   fix, with its position-orientation correlation.
+3. Covariance (cov6, over the errors of the estimate, q_est - q_true in m and the source-frame
+   rotation vector e with R_est = Exp(e) R_true in rad: the filter's q_eps and Psi_eps) = (J^T J)^-1
+   of the whitened Jacobian at the solution: the Cramer-Rao bound of the fix, with its
+   position-orientation correlation (whose sign depends on that convention: checked by Monte Carlo).
 
 Hemisphere: M(q) = M(-q), so the sign of q comes from a prediction (the filter's) when it is
 confident, else from the configured hemisphere vector. With two coils (one failed) the field also
@@ -480,7 +481,7 @@ def fix_to_global(
     """Paper Eq. 7: the fix in the global frame, from the source's orientation Phi = R_global_source.
 
         q_G = Phi q_M,   R_global_sensor = Phi R_source_sensor,
-    and, with the rotation error in the source frame e_M (R_true = Exp(e_M) R), the global error is
+    and, with the rotation error in the source frame e_M (R = Exp(e_M) R_true), the global error is
     Exp(e_G) = Phi Exp(e_M) Phi^T, i.e. e_G = Phi e_M, so cov_G = B cov6 B^T with B = diag(Phi, Phi).
     (The source orientation's own uncertainty is the filter's business: it is not added here.)
     """
