@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,24 @@ def test_cdr_and_both_payloads_decode_by_encoding():
     )
     assert np.array_equal(a.covariance, b.covariance)
     assert parse_pose_key(b.key) == ("t", "arm")
+
+
+def test_a_client_takes_the_smoothed_stream_on_its_own_keys():
+    """<prefix>/<subject>/<segment>/pose/smoothed[/cdr]: tracker sub and PoseClient read them (until
+    2026-12-24 parse_pose_key took them for other keys and the client dropped them in silence)."""
+    assert parse_pose_key("wearable/t/arm/pose/smoothed") == ("t", "arm")
+    assert parse_pose_key("wearable/t/arm/pose/smoothed/cdr") == ("t", "arm")
+    assert parse_pose_key("wearable/t/arm/status/smoothed") is None
+    port = free_port()
+    with ZenohPublisher(_cfg(port, payload="both"), ["arm"], smoothed=True) as pub:
+        with PoseClient([f"tcp/127.0.0.1:{port}"], "client") as client:
+            q = client.subscribe_queue("wearable/t/*/pose/smoothed/**")
+            _wait(lambda: pub._pub_cdr_smoothed["arm"].matching_status.matching)
+            pub.publish_pose(replace(_pose("arm", 9), flags=PoseFlags.SMOOTHED))
+            got = sorted((q.get(timeout=10), q.get(timeout=10)), key=lambda r: r.key)
+    assert [(r.key, r.segment) for r in got] == [("wearable/t/arm/pose/smoothed", "arm"),
+                                                 ("wearable/t/arm/pose/smoothed/cdr", "arm")]
+    assert got[0].pose.index == 9 and got[0].pose.flags & PoseFlags.SMOOTHED
 
 
 def test_queryables_answer_on_their_own_keys():

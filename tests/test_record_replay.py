@@ -225,3 +225,44 @@ def test_replay_of_a_cut_recording_says_where_it_ends_and_of_a_raw_capture_what_
     assert cli_main(["replay", str(DAMAGED)]) == 2
     err = capsys.readouterr().err
     assert "not a recording that can be read" in err and "not an MCAP file: starts with" in err
+
+
+def test_a_rotated_recording_replays_from_its_parts_in_order(tmp_path, capsys):
+    """tracker replay PART1 PART2 ...: one decoder and one pipeline through the parts, the poses of the
+    whole recording; a later part alone (no Configuration frame: 0 poses until 2026-12-24, exit 0) or
+    parts out of order are refused with what to do, and so is --out naming the recording itself (it
+    was truncated to 0 bytes)."""
+    from regression_support import RECORDING
+
+    from drivers.recording import RecordingReader
+    from tracker.cli import main as cli_main
+
+    whole = RecordingReader(RECORDING)
+    meta = {k: v for k, v in whole.metadata.items() if k not in ("part", "time_base")}
+    rec = LiveRecorder(tmp_path / "run.mcap", meta, rotate_bytes=25_000, include_poses=False,
+                       attachments=whole.attachments)
+    for name, values in whole.metadata_records.items():
+        if name != "recording":
+            rec.add_metadata(name, values)
+    for i, (channel, t_ns, data) in enumerate(whole.messages()):
+        rec.write_bytes(channel, t_ns, data)
+        if i % 200 == 199:
+            rec.tick()
+    rec.close()
+    parts = [str(p) for p in rec.paths]
+    assert len(parts) >= 3
+    assert cli_main(["replay", str(RECORDING), "--quiet"]) == 0
+    expected = capsys.readouterr().out
+    assert cli_main(["replay", *parts, "--quiet"]) == 0
+    assert capsys.readouterr().out == expected and expected.count("\n") > 500
+    assert cli_main(["replay", parts[1], "--quiet"]) == 2
+    assert "part 2 of a rotated recording" in capsys.readouterr().err
+    assert cli_main(["replay", parts[0], parts[2], "--quiet"]) == 2
+    assert "does not continue run.mcap" in capsys.readouterr().err
+    size = Path(parts[0]).stat().st_size
+    assert cli_main(["replay", parts[0], "--out", parts[0]]) == 2
+    assert "the recording being replayed" in capsys.readouterr().err and Path(parts[0]).stat().st_size == size
+    assert cli_main(["replay", parts[0], "--out", str(tmp_path)]) == 2
+    assert "a directory" in capsys.readouterr().err
+    assert cli_main(["replay", parts[0], "--out", str(tmp_path / "no" / "x.csv")]) == 2
+    assert "no such directory" in capsys.readouterr().err

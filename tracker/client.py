@@ -70,9 +70,12 @@ class Reading:
 
 
 def parse_pose_key(key: str) -> tuple[str | None, str] | None:
-    """(subject, segment) of ``<prefix>/<subject>/<segment>/pose[/cdr]``, or None for other keys."""
+    """(subject, segment) of ``<prefix>/<subject>/<segment>/pose[/smoothed][/cdr]``, or None for other
+    keys (the smoothed stream's keys are the causal ones plus ``/smoothed``: tracker.publisher)."""
     parts = key.split("/")
     if parts and parts[-1] == "cdr":
+        parts = parts[:-1]
+    if parts and parts[-1] == "smoothed":
         parts = parts[:-1]
     if len(parts) < 2 or parts[-1] != "pose":
         return None

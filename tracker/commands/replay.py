@@ -7,6 +7,7 @@ bit for bit; ``--method`` re-runs the same bytes through another fusion method.
 from __future__ import annotations
 
 import io
+import itertools
 import sys
 from pathlib import Path
 
@@ -23,7 +24,8 @@ FORMATS = ("jsonl", "csv")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("recording", type=Path, help="an MCAP recording")
+    p.add_argument("recording", type=Path, nargs="+",
+                   help="an MCAP recording; a rotated one's parts in order (run.mcap run.part2.mcap ...)")
     p.add_argument("--out", type=Path, default=None, help="write the poses here (default: stdout)")
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="jsonl (the zenoh payloads, one per line) or csv (tracker.pose_csv: a header, one "
@@ -44,28 +46,63 @@ def output_format(out: Path | None, asked: str | None) -> str:
     return "csv" if out is not None and out.suffix.lower() == ".csv" else "jsonl"
 
 
-def main(args) -> int:
-    if not args.recording.is_file():
-        print(f"tracker replay: {args.recording}: no such file", file=sys.stderr)
-        return 2
-    try:
-        reader = RecordingReader(args.recording)
+def _parts(paths: list[Path]) -> list[RecordingReader]:
+    """The readers of a recording's parts, checked to follow each other (drivers/RECORDING_FORMAT.md:
+    a later part continues the byte streams of the one named in its ``previous``). ValueError names
+    the file and what is wrong."""
+    readers = []
+    for path in paths:
+        if path.is_dir():
+            raise ValueError(f"{path}: a directory, not a recording")
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file")
+        reader = RecordingReader(path)
         if reader.truncated and not reader.channels:
-            raise ValueError(f"{args.recording}: not a recording that can be read ({reader.error})")
-        pipeline = pipeline_for_recording(reader, method=args.method)
+            raise ValueError(f"{path}: not a recording that can be read ({reader.error})")
+        previous = reader.metadata.get("previous")
+        if not readers and previous is not None:
+            raise ValueError(
+                f"{path}: part {reader.metadata.get('part', '?')} of a rotated recording, which continues "
+                f"the byte streams of {previous}: replay the parts in order from the first "
+                f"(tracker replay FIRST.mcap ... {path.name})")
+        if readers and previous != readers[-1].path.name:
+            raise ValueError(f"{path}: does not continue {readers[-1].path.name} (its previous part is "
+                             f"{previous!r}); give the parts in order")
+        readers.append(reader)
+    return readers
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and a.samefile(b)
+    except OSError:
+        return False
+
+
+def main(args) -> int:
+    try:
+        readers = _parts(list(args.recording))
+        if args.out is not None:
+            if args.out.is_dir():
+                raise ValueError(f"--out {args.out}: a directory; name a file")
+            if not args.out.parent.is_dir():
+                raise ValueError(f"--out {args.out}: no such directory {args.out.parent}")
+            if any(_same_file(args.out, r.path) for r in readers):
+                raise ValueError(f"--out {args.out}: that is the recording being replayed")
+        pipeline = pipeline_for_recording(readers[0], method=args.method)
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
         return 2
     fmt = output_format(args.out, args.format)
     show = not args.quiet and sys.stderr.isatty()
     # a progress bar needs the length: one more pass over the XM channel, only when one is shown
-    total = sum(1 for _ in reader.messages(XM_CHANNEL)) if show else 0
+    total = sum(1 for r in readers for _ in r.messages(XM_CHANNEL)) if show else 0
     out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
     text = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True) if fmt == "csv" else None
     csv_out = PoseCsvWriter(text) if text is not None else None
     n = 0
     try:
-        records = reader.messages(*INPUT_CHANNELS)
+        records = itertools.chain.from_iterable(r.messages(*INPUT_CHANNELS) for r in readers)
         if args.smooth:
             poses = smoothed_poses(pipeline_inputs(records), pipeline)
         else:
@@ -89,9 +126,10 @@ def main(args) -> int:
             out.flush()
     if show:
         print(file=sys.stderr)
-    if reader.truncated:  # a crash or a copy cut short: what came before is all replayed (even --quiet)
-        print(f"tracker replay: {args.recording} ends early after {len(reader)} messages ({reader.error}); "
-              f"the poses go up to there", file=sys.stderr)
+    for reader in readers:  # a crash or a copy cut short: what came before is all replayed (even --quiet)
+        if reader.truncated:
+            print(f"tracker replay: {reader.path} ends early after {len(reader)} messages ({reader.error}); "
+                  f"the poses go up to there", file=sys.stderr)
     if not args.quiet:
         stats = {name: vars(s) | {"last_fix": None} for name, s in pipeline.segment_stats().items()}
         print(f"tracker replay: {n} poses from {pipeline.samples} samples; {stats}", file=sys.stderr)
