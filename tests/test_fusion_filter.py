@@ -219,6 +219,15 @@ def test_a_copy_is_independent_of_the_original():
     c.predict(*u)
     c.predict(*u)
     assert np.array_equal(b.position_m, c.position_m) and np.array_equal(b.covariance, c.covariance)
+    # with a stored history too: each copy its own (they shared one deque until 2026-12-24)
+    h = FusionFilter(RATE_HZ, [0.3, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0],
+                     options=FilterOptions(store_history=True))
+    h.predict(*u)
+    g = copy.copy(h)
+    g.predict(*u)
+    g.update([0.31, 0.0, 0.2], [1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+    assert [r.step for r in h.history] == [1] and h.history[0].correction is None
+    assert [r.step for r in g.history] == [1, 2] and g.history[1].correction is not None
 
 
 def snapshot(flt: FusionFilter):

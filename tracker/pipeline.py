@@ -493,6 +493,11 @@ class Pipeline:
         o.filter.validate()
         o.magnetic.validate()
         o.orientation.validate()
+        if o.filter.store_history:
+            # the live filters are snapshotted at every sample, and a smoother keeps its own history
+            # (tracker.smoothing runs a filter of its own with store_history on)
+            raise ValueError("pipeline: [filter] store_history is for a filter of its own (tracker.smoothing "
+                             "keeps the history it needs); leave it off")
         if not (math.isfinite(o.soft_gate_power) and o.soft_gate_power > 0):
             raise ValueError(f"pipeline: soft_gate_power must be > 0, got {o.soft_gate_power}")
         if not (math.isfinite(o.rest_th_noise_factor) and o.rest_th_noise_factor >= 0):

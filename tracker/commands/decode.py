@@ -32,6 +32,7 @@ HELP = "print the Xbus frames of a capture (file, - for stdin, or .mcap) as JSON
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 CHUNK = 1 << 16
+SAMPLE_RATE_HZ = 120  # the simulated XM's sample rate (--simulate)
 
 
 def add_arguments(parser) -> None:
@@ -176,6 +177,10 @@ def _mcap_chunks(path: Path, channel: str | None) -> Iterable[bytes]:
         raise DecodeError(f"{path} is an MCAP recording, but drivers.recording (the MCAP reader) is not "
                           "available; decode a raw byte capture instead") from None
     rec = recording.RecordingReader(path)
+    if rec.truncated and not rec.channels:
+        # nothing readable (not MCAP, empty, damaged from the start): the reader's reason, not a
+        # misleading "name the channel"
+        raise DecodeError(f"{path}: not a readable recording: {rec.error}")
     raw = [name for name, enc in rec.channels.items() if enc == recording.RAW]
     if channel is None:
         channel = getattr(recording, "XM_CHANNEL", None)
@@ -207,13 +212,17 @@ def _simulated_capture(seconds: float, n_mtx: int) -> bytes:
     from drivers.transport import open_transport
     from drivers.xbus_master import XbusMaster
 
-    if not 0 < seconds <= 3600 or not 1 <= n_mtx <= 7:
-        raise DecodeError("--simulate needs 0 < SECONDS <= 3600 and 1 <= --mtx <= 7")
-    n_samples = round(seconds * 120)
+    # at least one sample: less rounds to none, and the driver then waits for MTData that never comes
+    # (an XbusTimeout traceback). The minimum shown is rounded up, so that typing it is accepted.
+    if not 1 <= seconds * SAMPLE_RATE_HZ <= 3600 * SAMPLE_RATE_HZ or not 1 <= n_mtx <= 7:
+        minimum = math.ceil(1e4 / SAMPLE_RATE_HZ) / 1e4
+        raise DecodeError(f"--simulate needs 1/{SAMPLE_RATE_HZ} s (one sample, about {minimum} s) <= SECONDS "
+                          "<= 3600 and 1 <= --mtx <= 7")
+    n_samples = round(seconds * SAMPLE_RATE_HZ)
 
     def source(n: int):
         # a slow sway: gravity tilting a little, a small rotation rate, the earth field (north, down)
-        t = n / 120
+        t = n / SAMPLE_RATE_HZ
         i = np.arange(n_mtx)[:, None]
         tilt = 0.1 * np.sin(0.5 * t + i)
         acc = np.hstack([9.81 * np.sin(tilt), np.zeros_like(tilt), 9.81 * np.cos(tilt)])

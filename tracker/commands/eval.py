@@ -19,12 +19,25 @@ NAME = "eval"
 HELP = "Table I on the simulation (position/orientation RMS and SD vs the paper), results.json, figures"
 
 
+def _seed(text: str) -> int:
+    """A seed of the simulation (a non-negative integer): refused by argparse, before DIR is made or a
+    job runs, rather than as a worker's ValueError after."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", default="all", metavar="all|NAME,...",
                         help="Table I scenarios from config/scenarios (default all)")
     parser.add_argument("--repetitions", type=int, default=10,
                         help="runs per scenario, seeds 0.. (default 10)")
-    parser.add_argument("--first-seed", type=int, default=0, help="seed of the first repetition (default 0)")
+    parser.add_argument("--first-seed", type=_seed, default=0,
+                        help="seed of the first repetition, >= 0 (default 0)")
     parser.add_argument("--profile", choices=sorted(PROFILES), default="paper",
                         help="sensor noise profile of the simulation (default paper; noiseless: ideal "
                              "MTx, what the method and the movement alone cost)")

@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -55,6 +57,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG (no matplotlib needed)")
     parser.add_argument("--scenario", default=None, metavar="NAME",
                         help="also run magnetic-only fixes along a simulated scenario (e.g. arm_abduction)")
+
+
+def _strict_json(doc: object) -> str:
+    """JSON text without bare NaN/Infinity (not JSON; strict parsers refuse them): null instead, as
+    results.json and the recordings write an absent number (e.g. no distance asked within 38-50 cm)."""
+
+    def clean(x: object) -> object:
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, (float, np.floating)):
+            return float(x) if math.isfinite(x) else None
+        if isinstance(x, np.integer):
+            return int(x)
+        return x
+
+    return json.dumps(clean(doc), indent=2, allow_nan=False) + "\n"
 
 
 def _rms(values) -> float:
@@ -241,17 +261,34 @@ def _plot(result: dict, path: Path) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    # Every check before the work (the table takes minutes at the defaults): a bad request is told at
+    # once, on stderr, and leaves no directory behind.
     if args.poses < 2:
-        print("eval-magnetic: --poses must be at least 2")
+        print("eval-magnetic: --poses must be at least 2", file=sys.stderr)
         return 2
     if any(not (1.0 <= d <= 500.0) for d in args.distances):
-        print(f"eval-magnetic: --distances {args.distances}: each must be within 1-500 cm")
+        print(f"eval-magnetic: --distances {args.distances}: each must be within 1-500 cm", file=sys.stderr)
         return 2
+    if args.scenario:
+        from tracker.simulation.scenario import ScenarioError, load_scenario
+
+        try:
+            load_scenario(args.scenario)
+        except ScenarioError as e:
+            print(f"eval-magnetic: --scenario: {e}", file=sys.stderr)
+            return 2
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        print(f"eval-magnetic: --out {out} exists and is not a directory", file=sys.stderr)
+        return 1
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"eval-magnetic: --out {out}: cannot create the directory: {e.strerror or e}", file=sys.stderr)
+        return 1
     result = evaluate(args.profile, args.poses, args.seed, tuple(args.distances))
     stem = f"magnetic_{args.profile}"
-    (out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / f"{stem}.json").write_text(_strict_json(result))
     with open(out / f"{stem}.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(result["rows"][0]))
         writer.writeheader()
@@ -270,7 +307,7 @@ def main(args: argparse.Namespace) -> int:
           f"{p['orientation_rms_deg']:.2f} deg; written to {out}/{stem}.*")
     if args.scenario:
         scen = evaluate_scenario(args.scenario, args.profile, args.seed)
-        (out / f"{stem}_{args.scenario}.json").write_text(json.dumps(scen, indent=2) + "\n")
+        (out / f"{stem}_{args.scenario}.json").write_text(_strict_json(scen))
         for sname, r in scen["sensors"].items():
             print(f"{args.scenario} / {sname}: {r['fixes']} fixes ({r['flagged']} flagged), "
                   f"{r['distance_cm'][0]:.0f}-{r['distance_cm'][1]:.0f} cm: position RMS "

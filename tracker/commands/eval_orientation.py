@@ -34,6 +34,17 @@ def main(args: argparse.Namespace) -> int:
     from tracker.evaluation.broad import TOLERANCE_DEG, evaluate
     from tracker.orientation import UNDER_COILS
 
+    if args.json is not None:
+        # told before the trials run (a minute or more), not by a traceback after them; status 2 as
+        # for a bad --data (1 here means "outside the tolerance")
+        if args.json.is_dir():
+            print(f"eval-orientation: --json {args.json} is a directory; name the file to write",
+                  file=sys.stderr)
+            return 2
+        if not args.json.parent.is_dir():
+            print(f"eval-orientation: --json {args.json}: directory {args.json.parent} does not exist",
+                  file=sys.stderr)
+            return 2
     options = UNDER_COILS if args.tracker_settings else None
     checked = not (args.gate_paper_schedule or args.tracker_settings)
     try:
@@ -74,5 +85,10 @@ def main(args: argparse.Namespace) -> int:
             "mean_total_deg": {"ours": mean_ours, "vqf": mean_vqf},
             "within_tolerance": ok,
         }
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        try:
+            args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        except OSError as exc:  # e.g. no permission: checked above only for what can be checked early
+            print(f"eval-orientation: cannot write --json {args.json}: {exc.strerror or exc}",
+                  file=sys.stderr)
+            return 2
     return 0 if ok else 1

@@ -421,6 +421,12 @@ def _pyplot():
     return plt
 
 
+def figure_name(scenario: str, segment: str, method: str, smooth: bool = False) -> str:
+    """The PNG of one run's figure. Smoothed runs get their own name (``-smoothed``), so that a
+    ``--smooth`` evaluation into the same DIR neither overwrites the causal figures nor passes for them."""
+    return f"fig_{scenario}_{segment}_{method}{'-smoothed' if smooth else ''}.png"
+
+
 def plot_run(series: dict, path: Path, title: str) -> None:
     """The paper's Fig. 5/6 for one run: distance (truth solid, magnetic updates *, filter dotted), the
     X/Y/Z coordinates, the position errors of the magnetic system and the filter, the orientation error."""
@@ -503,11 +509,12 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
             for seg in res["segments"]:
                 if not seg["series"]:
                     continue
-                name = f"fig_{job['scenario']}_{seg['segment']}_{job['method']}.png"
+                name = figure_name(job["scenario"], seg["segment"], job["method"], job["smooth"])
                 lib = library.get(job["scenario"], {})
+                smoothed = ", RTS-smoothed" if job["smooth"] else ""
                 plot_run(seg["series"], out_dir / name,
                          f"{lib.get('segment', '')} {lib.get('movement', '')} ({job['scenario']}, "
-                         f"{job['method']}, {profile} profile{timing}, seed {job['seed']})")
+                         f"{job['method']}{smoothed}, {profile} profile{timing}, seed {job['seed']})")
                 figure_files.append(name)
     doc = {
         "rows": rows,

@@ -443,9 +443,12 @@ class FusionFilter:
     def __copy__(self) -> FusionFilter:
         """A shallow copy (what copy.copy made, at a tenth of its cost: the pipeline snapshots every
         filter at every sample). Safe because the state arrays are replaced, never written in place;
-        the scratch A is shared and fully rewritten by each predict before use."""
+        the scratch A is shared and fully rewritten by each predict before use. A stored history (off
+        in the pipeline) is copied: it is appended to and its last record edited in place."""
         new = object.__new__(FusionFilter)
         new.__dict__.update(self.__dict__)
+        if self._history is not None:  # appended to in place: each copy its own (records are replaced)
+            new._history = deque((list(rec) for rec in self._history), maxlen=self._history.maxlen)
         return new
 
     def damp_velocity(self, factor: float) -> None:
