@@ -123,6 +123,8 @@ def _err(text: str) -> str:
             'config.toml: filter.measurement_model: expected one of "eq18"',
         ),
         ("[filter]\ngain = 1.0\n", "config.toml: filter.gain: unknown key"),
+        ("[filter]\nstore_history = true\n", "config.toml: filter.store_history: not for the daemon's"),
+        ("[filter]\ngate_probability = 1.5\n", "config.toml: filter: filter options: gate_probability must"),
         ('[magnetic]\ncalibration_file = ""\n', "config.toml: magnetic.calibration_file: expected a path"),
         ('[simulation]\nscenario = "moonwalk"\n', "config.toml: simulation.scenario: "),
         ('[simulation]\nprofile = "loud"\n', "config.toml: simulation.profile: unknown noise profile 'loud'"),

@@ -490,6 +490,9 @@ def _cross_check(cfg: Config, file: str) -> None:
         cfg.schedule.slot_samples  # noqa: B018 - raises when the slot is not whole samples
     except ValueError as exc:
         raise ConfigError(file, "coil.schedule", f"{exc} (rate from devices.rate_hz)") from None
+    if cfg.filter.store_history:
+        raise ConfigError(file, "filter.store_history", "not for the daemon's filters (they are snapshotted "
+                          "at every sample; the smoothed stream, [tracking] smoothed_lag_s, keeps its own)")
     if cfg.coil.keepalive_s < 2.0 / cfg.devices.rate_hz:
         raise ConfigError(file, "coil.keepalive_s", "shorter than two sample periods")
     cal = cfg.coil.calibration_file
