@@ -102,13 +102,14 @@ class DisturbanceMonitor:
     """Raises a "magnetic disturbance" flag on ``reject_count`` rejections among the last ``window``
     updates; clears it after ``clear_after`` consecutive accepted updates.
 
-    One gate rejection in a hundred is what a 99 % gate does to clean data; several close together
-    are not chance (3 rejections within 15 cycles: P = 4.3e-4 per cycle for a consistent filter, a
-    false alarm in some 40 minutes at 1.67 Hz). The window is 15 cycles (9 s) and not 5 because metal
-    passed by a moving arm distorts one cycle per pass, and a filter that keeps tracking through it
-    (soft gating) sees those rejections a few cycles apart, not in a row (arm abduction past a steel
-    ball: one every 5-6 cycles). The flag is raised only by a rejection, so the old rejections still
-    inside the window cannot re-raise it after it cleared.
+    One gate rejection in a hundred is what a 99 % gate does to clean data; several close together are
+    not chance (3 or more rejections among 15 cycles: P = 4.2e-4 for a consistent filter; the flag,
+    raised by the rejection that completes such a window, comes up 7.9e-5 times per cycle, a false alarm
+    every 2.1 hours at 1.67 Hz: 2e6 cycles of a simulated 1 % gate). The window is 15 cycles (9 s) and
+    not 5 because metal passed by a moving arm distorts one cycle per pass, and a filter that keeps
+    tracking through it (soft gating) sees those rejections a few cycles apart, not in a row (arm
+    abduction past a steel ball: one every 5-6 cycles). The flag is raised only by a rejection, so the
+    old rejections still inside the window cannot re-raise it after it cleared.
     """
 
     def __init__(self, reject_count: int = 3, window: int = 15, clear_after: int = 3) -> None:

@@ -80,7 +80,8 @@ class FilterOptions:
 
     # --- storage for a Rauch-Tung-Striebel smoother (issue 7) --------------------------------------
     store_history: bool = False  # keep per step: transition A, nominal and P before and after update
-    history_max_steps: int = 7200  # bounded ring: 60 s at 120 Hz, about 9 kB per step for 24 states
+    # bounded ring: 60 s at 120 Hz, about 5 kB per step (the 15 core states; tracemalloc, 2026-12-24)
+    history_max_steps: int = 7200
 
     def validate(self) -> None:
         """Refuse nonsense with the field's name: every noise finite and positive, model known."""

@@ -27,7 +27,7 @@ FilterOptions, fixes every 0.6 s, window 240) the worst position difference to t
 pass is 3.0 / 1.2 / 0.52 / 0.26 mm at a lag of 0.6 / 1.8 / 3.6 / 6 s, against a smoothed sigma of
 3.4 mm: use about 6 s (720 steps) for replay. Cost per step: one 15x15 solve and four 15x15 products
 (about 45 us in CPython), times (window + lag) / window for the overlap; memory about (window + lag)
-x 14 kB for 24 states (13 MB at 240 + 720). ``flush()`` smooths the tail exactly (the true end).
+x 5 kB (the 15 core states' records; 5 MB at 240 + 720). ``flush()`` smooths the tail exactly (the true end).
 """
 
 from __future__ import annotations
