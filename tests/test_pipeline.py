@@ -762,3 +762,32 @@ def test_a_start_in_motion_waits_until_the_vqfs_have_settled():
 
     p, _, _ = _poses_from("arm_abduction", 0, base)  # a still start
     assert p.segment_stats()["upper_arm"].starts_held == 0
+
+
+def test_a_loose_fix_carries_the_source_orientations_error_in_its_covariance():
+    """loose-plus: the fix reaches G through the source's orientation, whose error the solver's cov6
+    leaves out; Pipeline._with_source_orientation adds it, in the filter's conventions (q_eps = q - p,
+    Psi = Exp(Psi_eps) R_true), as a Monte Carlo of that error shows (signs and sizes)."""
+    from tracker.so3 import exp_so3
+
+    sigma = math.radians(2.0)
+    o = PipelineOptions(tight=replace(PipelineOptions().tight, source_orientation_std_rad=sigma))
+    pl = Pipeline(1, {2: "arm"}, o)
+    rng = np.random.default_rng(4)
+    R_gm = Rotation.from_rotvec([0.2, -0.4, 1.1]).as_matrix()
+    v_m, R_ms = np.array([0.25, -0.1, 0.3]), Rotation.from_rotvec([0.5, 0.1, -0.3]).as_matrix()
+    errors = []
+    for _ in range(4000):
+        phi = rng.normal(0.0, sigma, 3)
+        R_est = exp_so3(-phi) @ R_gm  # the source's estimate; truth = Exp(phi) estimate
+        p_est, p_true = R_est @ v_m, R_gm @ v_m
+        psi = Rotation.from_matrix((R_est @ R_ms) @ (R_gm @ R_ms).T).as_rotvec()
+        errors.append(np.r_[p_est - p_true, psi])
+    expected = pl._with_source_orientation(np.zeros((6, 6)), R_gm @ v_m)
+    empirical = np.cov(np.array(errors).T)
+    scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
+    assert np.abs(empirical - expected).max() < 0.1 * scale.max()
+    assert np.all(np.sign(empirical[np.abs(expected) > 0.2 * scale.max()])
+                  == np.sign(expected[np.abs(expected) > 0.2 * scale.max()]))
+    off = Pipeline(1, {2: "arm"}, replace(o, tight=replace(o.tight, source_orientation_std_rad=0.0)))
+    assert np.array_equal(off._with_source_orientation(np.eye(6), R_gm @ v_m), np.eye(6))

@@ -48,7 +48,7 @@ from tracker.magnetic.options import MagneticOptions
 from tracker.magnetic.solver import MagneticFix, Prediction, fix_to_global, solve_fields
 from tracker.orientation import UNDER_COILS, OrientationEstimator, OrientationOptions
 from tracker.pose import Pose, PoseFlags
-from tracker.so3 import cross3, log_so3, matrix_from_quat, rotation_from_matrix
+from tracker.so3 import cross3, log_so3, matrix_from_quat, rotation_from_matrix, skew
 
 # VQF with its own defaults plus the static start (OrientationOptions.static_init_s): the MTx's gyro
 # bias (about 1 deg/s per axis) often exceeds what VQF's rest detection tolerates, and an unestimated
@@ -931,6 +931,18 @@ class Pipeline:
         q_G, R_gs, cov_G = fix_to_global(fix, rotation_from_matrix(R_global_source))
         return q_G, R_global_source @ self._r_lever, R_gs, cov_G
 
+    def _with_source_orientation(self, cov_G: np.ndarray, position_m: np.ndarray) -> np.ndarray:
+        """The fix's 6x6 covariance in G plus what the source's orientation error phi (R_GM,true =
+        Exp(phi) R_GM, sigma ``tight.source_orientation_std_rad`` per axis, as the tight path takes
+        it) puts into it: the fix reaches G through R_GM, so p' = R_GM (q_M - r) errs by [p' x] phi
+        and the sensor's orientation by -phi (the solver's convention, R_est = Exp(e) R_true), i.e.
+        J = [[p' x]; -I] and cov += sigma^2 J J^T. The solver's own covariance leaves it out."""
+        sigma = self.options.tight.source_orientation_std_rad
+        if not sigma > 0:
+            return cov_G
+        J = np.vstack([skew(np.asarray(position_m, dtype=float)), -np.eye(3)])
+        return cov_G + sigma**2 * (J @ J.T)
+
     def _widening_covers(self, seg: _Segment, fix: MagneticFix) -> tuple[float, float, float] | None:
         """The variances that widen a contradicted state to the restart prior, if so widened it
         covers ``fix`` (its position within the gate of the widened prediction plus the fix's own
@@ -1011,7 +1023,8 @@ class Pipeline:
                     yield from self._voted(seg, entry.index, q_G, lever_G, speed, fix)
             return
         filt = copy.copy(entry.snapshot)
-        cov_mag = cov_G if o.fix_covariance == "solver" else None
+        cov_mag = (self._with_source_orientation(cov_G, position_meas) if o.fix_covariance == "solver"
+                   else None)
         try:
             result = filt.update(position_meas, R_gs_mag.as_quat(scalar_first=True), entry.quat_xi,
                                  cov_mag=cov_mag, cov_xi=self.xi_covariance())
