@@ -29,6 +29,7 @@ import numpy as np
 from drivers.samples import rise_mean_factor
 from firmware_protocol import coil as P
 
+PULSE_HISTORY = 4096  # pulses kept (board.pulses, currents_at): some 14 minutes of the default schedule
 SYNC_LOST_EDGES = 3  # missed edges (ticks the board did not see) before ARMED/RUNNING stops
 
 
@@ -85,8 +86,12 @@ class SimulatedCoilBoard:
         self._timer: asyncio.Task | None = None
         self._out = bytearray()
         self._writing = False
-        self.pulses: list[FiredPulse] = []  # every pulse fired since start(), in order
+        self.pulses: list[FiredPulse] = []  # fired since start(), in order (at least the last PULSE_HISTORY)
+        # the current sample clock's pulses for currents_at: their switch-on times and the running
+        # maximum of their scheduled switch-off times (non-decreasing, so both can be bisected)
+        self._timeline: list[FiredPulse] = []
         self._t_on_list: list[float] = []
+        self._t_off_bound: list[float] = []
         self.frames_sent = 0
         self.commands_seen = 0
         self.retransmissions_answered = 0
@@ -220,9 +225,12 @@ class SimulatedCoilBoard:
         if t.size == 0 or not self.pulses:
             return out
         tau = self.rise_tau_s
-        hi = bisect.bisect_right(self._t_on_list, float(t.max()))
         tail_s = 40 * tau if tau > 0 else 0.0
-        for p in self.pulses[:hi]:
+        # only the pulses that can reach [t.min, t.max]: a cost that stays flat over a long run (it
+        # grew with every pulse since start: 0.7 ms per sample after a minute, 15 ms after 30)
+        lo = bisect.bisect_left(self._t_off_bound, float(t.min()) - tail_s)
+        hi = bisect.bisect_right(self._t_on_list, float(t.max()))
+        for p in self._timeline[lo:hi]:
             if p.amps == 0 or p.t_off_s + tail_s < t.min():
                 continue
             dt_on = t - p.t_on_s
@@ -281,12 +289,29 @@ class SimulatedCoilBoard:
         flowing = coil not in self._open_coils and coil not in self._disabled
         amps = ma / 1000 if flowing else 0.0
         p = FiredPulse(coil, slot, cycle, self.sync_count, n, t, t + pulse_us * 1e-6, amps)
-        self.pulses.append(p)
-        self._t_on_list.append(t)
+        self.record_pulse(p)
         self._on = p
         self._send(P.PulseStarted(coil, slot, cycle & P.U32_MAX, self.sync_count))
         if coil in self._open_coils:  # the current sense sees nothing 5 ms after switch-on
             self._fault(P.FaultKind.OPEN_COIL, coil, 0)
+
+    def record_pulse(self, p: FiredPulse) -> None:
+        """Add a fired pulse to the history and to the current sample clock's timeline (a pulse that
+        switches on earlier than the last one starts a new clock: the XM restarted)."""
+        self.pulses.append(p)
+        if len(self.pulses) > 2 * PULSE_HISTORY:
+            del self.pulses[:-PULSE_HISTORY]
+        t = p.t_on_s
+        if self._t_on_list and t < self._t_on_list[-1]:  # a new sample clock (the XM restarted)
+            self._timeline.clear()
+            self._t_on_list.clear()
+            self._t_off_bound.clear()
+        elif len(self._timeline) > 2 * PULSE_HISTORY:  # long over: no current left in them
+            for kept in (self._timeline, self._t_on_list, self._t_off_bound):
+                del kept[:-PULSE_HISTORY]
+        self._timeline.append(p)
+        self._t_on_list.append(t)
+        self._t_off_bound.append(max(p.t_off_s, self._t_off_bound[-1]) if self._t_off_bound else p.t_off_s)
 
     def _end_due_pulse(self, t: float) -> None:
         if self._on is not None and self._on.t_off_s <= t + 1e-12:

@@ -656,6 +656,10 @@ class SimulatedXbusMaster:
                 delay = t0 + k * period_s - time.monotonic()
                 if delay > 0:
                     await asyncio.sleep(delay)
+                elif k % 8 == 7:
+                    # behind (a loaded machine, a stopped process): catching up, still let the rest
+                    # of the loop run (the daemon's reader, its status, its signal handlers)
+                    await asyncio.sleep(0)
                 if len(self._out) > (1 << 20):  # nobody reads: a real serial line loses it too
                     self.stats.bytes_discarded += len(self._out)
                     self._out.clear()

@@ -10,6 +10,7 @@ import array
 import asyncio
 import contextlib
 import errno
+import math
 import os
 import select
 import tty
@@ -503,12 +504,10 @@ def test_alignment_check_reports_ambiguity_and_bad_input():
     n = np.arange(0, 36 * 30)
     board = SimulatedCoilBoard()
     start = 20
-    board.pulses = []
     for c in range(30):
         for j in range(3):
             s = start + 36 * c + 12 * j
-            board.pulses.append(FiredPulse(j, j, c, s, s, s / 120, s / 120 + 0.03, 1.5))
-    board._t_on_list = [p.t_on_s for p in board.pulses]
+            board.record_pulse(FiredPulse(j, j, c, s, s, s / 120, s / 120 + 0.03, 1.5))
     mag = _source_mag(board, n, 25.0, seed=3)
     res = check_alignment(n, mag, even, start)
     assert res.offset_samples in (0, 12, -12) and not res.confident
@@ -694,3 +693,35 @@ def test_driver_over_usb_bulk_endpoints():
     pulses = [e for e in events if isinstance(e, PulseEvent)]
     assert info.serial == 0xC0110001 and len(pulses) == 15
     assert [p.start_index for p in pulses] == [N0 + 10 + 72 * c + 12 * j for c in range(5) for j in range(3)]
+
+
+def test_the_boards_currents_come_from_the_pulses_that_reach_the_asked_times():
+    """SimulatedCoilBoard.currents_at looks only at the pulses that can reach the times asked (its
+    cost grew with every pulse since start: the embedded default's daemon fell behind and locked up
+    after some minutes), the same currents as a sum over every pulse; a pulse that switches on before
+    the last one (the XM restarted its sample clock) starts a new timeline, whose currents are its
+    own pulses' alone."""
+    def every_pulse(pulses, t, tau):
+        out = np.zeros((t.size, 3))
+        for p in pulses:
+            dt_on, dur = t - p.t_on_s, p.t_off_s - p.t_on_s
+            rise = 1.0 - np.exp(-np.clip(dt_on, 0.0, None) / tau)
+            tail = (1.0 - math.exp(-dur / tau)) * np.exp(-np.clip(dt_on - dur, 0.0, None) / tau)
+            out[:, p.coil] += np.where(dt_on >= 0, np.where(dt_on < dur, rise, tail), 0.0) * p.amps
+        return out
+
+    board = SimulatedCoilBoard()
+    first = [FiredPulse(j, j, c, 0, 0, 0.6 * c + 0.1 * j, 0.6 * c + 0.1 * j + 0.06, 1.5)
+             for c in range(400) for j in range(3)]
+    for p in first:
+        board.record_pulse(p)
+    t = np.linspace(0.0, 240.0, 9001)
+    assert np.allclose(board.currents_at(t), every_pulse(first, t, board.rise_tau_s), atol=1e-12)
+    late = np.array([200.03, 200.13, 200.25, 239.95])
+    assert np.allclose(board.currents_at(late), every_pulse(first, late, board.rise_tau_s), atol=1e-12)
+    second = [FiredPulse(j, j, c, 0, 0, 0.6 * c + 0.1 * j + 0.05, 0.6 * c + 0.1 * j + 0.11, 1.0)
+              for c in range(5) for j in range(3)]
+    for p in second:
+        board.record_pulse(p)
+    t2 = np.linspace(0.0, 3.0, 361)
+    assert np.allclose(board.currents_at(t2), every_pulse(second, t2, board.rise_tau_s), atol=1e-12)
