@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import enum
+import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -261,3 +263,23 @@ def test_cli_exit_78_with_one_line(tmp_path):
     ok = _cli("--dump")
     assert ok.returncode == 0
     assert loads(ok.stdout) == load_config()
+
+
+def test_check_refuses_what_tracker_run_refuses(tmp_path, capsys):
+    """tracker config --check runs the simulation's checks too (it said OK to a bus the simulated
+    scenario does not carry, which tracker run then refused with 78)."""
+    from tracker.commands.config import main as config_main
+
+    for text, message in (("[devices]\nexpected_mtx = 5\n", "devices.expected_mtx: 5, but the simulated bus"),
+                          ("[simulation]\nseed = -3\n", "simulation.seed: -3 must be >= 0")):
+        bad = tmp_path / "c.toml"
+        bad.write_text(text)
+        assert config_main(argparse.Namespace(check=bad, dump=False)) == 78
+        assert message in capsys.readouterr().err
+
+
+def test_inf_is_taken_where_the_options_own_default_is_inf():
+    """[orientation] relevel_after_gap_s = inf ("hold the rate as before", as the default file says)
+    loads; elsewhere inf stays refused."""
+    assert loads("[orientation]\nrelevel_after_gap_s = inf\n").orientation.relevel_after_gap_s == math.inf
+    assert _err("[orientation]\ntau_acc_s = inf\n").endswith("expected a finite number, got inf")

@@ -194,6 +194,8 @@ def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "", base:
             # the tracker's UNDER_COILS, not OrientationOptions()), not over its class's defaults
             kwargs[key] = from_table(hints[key], value, file=file, key_prefix=_join(key_prefix, key),
                                      base=f.default_factory())
+        elif value == math.inf and isinstance(value, float) and f.default == math.inf:
+            kwargs[key] = value  # "inf: off", where the option's own default is inf
         else:
             kwargs[key] = _convert(hints[key], value, file=file, key=_join(key_prefix, key))
     for name, f in fields.items():

@@ -19,8 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from tracker.simrig import check_simulation
+
     try:
         cfg = load_config(args.check)
+        check_simulation(cfg)  # what tracker run checks before it starts: the simulated bus, its rate
     except ConfigError as exc:
         print(f"tracker: {exc}", file=sys.stderr)
         return exc.exit_status
