@@ -40,10 +40,17 @@ def test_live_equals_generate_bit_for_bit_and_loops():
     r0 = generate(sc, seed=9, profile="paper", keep_internal=False)
     assert np.array_equal(acc[:L], r0.acc_mps2) and np.array_equal(gyr[:L], r0.gyr_radps)
     assert np.array_equal(mag[:L], r0.mag_norm)
-    # the second repetition is another run (its own variation and errors), not a copy
+    # the second repetition is another run (its own variation and noise), not a copy, on the same MTx
     r1 = generate(sc, seed=9, profile="paper", keep_internal=False, loop=1)
     assert np.array_equal(acc[L : 2 * L], r1.acc_mps2)
     assert not np.array_equal(acc[L : 2 * L], acc[:L])
+    from tracker.simulation.generate import Simulator
+
+    first, second = (Simulator(sc, 9, "paper", loop=k).models for k in (0, 1))
+    for a, b in zip(first, second, strict=True):
+        for triad in ("acc", "gyr", "mag"):
+            assert np.array_equal(getattr(a, triad).bias0, getattr(b, triad).bias0)
+    assert np.any(first[0].gyr.bias0)
     # without a board the schedule runs on across the seam (cycle of 72 samples from sample 60)
     np.testing.assert_array_equal(LiveSource(sc, seed=9)(L + 12)[2], mag[L + 12])
 

@@ -125,7 +125,11 @@ class Simulator:
         self.failures = [d for d in sc.disturbances if isinstance(d, CoilFailure)]
         self.dropouts = [d for d in sc.disturbances if isinstance(d, Dropout)]
         self.currents_at = currents_at if currents_at is not None else self.scheduled_currents
-        model_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(loop, 1))))
+        # The MTx's own errors (bias, scale, misalignment, calibration) are the same in every repetition:
+        # the same sensors, switched on once (a looping live run's MTx changed its gyro bias by ~1 deg/s
+        # at every seam until 2026-12-24, and its VQF then took ~20 s to learn it again, the cycles failing
+        # the gate meanwhile); the noise, the bias walk and the movement's variation are the repetition's.
+        model_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(0, 1))))
         self.models = [
             MtxModel(self.profile, model_rng, self.dt_internal_s, self.dt_sample_s, sc.earth.strength_T)
             for _ in sc.imu_names

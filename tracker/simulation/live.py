@@ -4,9 +4,10 @@
 ``source(n) -> (acc (N, 3), gyr (N, 3), mag (N, 3))`` for XM sample n (sample clock n / 120 Hz), the
 rows in bus order (source MTx first; ``source.dids``). It loops the scenario: sample n is sample
 ``n mod L`` of repetition ``n // L`` (L samples per repetition); each repetition is a fresh run with
-its own variation and sensor errors (``Simulator(loop=repetition)``), as the paper repeated each
-movement. The motion jumps back at the seam of two repetitions; scenarios that end where they start
-(the arm and back movements) loop smoothly.
+its own variation of the movement and its own noise (``Simulator(loop=repetition)``), as the paper
+repeated each movement, on the same MTx (their errors are the run's: tracker.simulation.generate).
+The motion jumps back at the seam of two repetitions; scenarios that end where they start (the arm
+and back movements) loop smoothly.
 
 Incremental and bounded: the motion and the current-independent part of the field are computed one
 chunk (1 s) ahead; the magnetometer samples are finished sample by sample with the currents that
