@@ -82,6 +82,16 @@ def test_missing_file_and_bad_command_line_values(tmp_path, capsys):
     assert "--duration" in capsys.readouterr().err
     assert cli_main(["record", "--out", str(tmp_path), "--duration", "1"]) == 78
     assert "is a directory" in capsys.readouterr().err
+    # a recording asked for that cannot be written: refused before any device opens (it ran without
+    # recording and reported success until 2026-12-24)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert cli_main(["run", "--record", str(a_file), "--duration", "1"]) == 78
+    assert f"--record: {a_file} is not a directory" in capsys.readouterr().err
+    assert cli_main(["run", "--record", "/proc/x", "--duration", "1"]) == 78
+    assert "--record: cannot write in /proc/x" in capsys.readouterr().err
+    assert cli_main(["record", "--out", "/proc/x", "--duration", "1"]) == 78
+    assert "--out: cannot write in /proc" in capsys.readouterr().err
 
 
 def test_invalid_config_exits_78_before_touching_real_devices(tmp_path):

@@ -24,15 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from tracker.commands.run import load
+    from tracker.commands.run import load, writable_directory
 
     try:
         cfg = load(args, "tracker record")
         out = Path(args.out)
         if out.is_dir():
             raise ConfigError("--out", "", f"{out} is a directory; name the file to write")
-        if not out.parent.is_dir():
-            raise ConfigError("--out", "", f"directory {out.parent} does not exist")
+        writable_directory(out.parent, "--out", create=False)
     except ConfigError as exc:
         print(f"tracker record: {exc}", file=sys.stderr)
         return exc.exit_status

@@ -10,6 +10,8 @@ import argparse
 import asyncio
 import dataclasses
 import sys
+import tempfile
+from pathlib import Path
 
 from tracker.config import ConfigError, load_config
 
@@ -43,7 +45,27 @@ def load(args: argparse.Namespace, prog: str = "tracker run"):
     check_simulation(cfg)
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("--duration", "", f"{args.duration:g} s must be positive")
+    if getattr(args, "record", None):
+        writable_directory(Path(args.record), "--record")
     return cfg
+
+
+def writable_directory(path: Path, option: str, create: bool = True) -> None:
+    """Refuse, before any device opens, a recording place that cannot be written: a file where a
+    directory is wanted, a directory that cannot be made or written in (a recording asked for on
+    the command line that silently did not happen, while the run reported success). ConfigError
+    names the option and the reason."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(option, "", f"{path} is not a directory")
+    try:
+        if create:
+            path.mkdir(parents=True, exist_ok=True)
+        elif not path.is_dir():
+            raise ConfigError(option, "", f"directory {path} does not exist")
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ConfigError(option, "", f"cannot write in {path}: {exc.strerror or exc}") from None
 
 
 def main(args: argparse.Namespace) -> int:
