@@ -126,6 +126,10 @@ def _err(text: str) -> str:
         ),
         ("[filter]\ngain = 1.0\n", "config.toml: filter.gain: unknown key"),
         ("[filter]\nstore_history = true\n", "config.toml: filter.store_history: not for the daemon's"),
+        ('[zenoh]\nlisten = ["tcp/127.0.0.1:99999"]\n',
+         "config.toml: zenoh: listen endpoint 'tcp/127.0.0.1:99999' has port 99999, beyond 65535"),
+        ('[zenoh]\nlisten = ["tcp/notanaddress"]\n',
+         "config.toml: zenoh: listen endpoint 'tcp/notanaddress' needs HOST:PORT"),
         ("[filter]\ngate_probability = 1.5\n", "config.toml: filter: filter options: gate_probability must"),
         ('[magnetic]\ncalibration_file = ""\n', "config.toml: magnetic.calibration_file: expected a path"),
         ('[simulation]\nscenario = "moonwalk"\n', "config.toml: simulation.scenario: "),
@@ -283,3 +287,17 @@ def test_inf_is_taken_where_the_options_own_default_is_inf():
     loads; elsewhere inf stays refused."""
     assert loads("[orientation]\nrelevel_after_gap_s = inf\n").orientation.relevel_after_gap_s == math.inf
     assert _err("[orientation]\ntau_acc_s = inf\n").endswith("expected a finite number, got inf")
+
+
+def test_client_commands_refuse_a_malformed_endpoint_as_a_usage_error(capsys):
+    """tracker sub / status --connect: a usage error (2) naming the endpoint, not zenoh's Json5Err
+    and 69 ("no daemon answers") once the session fails to open."""
+    from tracker.cli import main as cli_main
+    from tracker.config import endpoint_problem
+
+    for argv in (["sub", "--connect", "foo"], ["status", "--connect", "tcp/1.2.3.4:70000"]):
+        with pytest.raises(SystemExit) as info:
+            cli_main(argv)
+        assert info.value.code == 2 and argv[-1] in capsys.readouterr().err
+    for ok in ("tcp/[::1]:7447", "tls/192.168.4.2:7447#iface=lo", "unixsock-stream//tmp/z", "tcp/0.0.0.0:0"):
+        assert endpoint_problem(ok) is None

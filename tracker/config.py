@@ -360,6 +360,37 @@ class CoilConfig:
             raise ValueError(f"keepalive_s {self.keepalive_s:g} must be within 0.05..60 s")
 
 
+
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/([^#?]+)([#?].*)?")
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.%\w]+\]|[\w.\-]+):(\d{1,5})")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with a zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``,
+    ``unixsock-stream//run/x.sock``), or None. Checked here because zenoh refuses it only when the
+    session opens, an exit that a service manager restarts for ever."""
+    m = _ENDPOINT.fullmatch(endpoint)
+    if m is None:
+        return "is not like tcp/127.0.0.1:7447"
+    if m.group(1) == "unixsock-stream":
+        return None
+    hp = _HOST_PORT.fullmatch(m.group(2))
+    if hp is None:
+        return "needs HOST:PORT after the protocol, like tcp/127.0.0.1:7447"
+    if int(hp.group(2)) > 65535:
+        return f"has port {hp.group(2)}, beyond 65535"
+    return None
+
+
+def endpoint_argument(text: str) -> str:
+    """argparse ``type`` of a --connect / --listen endpoint: a usage error (exit 2) naming what is wrong."""
+    import argparse
+
+    problem = endpoint_problem(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"{text!r} {problem}")
+    return text
+
 @dataclass(frozen=True, slots=True)
 class ZenohConfig:
     """The zenoh session and the keys ``<prefix>/<subject>/<segment>/pose`` we publish on."""
@@ -380,8 +411,9 @@ class ZenohConfig:
         check_key_chunk("subject", self.subject)
         for what, endpoints in (("listen", self.listen), ("connect", self.connect)):
             for ep in endpoints:
-                if not re.fullmatch(r"(tcp|udp|tls|quic|ws|unixsock-stream)/.+", ep):
-                    raise ValueError(f"{what} endpoint {ep!r} is not like tcp/127.0.0.1:7447")
+                problem = endpoint_problem(ep)
+                if problem is not None:
+                    raise ValueError(f"{what} endpoint {ep!r} {problem}")
         if self.mode == "client" and not self.connect:
             raise ValueError("mode client needs at least one connect endpoint (a router to talk to)")
         if self.mode == "client" and self.listen:

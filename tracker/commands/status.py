@@ -17,6 +17,7 @@ import time
 import zenoh
 
 from tracker.client import DEFAULT_CONNECT, PoseClient
+from tracker.config import endpoint_argument
 from tracker.payloads import PayloadError, Status, decode_status, status_to_json_dict
 
 NAME = "status"
@@ -29,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("subject", nargs="?", default="*", help="the daemon's [zenoh] subject (default: all)")
     parser.add_argument("--prefix", default="wearable", help="the daemons' [zenoh] prefix (default wearable)")
     parser.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (default tcp/127.0.0.1:7447)"
+        "--connect", action="append", metavar="ENDPOINT", type=endpoint_argument,
+        help="zenoh endpoint (default tcp/127.0.0.1:7447)"
     )
     parser.add_argument(
         "--mode", choices=("client", "peer"), default="client",

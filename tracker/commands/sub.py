@@ -13,6 +13,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading
+from tracker.config import endpoint_argument
 from tracker.pose import flag_names
 
 NAME = "sub"
@@ -23,7 +24,8 @@ EX_UNAVAILABLE = 69
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("keyexpr", nargs="?", default=DEFAULT_KEYEXPR, help=f"default {DEFAULT_KEYEXPR}")
     parser.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint (default tcp/127.0.0.1:7447)"
+        "--connect", action="append", metavar="ENDPOINT", type=endpoint_argument,
+        help="zenoh endpoint (default tcp/127.0.0.1:7447)"
     )
     parser.add_argument(
         "--mode", choices=("peer", "client"), default="peer", help="peer waits for the daemon"
