@@ -187,3 +187,20 @@ def test_decode_says_why_a_dot_mcap_file_is_not_a_recording(tmp_path: Path, caps
     assert cli_main(["decode", str(path)]) == 65
     line = _one_line(capsys.readouterr().err)
     assert str(path) in line and "not an MCAP file" in line and "--channel" not in line
+
+
+@pytest.mark.parametrize("argv", [
+    ["bench", "--only", "decode", "--quick"],
+    ["eval-long", "--minutes", "0.5", "--repetitions", "1", "--jobs", "1"],
+    ["eval-disturbance", "--radii", "4", "--repetitions", "1", "--jobs", "1"],
+])
+def test_a_results_file_that_cannot_be_written_is_refused_before_the_work(argv, tmp_path, capsys):
+    """--json in a place that cannot be written: told at once (it was a traceback after the runs)."""
+    from tracker.commands import output_file_problem
+
+    for where, says in (("/proc/x.json", "cannot be written"), (str(tmp_path), "is a directory"),
+                        (str(tmp_path / "no" / "x.json"), "does not exist")):
+        assert cli_main([*argv, "--json", where]) == 2
+        problem = output_file_problem(Path(where))
+        assert says in problem and f"--json: {problem}" in capsys.readouterr().err
+    assert output_file_problem(tmp_path / "ok.json") is None and not (tmp_path / "ok.json").exists()

@@ -266,3 +266,5 @@ def test_a_rotated_recording_replays_from_its_parts_in_order(tmp_path, capsys):
     assert "a directory" in capsys.readouterr().err
     assert cli_main(["replay", parts[0], "--out", str(tmp_path / "no" / "x.csv")]) == 2
     assert "no such directory" in capsys.readouterr().err
+    assert cli_main(["replay", parts[0], "--out", "/proc/x.jsonl", "--quiet"]) == 2
+    assert "--out /proc/x.jsonl: cannot write" in capsys.readouterr().err

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from tracker.commands import output_file_problem
+
 NAME = "bench"
 HELP = "measure throughput (decoder, ...) and print a table; --json writes the figures"
 
@@ -26,6 +28,10 @@ def main(args) -> int:
     if unknown:
         print(f"tracker bench: unknown part(s) {', '.join(unknown)}; available: {', '.join(available)}",
               file=sys.stderr)
+        return 2
+    problem = output_file_problem(Path(args.json)) if args.json else None
+    if problem is not None:
+        print(f"tracker bench: --json: {problem}", file=sys.stderr)
         return 2
     results: dict[str, dict] = {}
     for name in wanted:

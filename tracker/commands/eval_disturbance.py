@@ -14,6 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import NamedTuple
 
+from tracker.commands import output_file_problem
 from tracker.simulation.profiles import PROFILES
 
 NAME = "eval-disturbance"
@@ -81,6 +82,10 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.repetitions < 1:
         print("eval-disturbance: --repetitions must be at least 1", file=sys.stderr)
+        return 2
+    problem = output_file_problem(args.json) if args.json is not None else None
+    if problem is not None:
+        print(f"eval-disturbance: --json: {problem}", file=sys.stderr)
         return 2
     seeds = list(range(args.repetitions))
     jobs = [_Job(None, s, "gated", method, args.profile) for s in seeds]

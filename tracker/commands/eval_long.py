@@ -10,6 +10,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
+from tracker.commands import output_file_problem
 from tracker.simulation.profiles import PROFILES
 
 NAME = "eval-long"
@@ -58,6 +59,10 @@ def main(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"eval-long: --schedule: {e}", file=sys.stderr)
             return 2
+    problem = output_file_problem(args.json) if args.json is not None else None
+    if problem is not None:
+        print(f"eval-long: --json: {problem}", file=sys.stderr)
+        return 2
     jobs = [(args.minutes * 60.0, seed, m, args.profile, args.schedule)
             for m in methods for seed in range(args.repetitions)]
     workers = max(1, min(args.jobs or os.cpu_count() or 1, len(jobs)))

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from tracker.commands import output_file_problem
+
 NAME = "eval-orientation"
 HELP = "RMSE of the per-IMU orientation estimator on the BROAD trials, next to plain VQF (deg)"
 
@@ -37,13 +39,9 @@ def main(args: argparse.Namespace) -> int:
     if args.json is not None:
         # told before the trials run (a minute or more), not by a traceback after them; status 2 as
         # for a bad --data (1 here means "outside the tolerance")
-        if args.json.is_dir():
-            print(f"eval-orientation: --json {args.json} is a directory; name the file to write",
-                  file=sys.stderr)
-            return 2
-        if not args.json.parent.is_dir():
-            print(f"eval-orientation: --json {args.json}: directory {args.json.parent} does not exist",
-                  file=sys.stderr)
+        problem = output_file_problem(args.json)
+        if problem is not None:
+            print(f"eval-orientation: --json: {problem}", file=sys.stderr)
             return 2
     options = UNDER_COILS if args.tracker_settings else None
     checked = not (args.gate_paper_schedule or args.tracker_settings)

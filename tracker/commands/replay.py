@@ -97,7 +97,11 @@ def main(args) -> int:
     show = not args.quiet and sys.stderr.isatty()
     # a progress bar needs the length: one more pass over the XM channel, only when one is shown
     total = sum(1 for r in readers for _ in r.messages(XM_CHANNEL)) if show else 0
-    out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
+    try:
+        out = open(args.out, "wb") if args.out else sys.stdout.buffer  # noqa: SIM115 - closed below
+    except OSError as e:
+        print(f"tracker replay: --out {args.out}: cannot write: {e.strerror or e}", file=sys.stderr)
+        return 2
     text = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True) if fmt == "csv" else None
     csv_out = PoseCsvWriter(text) if text is not None else None
     n = 0
