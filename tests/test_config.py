@@ -301,3 +301,9 @@ def test_client_commands_refuse_a_malformed_endpoint_as_a_usage_error(capsys):
         assert info.value.code == 2 and argv[-1] in capsys.readouterr().err
     for ok in ("tcp/[::1]:7447", "tls/192.168.4.2:7447#iface=lo", "unixsock-stream//tmp/z", "tcp/0.0.0.0:0"):
         assert endpoint_problem(ok) is None
+    # a malformed key expression likewise (zenoh's ZError traceback before, and status's exit 1)
+    with pytest.raises(SystemExit) as info:
+        cli_main(["sub", "wearable/demo/upper_arm/pose/"])
+    assert info.value.code == 2 and "is not a zenoh key expression" in capsys.readouterr().err
+    assert cli_main(["status", "a//b"]) == 2
+    assert "'wearable/a//b/status' is not a zenoh key expression" in capsys.readouterr().err

@@ -69,6 +69,20 @@ class Reading:
         }
 
 
+def keyexpr_argument(text: str) -> str:
+    """argparse ``type`` of a key expression: a usage error naming it (zenoh's ZError, with a path of
+    its Rust sources, came as a traceback when the subscriber or query was made)."""
+    import argparse
+
+    try:
+        zenoh.KeyExpr(text)
+    except zenoh.ZError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a zenoh key expression (chunks separated by single '/', none empty, no "
+            f"leading or trailing '/'; * and ** as wildcards)") from None
+    return text
+
+
 def parse_pose_key(key: str) -> tuple[str | None, str] | None:
     """(subject, segment) of ``<prefix>/<subject>/<segment>/pose[/smoothed][/cdr]``, or None for other
     keys (the smoothed stream's keys are the causal ones plus ``/smoothed``: tracker.publisher)."""

@@ -16,7 +16,7 @@ import time
 
 import zenoh
 
-from tracker.client import DEFAULT_CONNECT, PoseClient
+from tracker.client import DEFAULT_CONNECT, PoseClient, keyexpr_argument
 from tracker.config import endpoint_argument
 from tracker.payloads import PayloadError, Status, decode_status, status_to_json_dict
 
@@ -85,6 +85,12 @@ def summary(key: str, status: Status, age_s: float | None) -> str:
 def main(args: argparse.Namespace) -> int:
     connect = args.connect or list(DEFAULT_CONNECT)
     selector = f"{args.prefix}/{args.subject}/status"
+    try:
+        keyexpr_argument(selector)
+    except argparse.ArgumentTypeError as exc:
+        print(f"tracker status: prefix {args.prefix!r} and subject {args.subject!r} make no key: {exc}",
+              file=sys.stderr)
+        return 2
     where = f"{', '.join(connect)} ({args.mode} mode)"
     try:
         client = PoseClient(connect, args.mode)

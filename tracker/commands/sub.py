@@ -12,7 +12,7 @@ import numpy as np
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading
+from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading, keyexpr_argument
 from tracker.config import endpoint_argument
 from tracker.pose import flag_names
 
@@ -22,7 +22,8 @@ EX_UNAVAILABLE = 69
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("keyexpr", nargs="?", default=DEFAULT_KEYEXPR, help=f"default {DEFAULT_KEYEXPR}")
+    parser.add_argument("keyexpr", nargs="?", default=DEFAULT_KEYEXPR, type=keyexpr_argument,
+                        help=f"default {DEFAULT_KEYEXPR}")
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT", type=endpoint_argument,
         help="zenoh endpoint (default tcp/127.0.0.1:7447)"
