@@ -126,6 +126,8 @@ def _err(text: str) -> str:
         ),
         ("[filter]\ngain = 1.0\n", "config.toml: filter.gain: unknown key"),
         ("[filter]\nstore_history = true\n", "config.toml: filter.store_history: not for the daemon's"),
+        ("[magnetic]\nsettle_s = -1.0\n",
+         "config.toml: magnetic: magnetic options: settle_s = -1.0 (must be >= 0)"),
         ('[zenoh]\nlisten = ["tcp/127.0.0.1:99999"]\n',
          "config.toml: zenoh: listen endpoint 'tcp/127.0.0.1:99999' has port 99999, beyond 65535"),
         ('[zenoh]\nlisten = ["tcp/notanaddress"]\n',

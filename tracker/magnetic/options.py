@@ -130,28 +130,30 @@ class MagneticOptions:
         return self.settle_s if kept >= self.min_on_samples else 0.5 / self.rate_hz
 
     def validate(self) -> None:
-        checks = {
-            "rate_hz": self.rate_hz > 0,
-            "earth_field_T": self.earth_field_T > 0,
-            "mag_noise_T": self.mag_noise_T > 0,
-            "saturation_norm": self.saturation_norm > 0,
-            "mag_lag_tau_s": self.mag_lag_tau_s >= 0,
-            "coil_rise_tau_s": self.coil_rise_tau_s >= 0,
-            "settle_s": self.settle_s >= 0,
-            "min_on_samples": self.min_on_samples >= 1,
-            "baseline_pre_s": self.baseline_pre_s > 0,
-            "baseline_post_s": self.baseline_post_s > 0,
-            "decay_s": self.decay_s >= 0,
-            "min_baseline_samples": self.min_baseline_samples >= 1,
-            "rest_angle_sigma": self.rest_angle_sigma >= 0,
-            "rest_angle_rad": self.rest_angle_rad >= 0,
-            "gyr_noise_radps": self.gyr_noise_radps >= 0,
-            "mag_calibration_rel_std": self.mag_calibration_rel_std >= 0,
-            "coil_model": self.coil_model in ("loop", "dipole"),
-            "coil_turns": self.coil_turns > 0,
-            "coil_radius_m": self.coil_radius_m > 0,
-            "hemisphere": sum(h * h for h in self.hemisphere) > 0,
+        """ValueError naming each option out of range, its value and the rule it breaks."""
+        rules = {
+            "rate_hz": (self.rate_hz > 0, "> 0"),
+            "earth_field_T": (self.earth_field_T > 0, "> 0"),
+            "mag_noise_T": (self.mag_noise_T > 0, "> 0"),
+            "saturation_norm": (self.saturation_norm > 0, "> 0"),
+            "mag_lag_tau_s": (self.mag_lag_tau_s >= 0, ">= 0"),
+            "coil_rise_tau_s": (self.coil_rise_tau_s >= 0, ">= 0"),
+            "settle_s": (self.settle_s >= 0, ">= 0"),
+            "min_on_samples": (self.min_on_samples >= 1, ">= 1"),
+            "baseline_pre_s": (self.baseline_pre_s > 0, "> 0"),
+            "baseline_post_s": (self.baseline_post_s > 0, "> 0"),
+            "decay_s": (self.decay_s >= 0, ">= 0"),
+            "min_baseline_samples": (self.min_baseline_samples >= 1, ">= 1"),
+            "rest_angle_sigma": (self.rest_angle_sigma >= 0, ">= 0"),
+            "rest_angle_rad": (self.rest_angle_rad >= 0, ">= 0"),
+            "gyr_noise_radps": (self.gyr_noise_radps >= 0, ">= 0"),
+            "mag_calibration_rel_std": (self.mag_calibration_rel_std >= 0, ">= 0"),
+            "coil_model": (self.coil_model in ("loop", "dipole"), '"loop" or "dipole"'),
+            "coil_turns": (self.coil_turns > 0, "> 0"),
+            "coil_radius_m": (self.coil_radius_m > 0, "> 0"),
+            "hemisphere": (sum(h * h for h in self.hemisphere) > 0, "not zero"),
         }
-        bad = [name for name, ok in checks.items() if not ok]
+        bad = [f"{name} = {getattr(self, name)!r} (must be {rule})"
+               for name, (ok, rule) in rules.items() if not ok]
         if bad:
-            raise ValueError(f"MagneticOptions: invalid {', '.join(bad)}: {self}")
+            raise ValueError(f"magnetic options: {'; '.join(bad)}")
