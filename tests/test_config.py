@@ -309,3 +309,7 @@ def test_client_commands_refuse_a_malformed_endpoint_as_a_usage_error(capsys):
     assert info.value.code == 2 and "is not a zenoh key expression" in capsys.readouterr().err
     assert cli_main(["status", "a//b"]) == 2
     assert "'wearable/a//b/status' is not a zenoh key expression" in capsys.readouterr().err
+    for argv in (["sub", "--count", "-5"], ["status", "--timeout", "-1"]):  # ran, or exited 0 silently
+        with pytest.raises(SystemExit) as info:
+            cli_main(argv)
+        assert info.value.code == 2 and "must be a finite number >= 0" in capsys.readouterr().err

@@ -35,14 +35,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "_main", None):
-        parser.print_help()
-        return 2
     try:
+        parser = build_parser()  # imports every command's module (numpy, scipy, zenoh): a second or two
+        args = parser.parse_args(argv)
+        if not getattr(args, "_main", None):
+            parser.print_help()
+            return 2
         return int(args._main(args) or 0)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C, also while the modules load
         return 130
     except BrokenPipeError:
         # `tracker decode x | head`: the reader went away; not an error of ours.

@@ -83,6 +83,23 @@ def keyexpr_argument(text: str) -> str:
     return text
 
 
+def non_negative(kind: type):
+    """argparse ``type``: an int or float >= 0 (finite), else a usage error saying so."""
+    import argparse
+    import math
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+        return value
+
+    return parse
+
+
 def parse_pose_key(key: str) -> tuple[str | None, str] | None:
     """(subject, segment) of ``<prefix>/<subject>/<segment>/pose[/smoothed][/cdr]``, or None for other
     keys (the smoothed stream's keys are the causal ones plus ``/smoothed``: tracker.publisher)."""

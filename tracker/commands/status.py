@@ -16,7 +16,7 @@ import time
 
 import zenoh
 
-from tracker.client import DEFAULT_CONNECT, PoseClient, keyexpr_argument
+from tracker.client import DEFAULT_CONNECT, PoseClient, keyexpr_argument, non_negative
 from tracker.config import endpoint_argument
 from tracker.payloads import PayloadError, Status, decode_status, status_to_json_dict
 
@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode", choices=("client", "peer"), default="client",
         help="client (default): the daemon is a router, as configured by default; fails at once without one",
     )
-    parser.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait S seconds for answers")
+    parser.add_argument("--timeout", type=non_negative(float), default=2.0, metavar="S",
+                        help="wait S seconds for answers")
     parser.add_argument("--json", action="store_true", help="one JSON object per daemon (with its key)")
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import zenoh
 from scipy.spatial.transform import Rotation
 
-from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading, keyexpr_argument
+from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading, keyexpr_argument, non_negative
 from tracker.config import endpoint_argument
 from tracker.pose import flag_names
 
@@ -31,10 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mode", choices=("peer", "client"), default="peer", help="peer waits for the daemon"
     )
-    parser.add_argument("--count", type=int, default=0, metavar="N", help="exit after N poses")
-    parser.add_argument(
-        "--timeout", type=float, default=0.0, metavar="S", help="give up after S seconds (exit 1)"
-    )
+    parser.add_argument("--count", type=non_negative(int), default=0, metavar="N",
+                        help="exit after N poses (0: run until interrupted)")
+    parser.add_argument("--timeout", type=non_negative(float), default=0.0, metavar="S",
+                        help="give up after S seconds (exit 1; 0: never)")
     parser.add_argument("--json", action="store_true", help="JSON lines even on a terminal")
 
 
