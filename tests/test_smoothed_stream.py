@@ -87,3 +87,19 @@ def test_smoothing_goes_on_across_a_gap_of_unknown_motion(sim):
     assert after and set(after) <= {p.index for p in smoothed}  # the last sample's too
     assert not any(p.index in gap for p in causal + smoothed)
     assert _rms_mm(sim, smoothed) < 0.8 * _rms_mm(sim, causal)
+
+
+def test_smoothed_poses_of_several_segments_come_in_time_order():
+    """Each segment's smoother emits a window at a time; the run hands them out by sample (a 7-MTx
+    replay --smooth went back by up to 392 samples at each segment's turn until 2026-12-24)."""
+    from regression_support import HERE
+
+    from drivers.recording import RecordingReader
+    from tracker.replay import INPUT_CHANNELS, pipeline_for_recording, pipeline_inputs
+    from tracker.smoothing import smoothed_poses
+
+    reader = RecordingReader(HERE / "walk7-4s.mcap")
+    items = pipeline_inputs(reader.messages(*INPUT_CHANNELS))
+    poses = list(smoothed_poses(items, pipeline_for_recording(reader)))
+    assert len({p.segment for p in poses}) == 6
+    assert [p.index for p in poses] == sorted(p.index for p in poses)

@@ -120,7 +120,7 @@ class SmoothedRun:
                 out += self._poses(name, seg, self._drain(seg, final=True))
                 out += self._poses(name, seg, seg.smoother.flush())
                 seg.smoother = None
-        return out
+        return _in_time_order(out)
 
     # ---- pass 2 ------------------------------------------------------------------------------------
     def _run_until(self, index: int | None) -> list[Pose]:
@@ -128,7 +128,7 @@ class SmoothedRun:
         for name, seg in self._segments.items():
             while seg.samples and (index is None or seg.samples[0].index <= index):
                 out += self._step(name, seg, seg.samples.popleft())
-        return out
+        return _in_time_order(out)
 
     def _step(self, name: str, seg: _Segment, s: _Sample) -> list[Pose]:
         out: list[Pose] = []
@@ -222,6 +222,13 @@ class SmoothedRun:
                 flags=PoseFlags.SMOOTHED,
             ))
         return out
+
+
+def _in_time_order(poses: list[Pose]) -> list[Pose]:
+    """A batch of smoothed poses by sample, the segments in their order at each sample: each segment's
+    smoother emits a window at a time, so a batch came segment by segment (a 7-MTx replay went back
+    by up to 392 samples at each segment's turn)."""
+    return sorted(poses, key=lambda p: p.index)  # stable
 
 
 def smoothed_poses(items: Iterable, pipeline: Pipeline, **kw) -> Iterator[Pose]:
