@@ -115,7 +115,7 @@ def test_invalid_config_exits_78_before_touching_real_devices(tmp_path):
             timeout=60,
         )
         assert p.returncode == 78
-        assert p.stderr.strip().startswith(f"tracker run: {f}: zenoh: prefix 'bad prefix'")
+        assert p.stderr.strip().startswith(f"tracker run: {f}: zenoh.prefix: prefix 'bad prefix'")
         for m in (xm_m, coil_m):
             with pytest.raises(BlockingIOError):
                 os.read(m, 100)

@@ -208,7 +208,11 @@ def from_table(cls: type, table: dict, *, file: str, key_prefix: str = "", base:
             obj.validate()
         return obj
     except (ValueError, TypeError) as exc:
-        raise ConfigError(file, key_prefix, str(exc)) from None
+        # a check that names its field first ("rate_hz -120 must be ...") points at that key
+        text = str(exc)
+        first = re.match(r"\w+", text)
+        key = _join(key_prefix, first.group()) if first and first.group() in fields else key_prefix
+        raise ConfigError(file, key, text) from None
 
 
 def to_table(obj: Any) -> Any:
