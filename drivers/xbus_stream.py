@@ -2,7 +2,8 @@
 
 :class:`SampleAssembler` turns MTData payloads into :class:`BusSample`s for one layout: it unwraps
 the 16-bit sample counter into an index that runs on past 65535, reports gaps, drops duplicates and
-stale frames (never reorders), and re-anchors when the counter restarts (an XM reset).
+stale frames (never reorders), and re-anchors when the counter restarts (an XM reset, or a new
+measurement run: GoToMeasurementAck).
 :class:`XbusSampleStream` adds the frame decoder and learns the layout from the Configuration replies
 (MID 0x0D) in the stream itself, so a recording or a tapped live stream decodes on its own.
 
@@ -49,6 +50,14 @@ class CounterUnwrapper:
         self._last_t_ns = 0
         self._stale_run = 0
         self._stale_last: int | None = None
+        self._new_run = False
+
+    def new_run(self) -> None:
+        """A new measurement run began (GoToMeasurementAck): its counter may start anywhere (the
+        simulated XM's from 0), so its first sample is placed by the host clock unless the counter's
+        own step agrees with it. Without this, a counter that restarted from a value less than half
+        the 16-bit range behind looked like a forward gap of up to 32,767 samples (4.5 minutes)."""
+        self._new_run = self._last_counter is not None
 
     def unwrap(self, counter: int, t_ns: int = 0) -> tuple[int, int] | None:
         """(index, gap) for a new counter value, or None to drop the frame."""
@@ -57,6 +66,17 @@ class CounterUnwrapper:
             self._last_counter, self._last_index, self._last_t_ns = counter, counter, t_ns
             return counter, 0
         d = (counter - self._last_counter) & 0xFFFF
+        if self._new_run:
+            self._new_run = False
+            if t_ns and self._last_t_ns:
+                elapsed = (t_ns - self._last_t_ns) * self.rate_hz / 1e9
+                if abs(d - elapsed) > max(2.0, 0.1 * elapsed):  # the counter did not run on: re-anchor
+                    c.restarts += 1
+                    d = max(1, int(round(elapsed)))
+            elif d == 0 or d >= 0x8000:
+                c.restarts += 1
+                d = 1
+            return self._advance(counter, d, t_ns)
         if d == 0:
             c.duplicates += 1
             return None
@@ -75,6 +95,10 @@ class CounterUnwrapper:
             # long the outage was. RESTART_AFTER - 1 samples of the new run were dropped above.
             elapsed = (t_ns - self._last_t_ns) * self.rate_hz / 1e9 if t_ns and self._last_t_ns else 1.0
             d = max(1, int(round(elapsed)))
+        return self._advance(counter, d, t_ns)
+
+    def _advance(self, counter: int, d: int, t_ns: int) -> tuple[int, int]:
+        c = self.counters
         self._stale_run = 0
         self._stale_last = None
         self._last_counter = counter
@@ -202,6 +226,9 @@ class XbusSampleStream:
                 s = self._assembler.sample(frame.data, host_time_ns)
                 if s is not None:
                     out.append(s)
+            elif frame.mid == MID.GOTO_MEASUREMENT_ACK and frame.bid == BID_MASTER:
+                if self._assembler is not None:
+                    self._assembler.unwrapper.new_run()
             elif frame.mid == MID.CONFIGURATION and frame.bid == BID_MASTER:
                 try:
                     cfg = parse_configuration(frame.data)

@@ -140,3 +140,34 @@ def test_garbage_between_real_records_loses_nothing():
     assert [type(x).__name__ + str(getattr(x, "index", getattr(x, "start_index", ""))) for x in a] == [
         type(x).__name__ + str(getattr(x, "index", getattr(x, "start_index", ""))) for x in b
     ]
+
+
+def test_a_new_measurement_run_is_placed_by_the_host_clock_whatever_its_counter():
+    """After a GoToMeasurementAck the XM's counter may start anywhere (the simulated one from 0): the
+    first sample of the new run lies where the host clock says, 3 s after the last. Before
+    2026-12-24 a run that had stopped at counter 40000 and restarted at 0 looked like a forward gap
+    of 25,536 samples (only counters below 32768 were caught, as backwards). A run whose counter goes
+    on is placed by its counter."""
+    from firmware_protocol.xbus import BID_MASTER, MID, encode_frame
+
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    frames = xm_frames(res)
+    config, mtdata = frames[0][1], [data for _, data in frames[1:41]]
+
+    def with_counter(frame: bytes, counter: int) -> bytes:
+        return encode_frame(BID_MASTER, MID.MTDATA, counter.to_bytes(2, "big") + frame[6:-1])
+
+    ack = encode_frame(BID_MASTER, MID.GOTO_MEASUREMENT_ACK, b"")
+    for last, restart in ((40000, 0), (20000, 0), (40000, 40000 + 19 + 360)):
+        dec = InputDecoder()
+        out = dec.feed("xbus_master", config, 0)
+        for k in range(20):  # a first run up to counter last + 19, then 3 s of nothing
+            out += dec.feed("xbus_master", with_counter(mtdata[k], last + k), round(k * 1e9 / 120))
+        out += dec.feed("xbus_master", ack, round(19 * 1e9 / 120) + 2_900_000_000)
+        for k in range(20):
+            t_ns = round((19 + 360 + k) * 1e9 / 120)
+            out += dec.feed("xbus_master", with_counter(mtdata[20 + k], (restart + k) & 0xFFFF), t_ns)
+        assert len(out) == 40, (last, restart)
+        expected = list(range(20)) + list(range(379, 399))
+        assert [s.index - out[0].index for s in out] == expected, (last, restart)
+        assert dec.xm.counters.gaps == 359
