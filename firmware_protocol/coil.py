@@ -739,8 +739,9 @@ class SeqTracker:
 
     A seq equal to one of the last ``window`` seen is a duplicate (dropped). A seq ahead of the last
     (by less than 2^15) is new, and the frames skipped are counted lost; one behind is a late frame
-    (delivered; it was counted lost, so ``lost`` is decremented). The first frame, and seq 0 not
-    following 65535 (the sender restarted, e.g. a board reset), set the baseline without counting loss."""
+    (delivered; it was counted lost, so ``lost`` is decremented). The first frame, and seq 0 following
+    neither 65535 nor 0 (the sender restarted, e.g. a board reset), set the baseline without counting
+    loss; the second case also before the duplicate test."""
 
     window: int = 16
     last: int | None = None
@@ -752,15 +753,20 @@ class SeqTracker:
 
     def check(self, seq: int) -> SeqVerdict:
         if self.last is not None:
-            if seq in self._recent:
-                self.duplicates += 1
-                return SeqVerdict.DUPLICATE
             ahead = (seq - self.last) & 0xFFFF
-            if seq == 0 and ahead != 1:
+            # a restart before a duplicate: a board that resets within ``window`` frames of its last
+            # boot (a brown-out loop) sends seqs it sent before, and they are new (they were dropped,
+            # its BROWN_OUT fault among them, until 2026-12-24). A seq 0 right after 0 is a duplicate.
+            if seq == 0 and ahead not in (0, 1):
                 self.restarts += 1
                 self._recent.clear()
                 self.last = seq
-            elif ahead < 0x8000:
+                self._recent.append(seq)
+                return SeqVerdict.NEW
+            if ahead == 0 or seq in self._recent:
+                self.duplicates += 1
+                return SeqVerdict.DUPLICATE
+            if ahead < 0x8000:
                 self.lost += ahead - 1
                 self.last = seq
             else:

@@ -226,6 +226,13 @@ def test_seq_tracker_counts_lost_duplicates_restarts():
     for s in (65534, 65535, 0, 1):
         assert w.check(s) == P.SeqVerdict.NEW
     assert (w.lost, w.restarts) == (0, 0)  # the wrap is not a restart
+    # a board that resets within the window of its last boot (a brown-out loop): its second life's
+    # frames are new, not duplicates of the first's; a seq 0 repeated at once is a duplicate
+    b = P.SeqTracker()
+    first = [b.check(s) for s in range(9)]
+    second = [b.check(s) for s in (0, 0, *range(1, 10))]
+    assert set(first) == {P.SeqVerdict.NEW} and second.count(P.SeqVerdict.DUPLICATE) == 1
+    assert second[1] == P.SeqVerdict.DUPLICATE and (b.restarts, b.duplicates, b.lost) == (1, 1, 0)
 
 
 # ------------------------------------------------------------------------------------------ document
