@@ -70,6 +70,7 @@ class FdTransport(Transport):
         self.url = url
         self._owner = owner
         self._closed = False
+        self._waiting: set[tuple[asyncio.Future, Callable[[int], object]]] = set()
         os.set_blocking(fd, False)
 
     def fileno(self) -> int:
@@ -79,10 +80,14 @@ class FdTransport(Transport):
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         add(self.fd, lambda: fut.done() or fut.set_result(None))
+        entry = (fut, remove)
+        self._waiting.add(entry)
         try:
             await fut
         finally:
-            remove(self.fd)
+            self._waiting.discard(entry)
+            if not self._closed:
+                remove(self.fd)
 
     async def read(self, max_bytes: int = 4096) -> bytes:
         loop = asyncio.get_running_loop()
@@ -127,6 +132,14 @@ class FdTransport(Transport):
         if self._closed:
             return
         self._closed = True
+        # Unregister the fd from the loop before it is closed, and wake whoever waits on it (they
+        # then see TransportClosed): asyncio's selector would keep the closed fd's key, and the next
+        # transport given the same fd number would never be polled (its reads never woke).
+        for fut, remove in list(self._waiting):
+            remove(self.fd)
+            if not fut.done():
+                fut.set_result(None)
+        self._waiting.clear()
         try:
             if self._owner is not None:
                 self._owner.close()

@@ -110,6 +110,30 @@ def test_hang_up_raises_transport_closed_and_read_never_blocks_the_loop(pty_pair
     asyncio.run(main())
 
 
+def test_close_wakes_a_pending_read_and_the_next_transport_on_that_fd_is_polled(pty_pair):
+    """close() while a read waits: the read ends with TransportClosed, and a transport opened next on
+    the same fd number gets its bytes (asyncio's selector kept the closed fd's key, and the new fd
+    was never polled: a reconnected link that looked dead, until 2026-12-24)."""
+    m, name = pty_pair
+
+    async def main():
+        first = await open_transport(f"pty://{name}")
+        stale = asyncio.create_task(first.read())
+        await asyncio.sleep(0.05)
+        await first.close()
+        with pytest.raises(TransportClosed):
+            await asyncio.wait_for(stale, 1)
+        second = await open_transport(f"pty://{name}")
+        assert second.fd == first.fd  # the same number, as a reconnect gets it
+        reading = asyncio.create_task(second.read())
+        await asyncio.sleep(0.05)
+        os.write(m, b"abc")
+        assert await asyncio.wait_for(reading, 1) == b"abc"
+        await second.close()
+
+    asyncio.run(main())
+
+
 def test_tcp_round_trip_and_peer_close():
     async def main():
         got = asyncio.Queue()
