@@ -259,3 +259,25 @@ def test_a_repetition_is_simulated_once_for_all_the_runs_made_of_it(monkeypatch)
     with pytest.raises(ValueError, match="read-only"):
         first[0].truth["source"].position_m[0, 0] = 1.0
     assert table.simulated_run(sc, 4, "paper")[0].seed == 4 and len(made) == 2
+
+
+def test_a_run_without_result_or_with_missing_poses_is_reported_not_hidden():
+    """report.aggregate leaves non-finite runs out of the means (a row of one 10 mm run and one NaN
+    run reads 10.0 mm): it now counts them and the poses missing, and the printed table says so."""
+    from tracker.evaluation.report import aggregate, format_completeness
+
+    def seg(seed, rms, n):
+        return {"segment": "upper_arm", "seed": seed, "n_poses": n, "expected_poses": 100,
+                "position_rms_mm": rms, "position_sd_mm": 1.0, "orientation_rms_deg": 1.0,
+                "orientation_sd_deg": 0.1, "position_source_frame_rms_mm": rms,
+                "source_orientation_rms_deg": 0.5, "magnetic_only_position_rms_mm": 20.0, "fixes": 10}
+
+    job = {"scenario": "arm_abduction", "method": "tight-still"}
+    results = [{"job": job, "segments": [seg(0, 10.0, 100)]}, {"job": job, "segments": [seg(1, math.nan, 0)]}]
+    (row,) = aggregate(results, {}, "paper")
+    assert row["position_rms_mm"] == 10.0 and row["runs_without_result"] == 1
+    assert row["poses_missing_fraction"] == 0.5
+    assert "INCOMPLETE arm_abduction upper_arm tight-still: 1 of 2 run(s) without a result" in \
+        format_completeness([row])
+    (whole,) = aggregate([results[0]], {}, "paper")
+    assert format_completeness([whole]) == ""

@@ -213,6 +213,12 @@ def aggregate(results: Sequence[dict], library: dict[str, dict], profile: str) -
         row["position_rms_sd_over_runs_mm"] = float(np.std([r["position_rms_mm"] for r in runs]))
         row["pulses_fired_fraction"] = _mean(r.get("pulses_fired_fraction", 1.0) for r in runs)
         row["fixes_per_run"] = _mean(r["fixes"] for r in runs)
+        # what the means leave out: runs with no finite error (no pose after the warm-up, or a
+        # diverged filter) and poses missing from the others, so that a failure cannot hide
+        row["runs_without_result"] = sum(not math.isfinite(r["position_rms_mm"]) for r in runs)
+        expected = sum(r.get("expected_poses", 0) for r in runs)
+        got = sum(r["n_poses"] for r in runs)
+        row["poses_missing_fraction"] = (1.0 - got / expected) if expected else 0.0
         row["paper"] = dict(lib.get("paper", {}))
         row["runs"] = [{"seed": r["seed"], "position_rms_mm": r["position_rms_mm"],
                         "orientation_rms_deg": r["orientation_rms_deg"],
@@ -342,6 +348,18 @@ def format_table(rows: Sequence[dict], methods: Sequence[str]) -> str:
         if k == 1:
             out.append("-" * len(out[-1]))
     return "\n".join(out)
+
+
+def format_completeness(rows: Sequence[dict]) -> str:
+    """A line per row whose means leave something out (empty when none does)."""
+    lines = []
+    for r in rows:
+        failed, missing = r.get("runs_without_result", 0), r.get("poses_missing_fraction", 0.0)
+        if failed or missing > 0.001:
+            lines.append(f"  INCOMPLETE {r['scenario']} {r['sensor']} {r['method']}: {failed} of "
+                         f"{r['repetitions']} run(s) without a result (left out of the means), "
+                         f"{100 * missing:.1f} % of the poses after the warm-up missing")
+    return "\n".join(lines)
 
 
 def format_checks(results: Sequence[dict]) -> str:
@@ -534,9 +552,13 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
     }
     write_json(out_dir / "results.json", doc)
     print(f"Table I on the simulation: {profile} profile{timing}, {repetitions} repetition(s) per row, "
-          f"seeds {seeds[0]}..{seeds[-1]}; RMS/SD: means over the runs; mag mm: magnetic-only position RMS",
+          f"seeds {seeds[0]}..{seeds[-1]}; RMS/SD: means over the runs of each run's errors after its first "
+          f"{_warmup_s():g} s; mag mm: magnetic-only position RMS",
           file=stdout)
     print(format_table(rows, methods), file=stdout)
+    incomplete = format_completeness(rows)
+    if incomplete:
+        print(incomplete, file=stdout)
     print(format_checks(judged), file=stdout)
     print(f"{len(jobs)} runs in {wall_s:.1f} s with {n_jobs} process(es); "
           f"results in {out_dir / 'results.json'}", file=stdout)

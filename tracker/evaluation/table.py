@@ -48,6 +48,7 @@ class RunResult:
     magnetic_only_position_rms_mm: float
     fixes: int
     pulses_fired_fraction: float = 1.0
+    expected_poses: int = 0  # the samples after the warm-up: n_poses short of it are poses missing
     series: dict = field(default_factory=dict, repr=False)
 
 
@@ -178,6 +179,7 @@ def run_scenario(scenario: str | Scenario, seed: int, profile: str, options: Pip
         stats = pipeline.segment_stats().get(name)
         out.append(RunResult(
             scenario=scenario, seed=seed, segment=name, n_poses=len(P),
+            expected_poses=int(np.count_nonzero(res.index - k0 >= int(WARMUP_S * res.rate_hz))),
             position_rms_mm=_rms(e_pos), position_sd_mm=float(np.std(e_pos)) if len(P) else math.nan,
             orientation_rms_deg=_rms(e_ori), orientation_sd_deg=float(np.std(e_ori)) if len(P) else math.nan,
             position_source_frame_rms_mm=_rms(e_pos_M), source_orientation_rms_deg=_rms(e_src),
