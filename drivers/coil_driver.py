@@ -84,7 +84,18 @@ class LinkStats:
     arm_retries: int = 0  # arms tried again because their start had passed when the board read them
 
 
-Event = ScheduleArmed | PulseEvent | CoilFault | BoardStatus
+@dataclass(frozen=True, slots=True)
+class BoardNeedsRestart:
+    """The board no longer runs what it was armed with, by no command of ours: it reset (a brown-out,
+    its seq starting again at 0, IDLE in its status) or its keep-alive lapsed while the link was
+    down, so it stopped firing. COIL_PROTOCOL.md section 7: HELLO, CONFIGURE and ARM again (the
+    service starts its coil session anew). Until 2026-12-24 nothing did, and magnetic tracking ended
+    in silence until the XM itself restarted."""
+
+    reason: str
+
+
+Event = ScheduleArmed | PulseEvent | CoilFault | BoardStatus | BoardNeedsRestart
 
 # Tries of an arm whose computed start the board found passed (leads of lead_s, 2 lead_s, 4 lead_s)
 ARM_TRIES = 3
@@ -217,6 +228,8 @@ class CoilDriver:
         self._keepalive: asyncio.Task | None = None
         self._keepalive_held = False
         self._link_fault = False
+        self._link_fault_since = 0.0  # loop time of the first keep-alive that went unanswered
+        self._restart_asked = False  # a BoardNeedsRestart since the last arm
         self._closed = False
         self._configure = configure_message(
             schedule, keepalive_s=keepalive_s, status_period_s=status_period_s, sync_source=self.sync_source
@@ -347,6 +360,7 @@ class CoilDriver:
         self.index_offset = 0
         await self._command(msg)
         self.armed = ScheduleArmed(start_index=start_index, schedule=self.schedule)
+        self._restart_asked = False
         self._phase = start_index
         self._events.put_nowait(self.armed)
         return self.armed
@@ -475,10 +489,18 @@ class CoilDriver:
                 continue
             try:
                 await self._command(P.KeepAlive(), retries=1)
-                self._link_fault = False
+                if self._link_fault:
+                    self._link_fault = False
+                    silent_s = asyncio.get_running_loop().time() - self._link_fault_since
+                    if self.armed is not None and silent_s >= self.keepalive_s:
+                        self._events.put_nowait(BoardNeedsRestart(
+                            f"the board answers again after {silent_s:.1f} s without our commands: its "
+                            f"keep-alive ({self.keepalive_s:g} s) lapsed and it stopped firing"))
             except CoilBoardError as e:
                 if not self._link_fault:
                     self._link_fault = True
+                    # the last command it surely heard came a period plus the failed tries earlier
+                    self._link_fault_since = asyncio.get_running_loop().time() - 2 * period
                     self._events.put_nowait(
                         CoilFault(
                             CoilFaultKind.KEEPALIVE_TIMEOUT,
@@ -495,8 +517,11 @@ class CoilDriver:
             while True:
                 data = await self.transport.read(4096)
                 for frame in self._decoder.feed(data):
+                    restarts = self._seq_in.restarts
                     if self._seq_in.check(frame.seq) == P.SeqVerdict.DUPLICATE:
                         continue
+                    if self._seq_in.restarts != restarts and self.armed is not None:
+                        self._needs_restart("the board's frames start again at seq 0: it reset")
                     self._dispatch(frame.message)
         except (TransportClosed, TransportError) as e:
             err = CoilBoardError(f"{self.transport.url}: link lost ({e})")
@@ -529,7 +554,10 @@ class CoilDriver:
                 fut.set_result(msg)
             return
         if isinstance(msg, P.Status):
-            self._events.put_nowait(self._board_status(msg))
+            status = self._board_status(msg)
+            self._events.put_nowait(status)
+            if status.state == P.BoardState.IDLE and self.armed is not None:
+                self._needs_restart("the board reports IDLE while armed: it reset")
         else:
             ev = board_event(msg, self.index_of)
             if ev is None:
@@ -539,8 +567,18 @@ class CoilDriver:
                     self.failed_coils.add(ev.coil)
                 if ev.kind == CoilFaultKind.BROWN_OUT:
                     self._ref = None  # the board's count restarted: the mapping is gone until the next arm
-                    self.armed = None  # (the phase is kept for the re-arm)
+                    was_armed, self.armed = self.armed, None  # (the phase is kept for the re-arm)
+                    self._events.put_nowait(ev)
+                    if was_armed is not None:
+                        self._needs_restart("the board reset (brown-out) and lost its configuration")
+                    return
             self._events.put_nowait(ev)
+
+    def _needs_restart(self, reason: str) -> None:
+        """Tell the session once per arm that the board must be started again (BoardNeedsRestart)."""
+        if not self._restart_asked:
+            self._restart_asked = True
+            self._events.put_nowait(BoardNeedsRestart(reason))
 
 
 # ------------------------------------------------------------------------------------------ alignment

@@ -140,3 +140,34 @@ def test_a_board_that_stops_answering_is_commanded_off_and_not_armed_in_the_stat
     t0_ns, t_end = int(t0 * 1e9), int((t0 + 3.0) * 1e9)  # before the test's own stop
     stops = [t for _, t, d in r.messages("coil_host") for f in dec.feed(d) if isinstance(f.message, P.Stop)]
     assert any(t0_ns < t < t_end for t in stops)
+
+
+def test_a_board_that_resets_or_stopped_itself_is_started_again_and_fires_again(tmp_path):
+    """COIL_PROTOCOL.md section 7: a board that reset (a brown-out) or that stopped itself because its
+    keep-alive lapsed while the link was down is configured and armed again, and the pulses come
+    back; until 2026-12-24 the session went on with a board that fired nothing until the XM restarted."""
+    out = Timed()
+    svc = Service(sim_config(tmp_path), on_pose=out)
+
+    def fired_since(t0: float) -> int:
+        return sum(1 for p in svc.rig.board.pulses if p.t_on_s > t0 and p.amps > 0)
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: len(out.poses) > 240, 10, "2 s of poses")
+        board = svc.rig.board
+        t_bo = board.pulses[-1].t_on_s
+        board.inject_brown_out()
+        await wait_for(lambda: fired_since(t_bo) >= 3, 10, "pulses again after the brown-out")
+        reconnects = svc.devices["coil"].reconnects
+        board.inject_silence(True)  # the link down for longer than the board's keep-alive (1 s)
+        await asyncio.sleep(1.8)
+        t_quiet = board.pulses[-1].t_on_s
+        board.inject_silence(False)
+        await wait_for(lambda: fired_since(t_quiet) >= 3, 10, "pulses again after the keep-alive lapsed")
+        st = svc.status()
+        return await stop(svc, task), reconnects, st
+
+    rc, reconnects, st = asyncio.run(main())
+    assert rc == 0 and reconnects >= 1 and st.counters["coil_reconnects"] > reconnects
+    assert st.devices["coil"] == "armed", st.devices

@@ -45,7 +45,14 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.coil_driver import BoardStatus, CoilBoardError, CoilDriver, ScheduleError, check_alignment
+from drivers.coil_driver import (
+    BoardNeedsRestart,
+    BoardStatus,
+    CoilBoardError,
+    CoilDriver,
+    ScheduleError,
+    check_alignment,
+)
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from drivers.tap import Tap
 from drivers.transport import TransportError, open_transport
@@ -942,9 +949,9 @@ class Service:
         try:
             done, _ = await asyncio.wait({events, arming}, return_when=asyncio.FIRST_COMPLETED)
             for t in done:
-                if t is events:
+                if t is events and t.exception() is None:
                     raise CoilBoardError(f"{drv.transport.url}: link lost")
-                t.result()  # the arming task only ends by raising
+                t.result()  # arming ends only by raising; events raises when the board must restart
         finally:
             for t in (events, arming):
                 t.cancel()
@@ -954,6 +961,11 @@ class Service:
 
     async def _coil_events(self, drv: CoilDriver) -> None:
         async for ev in drv.events():
+            if isinstance(ev, BoardNeedsRestart):
+                # it reset, or stopped itself while the link was down: the session starts again
+                # (HELLO, CONFIGURE, ARM; COIL_PROTOCOL.md section 7)
+                self._fault(f"coil board: {ev.reason}; starting it again")
+                raise CoilBoardError(f"{drv.transport.url}: {ev.reason}")
             if isinstance(ev, BoardStatus):
                 self.board_status = ev
                 self.battery_v = ev.battery_v
