@@ -477,3 +477,59 @@ def test_a_test_that_gives_up_still_stops_the_daemon_and_its_zenoh_threads(tmp_p
             break
         time.sleep(0.05)
     assert not left, [t.name for t in left]
+
+
+def test_the_systemd_watchdog_is_fed_while_the_xm_starts_again(tmp_path, monkeypatch):
+    """WatchdogSec = 5: the XM's link lost and its InitBus unanswered for 4 s (the XM task retries its
+    start-up meanwhile); the daemon still pings at least every 2.5 s. Until 2026-12-24 only a
+    streaming XM's samples pinged after the first, and such a restart went 4-11 s without a ping:
+    systemd would have killed a daemon that was reconnecting as it should."""
+    import socket
+    import threading
+
+    from firmware_protocol.xbus import MID
+
+    address = str(tmp_path / "notify.sock")
+    sink = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sink.bind(address)
+    sink.settimeout(0.2)
+    pings: list[float] = []
+    done = threading.Event()
+
+    def receive():
+        while not done.is_set():
+            try:
+                if b"WATCHDOG=1" in sink.recv(4096).split(b"\n"):
+                    pings.append(time.monotonic())
+            except TimeoutError:
+                continue
+
+    monkeypatch.setenv("NOTIFY_SOCKET", address)
+    monkeypatch.setenv("WATCHDOG_USEC", "5000000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    receiver = threading.Thread(target=receive, daemon=True)
+    receiver.start()
+    svc = Service(sim_config(tmp_path))
+
+    async def main():
+        task = await started(svc)
+        xm = svc.rig.xm
+        xm.faults.silent_mids = {MID.INIT_BUS}
+        t0 = time.monotonic()
+        xm.disconnect(reconnect_after_s=0.1)
+        await asyncio.sleep(4.0)
+        xm.faults.silent_mids = set()
+        n = svc.counters.samples
+        await wait_for(lambda: svc.counters.samples > n + 120, 15, "the XM streaming again")
+        return await stop(svc, task), t0
+
+    try:
+        rc, t0 = asyncio.run(main())
+    finally:
+        done.set()
+        receiver.join()
+        sink.close()
+    during = [t for t in pings if t >= t0 - 2.5]
+    assert rc == 0 and len(during) >= 3
+    gaps = np.diff(during)
+    assert gaps.max() < 3.0, gaps.round(2)

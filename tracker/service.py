@@ -442,7 +442,7 @@ class Service:
         if self._wd_interval is None:
             return
         now = time.monotonic()
-        if now - self._wd_last >= self._wd_interval:
+        if now - self._wd_last >= 0.5 * self._wd_interval:  # twice per interval: a late caller still in time
             self._wd_last = now
             self.notifier.watchdog()
 
@@ -1205,8 +1205,12 @@ class Service:
                     faults=list(st.faults) or None,
                     recording=st.recording,
                 )
-            if self.counters.samples == 0:
-                self._watchdog()  # nothing streams yet; the loop itself is alive
+            if self.counters.samples == 0 or self.devices["xm"].state != "streaming":
+                # nothing streams (yet, or while the XM reconnects and starts again): the loop itself
+                # is alive. Only a streaming XM's samples ping, so a stuck pipeline still trips
+                # the watchdog (until 2026-12-24 an XM restart went 4-11 s without a ping against
+                # WatchdogSec = 5: systemd killed a daemon that was reconnecting)
+                self._watchdog()
 
 
 def describe_exit(status: int) -> str:
