@@ -458,9 +458,13 @@ class CoilDriver:
                 for attempt in range((self.retries if retries is None else retries) + 1):
                     if attempt:
                         self._retransmits += 1
-                    await self.transport.write(frame)
                     try:
-                        reply = await asyncio.wait_for(asyncio.shield(fut), self.reply_timeout_s)
+                        # the write is bounded too: a line that takes no more bytes is a lost try.
+                        # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation
+                        # (SIGTERM during start-up) that races with the reply
+                        async with asyncio.timeout(self.reply_timeout_s):
+                            await self.transport.write(frame)
+                            reply = await asyncio.shield(fut)
                         break
                     except TimeoutError:
                         continue

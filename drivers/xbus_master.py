@@ -184,7 +184,12 @@ class XbusMaster:
         attempts = attempts or self.retries
         timeout_s = timeout_s or self.ack_timeout_s
         for attempt in range(attempts):
-            await self._send(bid, mid, data)
+            try:
+                # a line that takes no more bytes (flow stopped, no Bluetooth credits) is a lost try
+                async with asyncio.timeout(timeout_s):
+                    await self._send(bid, mid, data)
+            except TimeoutError:
+                continue
             deadline = time.monotonic() + timeout_s
             while True:
                 try:

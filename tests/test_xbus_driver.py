@@ -444,3 +444,34 @@ def test_a_damaged_length_that_passes_the_checksum_does_not_swallow_the_next_sam
     samples, c = run(main())
     assert [s.counter for s in samples] == [n for n in range(1000) if n != 500]
     assert c["frames_rejected"] >= 1
+
+
+def test_a_line_that_takes_no_more_bytes_is_a_timeout_not_a_hang():
+    """The tty's buffer full and nobody reading (flow stopped, a Bluetooth link without credits): the
+    XM's requests and the coil board's commands time out after their tries (they blocked in the
+    write for ever until 2026-12-24, with no reconnect)."""
+    from drivers.coil_driver import CoilBoardError, CoilDriver
+    from drivers.samples import PulseSchedule
+
+    async def main():
+        for make in ("xm", "coil"):
+            m, s = os.openpty()
+            t = await open_transport(f"pty://{os.ttyname(s)}")
+            try:
+                while True:
+                    os.write(t.fd, b"\0" * 256)
+            except BlockingIOError:
+                pass  # the line takes no more bytes
+            if make == "xm":
+                with pytest.raises(XbusTimeout):
+                    await asyncio.wait_for(XbusMaster(t, ack_timeout_s=0.2, retries=2).goto_config(), 5)
+            else:
+                drv = CoilDriver(t, PulseSchedule(), reply_timeout_s=0.2)
+                with pytest.raises(CoilBoardError, match="no reply"):
+                    await asyncio.wait_for(drv.open(), 5)
+                await drv.close()
+            await t.close()
+            os.close(m)
+            os.close(s)
+
+    asyncio.run(main())
