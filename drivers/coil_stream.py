@@ -157,6 +157,36 @@ class CoilEventStream:
             return [ev]
         return []
 
+    # ---- joining mid-stream --------------------------------------------------------------------------
+    def state(self) -> dict | None:
+        """The armed schedule and its alignment (JSON-ready), or None while nothing is armed."""
+        if self.armed is None or self._ref is None:
+            return None
+        s = self.armed.schedule
+        return {
+            "schedule": {"rate_hz": s.rate_hz, "pulse_s": s.pulse_s, "gap_s": s.gap_s, "period_s": s.period_s,
+                         "order": list(s.order), "current_a": list(s.current_a)},
+            "start_index": self.armed.start_index,
+            "ref": list(self._ref),
+            "index_offset": self.index_offset,
+        }
+
+    def resume(self, state: dict) -> list[Event]:
+        """Take over :meth:`state`: the ScheduleArmed it stands for. Raises ValueError (or KeyError,
+        TypeError) on a state that does not describe a schedule."""
+        sch = state["schedule"]
+        schedule = PulseSchedule(
+            rate_hz=float(sch["rate_hz"]), pulse_s=float(sch["pulse_s"]), gap_s=float(sch["gap_s"]),
+            period_s=float(sch["period_s"]), order=tuple(int(c) for c in sch["order"]),
+            current_a=tuple(float(a) for a in sch["current_a"]),
+        )
+        count, index = (int(v) for v in state["ref"])
+        self.schedule = schedule
+        self._ref = (count, index)
+        self.index_offset = int(state["index_offset"])
+        self.armed = ScheduleArmed(int(state["start_index"]), schedule)
+        return [self.armed]
+
     # ---- alignment -----------------------------------------------------------------------------------
     def index_of(self, count: int) -> int | None:
         if self._ref is None:

@@ -19,7 +19,13 @@ import numpy as np
 
 from drivers.samples import BusSample
 from firmware_protocol.xbus import BID_MASTER, MID, FrameDecoder
-from firmware_protocol.xbus_messages import FIXED_SCALE, Configuration, XMLayout, parse_configuration
+from firmware_protocol.xbus_messages import (
+    FIXED_SCALE,
+    Configuration,
+    XMLayout,
+    build_configuration,
+    parse_configuration,
+)
 
 # consecutive "backwards" frames, themselves in sequence, that mean the counter restarted
 RESTART_AFTER = 3
@@ -96,6 +102,20 @@ class CounterUnwrapper:
             elapsed = (t_ns - self._last_t_ns) * self.rate_hz / 1e9 if t_ns and self._last_t_ns else 1.0
             d = max(1, int(round(elapsed)))
         return self._advance(counter, d, t_ns)
+
+    def state(self) -> dict | None:
+        """Where the count stands (for a recording that starts mid-session), or None before any sample."""
+        if self._last_counter is None:
+            return None
+        return {"counter": self._last_counter, "index": self._last_index, "t_ns": self._last_t_ns}
+
+    def resume(self, state: dict) -> None:
+        """Go on from :meth:`state`: the next counter continues that index. Raises ValueError."""
+        counter, index, t_ns = (int(state[k]) for k in ("counter", "index", "t_ns"))
+        if not 0 <= counter <= 0xFFFF or index < 0 or t_ns < 0:
+            raise ValueError(f"counter state out of range: {state}")
+        self.reset()
+        self._last_counter, self._last_index, self._last_t_ns = counter, index, t_ns
 
     def _advance(self, counter: int, d: int, t_ns: int) -> tuple[int, int]:
         c = self.counters
@@ -210,6 +230,26 @@ class XbusSampleStream:
         else:
             self._assembler.set_layout(layout, cfg.dids)
             self._assembler.rate_hz = self._assembler.unwrapper.rate_hz = rate
+
+    def state(self) -> dict | None:
+        """What a decoder that joins mid-stream needs to go on as this one does (JSON-ready): the
+        Configuration's payload and where the sample count stands. None before a Configuration."""
+        if self.configuration is None or self._assembler is None:
+            return None
+        return {
+            "configuration": build_configuration(self.configuration).hex(),
+            "count": self._assembler.unwrapper.state(),
+        }
+
+    def resume(self, state: dict) -> None:
+        """Take over :meth:`state` (a recording that started mid-session). Raises ValueError (or
+        KeyError, TypeError) on a state that does not describe a layout."""
+        cfg = parse_configuration(bytes.fromhex(state["configuration"]))
+        XMLayout.from_configuration(cfg)  # raises on a layout this decoder cannot assemble
+        self._configure(cfg)
+        assert self._assembler is not None
+        if state.get("count") is not None:
+            self._assembler.unwrapper.resume(state["count"])
 
     def _plausible(self, bid: int, mid: int, length: int) -> bool:
         """The layout is the one known when the chunk arrived (a Configuration in the same chunk

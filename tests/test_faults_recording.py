@@ -60,6 +60,10 @@ def test_disk_filling_up_stops_the_recording_with_a_status_tracking_goes_on(tiny
     rc, st, t_full = asyncio.run(main())
     assert rc == 0
     assert st.recording.startswith("stopped: disk full"), st.recording
+    # and it stays so after the stop (tracker record's exit status 1 reads it; it said "closed at
+    # stop" before, and tracker record exited 0)
+    assert svc.status().recording.startswith("stopped: disk full")
+    assert "disk full" in svc.recording_error
     assert st.state == "streaming" and st.counters["pipeline_errors"] == 0
     after = [p for p, t in zip(out.poses, out.times, strict=True) if t > t_full]
     assert len(after) > 120  # tracking went on

@@ -11,12 +11,14 @@ import subprocess
 import sys
 import tty
 
+import numpy as np
 import pytest
 
 from drivers.recording import RecordingReader
 from tracker.bench.daemon import free_port
 from tracker.cli import main as cli_main
 from tracker.logs import configure_logging
+from tracker.replay import replay_recording
 from tracker.service import Service
 
 # (file content, the key the message must name, words of the problem)
@@ -143,6 +145,7 @@ def test_sighup_reloads_logging_and_recording_and_refuses_a_bad_file(tmp_path, c
         f.write_text(
             base + f'[recording]\nenabled = true\ndirectory = "{tmp_path / "rec"}"\n'
             '[logging]\nlevel = "info"\nformat = "json"\n[simulation]\nseed = 9\n'
+            '[tracking]\nmethod = "paper"\n'
         )
         os.kill(os.getpid(), signal.SIGHUP)
         while svc.recorder is None:
@@ -159,12 +162,23 @@ def test_sighup_reloads_logging_and_recording_and_refuses_a_bad_file(tmp_path, c
     events = [x["event"] for x in lines]
     assert "streaming" not in events and "zenoh" not in events  # info lines before the reload: filtered
     reloaded = [x for x in lines if x["event"] == "configuration reloaded"]
-    assert reloaded and reloaded[0]["needs_restart"] == ["simulation"]
+    # every section but logging and recording needs a restart: tracking was silently ignored before
+    assert reloaded and reloaded[0]["needs_restart"] == ["simulation", "tracking"]
     refused = [x for x in lines if x["event"].startswith("reload refused")]
     assert refused and "invalid TOML" in refused[0]["error"]
     assert any(x["event"] == "recording" for x in lines)  # info lines appear once the level is info
     [rec] = list((tmp_path / "rec").glob("*.mcap"))
-    assert len(RecordingReader(rec)) > 100
+    reader = RecordingReader(rec)
+    assert len(reader) > 100
+    # begun mid-session, the file starts with the decoders' state and replays to poses (it gave none
+    # before: no Configuration, no ARM in it) on the live run's sample indices
+    live = {(x["segment"], x["index"]): x for _, x in reader.json("poses")}
+    replayed = list(replay_recording(rec))
+    assert len(replayed) > 100 and len(live) > 100
+    assert {(p.segment, p.index) for p in replayed} <= set(live)
+    last = replayed[-1]
+    gap = np.subtract(last.position_m, live[(last.segment, last.index)]["position_m"])
+    assert np.linalg.norm(gap) < 0.01  # a fresh filter: converged onto the live one within 1 cm
 
 
 def test_zenoh_endpoint_in_use_ends_with_a_clear_error_and_exit_69(tmp_path):

@@ -4,7 +4,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.coil_stream import CoilEventStream
-from drivers.samples import CoilFault, CoilFaultKind, PulseEvent, PulseSchedule, ScheduleArmed
+from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, PulseSchedule, ScheduleArmed
 from firmware_protocol import coil as C
 from tracker.evaluation.table import records_of
 from tracker.replay import INPUT_CHANNELS, InputDecoder
@@ -171,3 +171,48 @@ def test_a_new_measurement_run_is_placed_by_the_host_clock_whatever_its_counter(
         expected = list(range(20)) + list(range(379, 399))
         assert [s.index - out[0].index for s in out] == expected, (last, restart)
         assert dec.xm.counters.gaps == 359
+
+
+def _key(x) -> tuple:
+    if isinstance(x, BusSample):
+        arrays = (x.acc_mps2, x.gyr_radps, x.mag_norm)
+        return ("sample", x.index, x.counter, x.gap, *(a.tobytes() for a in arrays))
+    return (type(x).__name__, repr(x))
+
+
+def test_a_decoder_that_resumes_a_state_goes_on_exactly_as_the_one_that_saw_it_all():
+    """A recording begun mid-session (a reload) starts with InputDecoder.state(): a fresh decoder that
+    takes it over gives, from there on, the same samples on the same indices and the same pulses as the
+    decoder that saw the whole stream, and the armed schedule first."""
+    import json
+
+    res = generate("bench", seed=0, profile="noiseless", keep_internal=False)
+    records = records_of(res)
+    cut = len(records) // 2
+    whole = InputDecoder()
+    for ch, t, d in records[:cut]:
+        whole.feed(ch, d, t)
+    state = json.dumps(whole.state()).encode()
+    joined = InputDecoder()
+    first = joined.feed("decoder_state", state, records[cut][1])
+    assert [type(x) for x in first] == [ScheduleArmed] and first[0] == whole.coil.armed
+    a = [x for ch, t, d in records[cut:] for x in whole.feed(ch, d, t)]
+    b = [x for ch, t, d in records[cut:] for x in joined.feed(ch, d, t)]
+    assert len(a) > 1000 and sum(isinstance(x, PulseEvent) for x in a) > 10
+    assert [_key(x) for x in a] == [_key(x) for x in b]
+
+
+@given(st.recursive(
+    st.none() | st.integers() | st.text(max_size=8) | st.floats(),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(
+        st.sampled_from(["xm", "coil", "configuration", "count", "counter", "index", "t_ns", "schedule",
+                         "start_index", "ref", "index_offset", "rate_hz", "order", "current_a"]),
+        kids, max_size=5),
+    max_leaves=20,
+))
+def test_a_damaged_decoder_state_is_counted_not_raised(doc):
+    import json
+
+    dec = InputDecoder()
+    dec.feed("decoder_state", json.dumps(doc).encode(), 0)
+    assert dec.ignored <= 1

@@ -7,7 +7,9 @@ live run's poses bit for bit (the pipeline itself reads no clock).
 
 Channels (drivers/RECORDING_FORMAT.md): ``xbus_master`` (bytes from the XM), ``coil_host`` (bytes the
 host sent to the coil board), ``coil_board`` (bytes from it), and the json channel
-``coil_alignment`` (``{"offset_samples": n}``, an alignment correction the daemon applied).
+``coil_alignment`` (``{"offset_samples": n}``, an alignment correction the daemon applied), and
+``decoder_state`` (json, :meth:`InputDecoder.state`: first in a recording that started mid-session, so
+its bytes decode without the session's start-up exchange).
 """
 
 from __future__ import annotations
@@ -29,7 +31,9 @@ XM_CHANNEL = "xbus_master"
 COIL_HOST_CHANNEL = "coil_host"
 COIL_BOARD_CHANNEL = "coil_board"
 COIL_ALIGNMENT_CHANNEL = "coil_alignment"
-INPUT_CHANNELS = (XM_CHANNEL, COIL_HOST_CHANNEL, COIL_BOARD_CHANNEL, COIL_ALIGNMENT_CHANNEL)
+DECODER_STATE_CHANNEL = "decoder_state"
+INPUT_CHANNELS = (XM_CHANNEL, COIL_HOST_CHANNEL, COIL_BOARD_CHANNEL, COIL_ALIGNMENT_CHANNEL,
+                  DECODER_STATE_CHANNEL)
 
 
 class InputDecoder:
@@ -54,8 +58,27 @@ class InputDecoder:
                 self.ignored += 1
                 return []
             return self.coil.apply_offset(offset)
+        if channel == DECODER_STATE_CHANNEL:
+            return self.resume(data)
         self.ignored += 1
         return []
+
+    def state(self) -> dict:
+        """What a decoder joining the streams here needs (a recording started mid-session): the XM's
+        layout and count, the armed coil schedule. JSON-ready; a part is None while it is unknown."""
+        return {"xm": self.xm.state(), "coil": self.coil.state()}
+
+    def resume(self, data: bytes) -> list:
+        """Take over a :meth:`state` document (JSON bytes); a damaged one is counted in ``ignored``."""
+        try:
+            state = json.loads(data)
+            xm, coil = state.get("xm"), state.get("coil")
+            if xm is not None:
+                self.xm.resume(xm)
+            return self.coil.resume(coil) if coil is not None else []
+        except (ValueError, KeyError, TypeError, AttributeError):
+            self.ignored += 1
+            return []
 
 
 def pipeline_inputs(records: Iterable[tuple[str, int, bytes]]) -> Iterator:

@@ -63,7 +63,7 @@ from tracker.logs import configure_logging, get_logger
 from tracker.payloads import FRAME, Status, encode_pose_json
 from tracker.pipeline import Pipeline, PipelineOptions, method_options
 from tracker.pose import Pose, PoseFlags
-from tracker.replay import COIL_ALIGNMENT_CHANNEL, InputDecoder
+from tracker.replay import COIL_ALIGNMENT_CHANNEL, DECODER_STATE_CHANNEL, InputDecoder
 from tracker.sdnotify import Notifier, watchdog_interval_s
 
 EX_OK, EX_SOFTWARE, EX_UNAVAILABLE = 0, 70, 69
@@ -248,6 +248,7 @@ class Service:
         self.decoder = InputDecoder()
         self.recorder: rec.LiveRecorder | None = None
         self._recording_note: str | None = None
+        self.recording_error: str | None = None  # the last recording that stopped on an error: why
         self._stop = asyncio.Event()
         self._exit_status = EX_OK
         self._exit_reason = ""
@@ -594,6 +595,7 @@ class Service:
                 rec.COIL_CHANNEL: "raw, from the coil board",
                 rec.COIL_HOST_CHANNEL: "raw, host to the board",
                 COIL_ALIGNMENT_CHANNEL: "json {offset_samples}",
+                DECODER_STATE_CHANNEL: "json: the decoders' state where a recording began mid-session",
                 rec.POSES_CHANNEL: "json poses",
             },
         }
@@ -612,9 +614,15 @@ class Service:
         if not r.active:
             self.log.error("recording failed to start", path=str(path), reason=r.error)
             self._recording_note = r.status
+            self.recording_error = r.error
             return
         self.recorder = r
         self._recording_note = None
+        state = self.decoder.state()
+        if any(v is not None for v in state.values()):
+            # started mid-session (a reload): the start-up exchange that set the decoders up is not in
+            # this file, so it begins with the decoders' state (replay takes it over from there)
+            r.write_json(DECODER_STATE_CHANNEL, time.monotonic_ns(), state)
         self._record_device_identities()
         self.log.info("recording", path=str(path))
 
@@ -622,7 +630,10 @@ class Service:
         r, self.recorder = self.recorder, None
         if r is not None:
             r.close()
-            self._recording_note = f"{why}: {', '.join(str(p) for p in r.paths)}"
+            # a write error stays the recording's story: tracker record exits non-zero on it
+            self._recording_note = r.status if r.error else f"{why}: {', '.join(str(p) for p in r.paths)}"
+            if r.error:
+                self.recording_error = r.error
             self.log.info("recording closed", paths=[str(p) for p in r.paths], messages=r.messages)
 
     def _record_device_identities(self) -> None:
@@ -654,16 +665,20 @@ class Service:
             configure_logging(new.logging.level, new.logging.format)
             self.log = get_logger("service", subject=old.zenoh.subject)
         restart_needed = [
-            name
-            for name in ("devices", "coil", "zenoh", "simulation", "filter", "magnetic")
-            if getattr(new, name) != getattr(old, name)
+            f.name
+            for f in dataclasses.fields(new)
+            if f.name not in ("logging", "recording") and getattr(new, f.name) != getattr(old, f.name)
         ]
         self.cfg = dataclasses.replace(old, logging=new.logging, recording=new.recording)
-        if new.recording != old.recording and self.record_dir is None and self.record_path is None:
-            if self.recorder is not None and (
-                not new.recording.enabled or new.recording.directory != old.recording.directory
-            ):
+        if self.record_dir is None and self.record_path is None:
+            r = self.recorder
+            moved = new.recording.directory != old.recording.directory
+            if r is not None and (not new.recording.enabled or moved or not r.active):
+                # a recording that stopped on a write error (disk full) is started anew by a reload
                 self.stop_recording("stopped by reload")
+            elif r is not None:
+                r.rotate_bytes = int(new.recording.rotate_mb * 1024 * 1024)
+                r.include_poses = new.recording.include_poses and self.track
             if new.recording.enabled and self.recorder is None:
                 self.start_recording(rec.new_recording_path(new.recording.directory, old.zenoh.subject))
         if self.publisher is not None:

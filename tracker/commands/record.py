@@ -48,11 +48,8 @@ def main(args: argparse.Namespace) -> int:
         command="tracker record --out " + str(out),
     )
     status = asyncio.run(service.run())
-    if (
-        status == 0
-        and service.recorder is None
-        and service._recording_note
-        and "stopped:" in service._recording_note
-    ):
+    if status == 0 and service.recording_error:
+        # recording is this command's whole job: a recording cut short (disk full) is a failure
+        print(f"tracker record: the recording stopped: {service.recording_error}", file=sys.stderr)
         return 1
     return status
