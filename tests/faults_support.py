@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import os
+import socket
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -99,3 +101,43 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
     return float("nan")
+
+
+class NotifySink:
+    """systemd's side of sd_notify: a datagram socket at $NOTIFY_SOCKET that keeps every datagram with
+    the monotonic time it arrived (a thread reads it). Use as a context manager."""
+
+    def __init__(self, tmp_path: Path, monkeypatch, watchdog_usec: int | None = 5_000_000) -> None:
+        address = str(tmp_path / "notify.sock")
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind(address)
+        self._sock.settimeout(0.2)
+        self.messages: list[tuple[float, list[str]]] = []
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._receive, daemon=True)
+        monkeypatch.setenv("NOTIFY_SOCKET", address)
+        if watchdog_usec is None:
+            monkeypatch.delenv("WATCHDOG_USEC", raising=False)
+        else:
+            monkeypatch.setenv("WATCHDOG_USEC", str(watchdog_usec))
+        monkeypatch.delenv("WATCHDOG_PID", raising=False)
+
+    def _receive(self) -> None:
+        while not self._done.is_set():
+            try:
+                self.messages.append((time.monotonic(), self._sock.recv(4096).decode().split("\n")))
+            except TimeoutError:
+                continue
+
+    def times_of(self, line: str) -> list[float]:
+        """When each datagram that holds ``line`` (e.g. "WATCHDOG=1") arrived."""
+        return [t for t, lines in list(self.messages) if line in lines]
+
+    def __enter__(self) -> NotifySink:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        self._thread.join()
+        self._sock.close()

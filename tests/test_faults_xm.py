@@ -14,7 +14,17 @@ import time
 
 import numpy as np
 import pytest
-from faults_support import Timed, open_fds, rss_mb, sim_config, started, stop, stopped_anyway, wait_for
+from faults_support import (
+    NotifySink,
+    Timed,
+    open_fds,
+    rss_mb,
+    sim_config,
+    started,
+    stop,
+    stopped_anyway,
+    wait_for,
+)
 
 from drivers.samples import BusSample
 from tracker.pose import PoseFlags
@@ -484,52 +494,59 @@ def test_the_systemd_watchdog_is_fed_while_the_xm_starts_again(tmp_path, monkeyp
     start-up meanwhile); the daemon still pings at least every 2.5 s. Until 2026-12-24 only a
     streaming XM's samples pinged after the first, and such a restart went 4-11 s without a ping:
     systemd would have killed a daemon that was reconnecting as it should."""
-    import socket
-    import threading
-
     from firmware_protocol.xbus import MID
 
-    address = str(tmp_path / "notify.sock")
-    sink = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sink.bind(address)
-    sink.settimeout(0.2)
-    pings: list[float] = []
-    done = threading.Event()
+    with NotifySink(tmp_path, monkeypatch) as sink:
+        svc = Service(sim_config(tmp_path))
 
-    def receive():
-        while not done.is_set():
-            try:
-                if b"WATCHDOG=1" in sink.recv(4096).split(b"\n"):
-                    pings.append(time.monotonic())
-            except TimeoutError:
-                continue
+        async def main():
+            task = await started(svc)
+            xm = svc.rig.xm
+            xm.faults.silent_mids = {MID.INIT_BUS}
+            t0 = time.monotonic()
+            xm.disconnect(reconnect_after_s=0.1)
+            await asyncio.sleep(4.0)
+            xm.faults.silent_mids = set()
+            n = svc.counters.samples
+            await wait_for(lambda: svc.counters.samples > n + 120, 15, "the XM streaming again")
+            return await stop(svc, task), t0
 
-    monkeypatch.setenv("NOTIFY_SOCKET", address)
-    monkeypatch.setenv("WATCHDOG_USEC", "5000000")
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
-    receiver = threading.Thread(target=receive, daemon=True)
-    receiver.start()
-    svc = Service(sim_config(tmp_path))
-
-    async def main():
-        task = await started(svc)
-        xm = svc.rig.xm
-        xm.faults.silent_mids = {MID.INIT_BUS}
-        t0 = time.monotonic()
-        xm.disconnect(reconnect_after_s=0.1)
-        await asyncio.sleep(4.0)
-        xm.faults.silent_mids = set()
-        n = svc.counters.samples
-        await wait_for(lambda: svc.counters.samples > n + 120, 15, "the XM streaming again")
-        return await stop(svc, task), t0
-
-    try:
         rc, t0 = asyncio.run(main())
-    finally:
-        done.set()
-        receiver.join()
-        sink.close()
+    pings = sink.times_of("WATCHDOG=1")
     during = [t for t in pings if t >= t0 - 2.5]
     assert rc == 0 and len(during) >= 3
     gaps = np.diff(during)
     assert gaps.max() < 3.0, gaps.round(2)
+
+
+def test_an_xm_absent_at_start_up_is_waited_for_by_a_daemon_that_is_ready(tmp_path, monkeypatch):
+    """The XM off or unplugged at boot (a Bluetooth XM switched on later): the daemon tells systemd
+    READY=1 once it serves (zenoh up, status answering) and waits for the device with back-off, the
+    watchdog fed. Until 2026-12-24 READY came with the first sample: with TimeoutStartSec = 30, systemd
+    killed and restarted such a daemon every 32 s, its zenoh session and status flapping."""
+    xm_path, coil_path = tmp_path / "absent-xm", tmp_path / "absent-coil"
+    cfg = sim_config(tmp_path, text=(
+        f'[devices]\ntransport = "serial://{xm_path}"\n[coil]\ntransport = "serial://{coil_path}"\n'
+    ))
+    assert not cfg.simulated
+    with NotifySink(tmp_path, monkeypatch) as sink:
+        svc = Service(cfg)
+
+        async def main():
+            task = asyncio.get_running_loop().create_task(svc.run())
+            try:
+                await wait_for(lambda: sink.times_of("READY=1") or task.done(), 15, "READY=1")
+                await asyncio.sleep(6.0)  # more than WatchdogSec = 5
+                st = svc.status()
+            finally:
+                await stopped_anyway(svc, task)
+            return task.result(), st
+
+        rc, st = asyncio.run(main())
+    [ready] = sink.times_of("READY=1")
+    pings = [t for t in sink.times_of("WATCHDOG=1") if t > ready]
+    assert rc == 0 and st.state == "starting" and svc.counters.samples == 0
+    assert st.devices["xm"] == "down" and any(str(xm_path) in f for f in st.faults), st.faults
+    assert len(pings) >= 3 and np.diff([ready, *pings]).max() < 3.0
+    statuses = [line for _, lines in sink.messages for line in lines if line.startswith("STATUS=")]
+    assert any("xm down" in line for line in statuses), statuses

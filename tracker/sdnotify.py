@@ -1,8 +1,9 @@
 """systemd's readiness protocol (sd_notify): a datagram to $NOTIFY_SOCKET, no library needed.
 
-The daemon sends READY=1 once it streams, WATCHDOG=1 from its processing loop (so a stuck pipeline,
-not just a stuck process, trips WatchdogSec), STATUS=<one line> on state changes and STOPPING=1 on
-shutdown. Without $NOTIFY_SOCKET (not under systemd) every call is a cheap no-op.
+The daemon sends READY=1 once it serves (zenoh up; the devices may still be awaited), WATCHDOG=1 from
+its processing loop while streaming (so a stuck pipeline, not just a stuck process, trips WatchdogSec)
+and from its status loop while a device is awaited, STATUS=<one line> on state changes and STOPPING=1
+on shutdown. Without $NOTIFY_SOCKET (not under systemd) every call is a cheap no-op.
 """
 
 from __future__ import annotations

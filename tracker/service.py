@@ -278,7 +278,7 @@ class Service:
         self.battery_v: float | None = None
         self.board_status: BoardStatus | None = None
         self._faults: deque[tuple[float, str]] = deque(maxlen=8)
-        self._ready_sent = False
+        self._streamed_once = False
         wd = watchdog_interval_s()
         self._wd_interval = None if wd is None else max(0.05, wd)
         self._wd_last = 0.0
@@ -398,11 +398,11 @@ class Service:
                 if self.publisher is not None:
                     self.publisher.device_alive(f"mtx-{did:08X}", False)
                 self.log.warning("MTx left the bus", did=f"{did:08X}", index=s.index)
-        if not self._ready_sent:
-            self._ready_sent = True
+        if not self._streamed_once:
+            self._streamed_once = True
             if self.freeze_heap:
                 asyncio.get_running_loop().call_later(HEAP_FREEZE_AFTER_S, self._freeze_heap, "streaming")
-            self.notifier.ready(f"streaming: {len(s.dids)} MTx at {self.cfg.devices.rate_hz:g} Hz")
+            self.notifier.status(f"streaming: {len(s.dids)} MTx at {self.cfg.devices.rate_hz:g} Hz")
             self.log.info("streaming", mtx=len(s.dids), index=s.index)
         # MTx liveliness: a row of NaN is a device that delivered nothing
         finite = np.isfinite(s.acc_mps2).all(axis=1)
@@ -485,7 +485,11 @@ class Service:
                 installed.append(sig)
         try:
             await self._start()
-            self.notifier.status("starting: opening devices")
+            # READY once the daemon serves (zenoh up, status answering), not at the first sample: an XM
+            # switched on later (Bluetooth) or unplugged at boot is waited for with back-off, where a
+            # READY at streaming made systemd kill and restart the daemon every TimeoutStartSec (its
+            # zenoh session, status and liveliness flapping) and held multi-user.target back
+            self.notifier.ready(f"starting: opening devices (Xbus Master {self._xm_url})")
             self._spawn("xm", self._xm_loop)
             self._spawn("coil", self._coil_loop)
             self._spawn("status", self._status_loop)
