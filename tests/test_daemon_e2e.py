@@ -120,6 +120,11 @@ def test_sigterm_stops_cleanly_within_2_s(run):
     # the daemon's liveliness token went away (the subscriber saw its delete)
     kinds = [(k, kind) for k, kind, _ in run["data"]["tokens"]]
     assert ("wearable/demo/alive", "put") in kinds and ("wearable/demo/alive", "delete") in kinds
+    # and said so first: the last status is "stopping", published before its token went (the status
+    # loop's last one said "streaming" until 2026-12-24)
+    gone = max(t for k, kind, t in run["data"]["tokens"] if k == "wearable/demo/alive" and kind == "delete")
+    t_last, last = run["data"]["statuses"][-1]
+    assert decode_status(last.encode()).state == "stopping" and t_last <= gone
 
 
 def test_the_daemon_takes_its_start_up_heap_out_of_the_garbage_collectors_scans(run):

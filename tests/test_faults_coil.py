@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from faults_support import Timed, sim_config, started, stop, wait_for
+from faults_support import Timed, sim_config, started, stop, stopped_anyway, wait_for
 
 from drivers.recording import RecordingReader
 from firmware_protocol import coil as P
@@ -26,7 +26,11 @@ def _sane(poses) -> bool:
     return bool(np.isfinite(pos).all() and (np.linalg.norm(pos, axis=1) < 1.5).all())
 
 
-def test_open_coil_fault_is_in_the_status_and_tracking_carries_on(tmp_path):
+def test_open_coil_fault_is_in_the_status_and_tracking_carries_on(tmp_path, monkeypatch):
+    import tracker.service as service_module
+
+    # the board's fault event is shown 1 s here: the coil's open state stays after it (a condition)
+    monkeypatch.setattr(service_module, "FAULT_SHOWN_S", 1.0)
     out = Timed()
     svc = Service(sim_config(tmp_path), on_pose=out)
 
@@ -35,17 +39,20 @@ def test_open_coil_fault_is_in_the_status_and_tracking_carries_on(tmp_path):
         await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
         svc.rig.board.inject_open_coil(1)  # coil Y's wire breaks
         t0 = time.monotonic()
-        await asyncio.sleep(3.0)
+        await asyncio.sleep(0.5)
+        st_event = svc.status()
+        await asyncio.sleep(2.5)
         st = svc.status()
-        return await stop(svc, task), st, t0
+        return await stop(svc, task), st_event, st, t0
 
-    rc, st, t0 = asyncio.run(main())
+    rc, st_event, st, t0 = asyncio.run(main())
     assert rc == 0
-    assert any("open_coil" in f for f in st.faults), st.faults
+    assert any("open_coil" in f for f in st_event.faults), st_event.faults
+    assert "coil Y: open (the board reported it); tracking on the other coils" in st.faults, st.faults
     assert st.counters["coil_faults"] >= 1 and st.counters["pipeline_errors"] == 0
     after = _poses_after(out, t0)
     assert len(after) > 300 and _sane(after)  # ~120 Hz on, no divergence
-    assert 1 in svc.pipeline._failed_coils  # the fixes go on without coil Y
+    assert 1 in svc.pipeline.failed_coils  # the fixes go on without coil Y
 
 
 @pytest.fixture(scope="module")
@@ -171,3 +178,35 @@ def test_a_board_that_resets_or_stopped_itself_is_started_again_and_fires_again(
     rc, reconnects, st = asyncio.run(main())
     assert rc == 0 and reconnects >= 1 and st.counters["coil_reconnects"] > reconnects
     assert st.devices["coil"] == "armed", st.devices
+
+
+def test_a_stop_while_a_dead_board_is_greeted_ends_the_daemon_cleanly(tmp_path, monkeypatch):
+    """SIGTERM while the coil task still waits for a silent board's HELLO reply (its retries): the
+    daemon stops with status 0, nothing armed, no task left behind (a wait that swallowed the
+    cancellation kept the coil task alive past the stop before 187f823)."""
+    from drivers.sim_coil import SimulatedCoilBoard
+
+    init = SimulatedCoilBoard.__init__
+
+    def silent_init(self, *a, **k):
+        init(self, *a, **k)
+        self.inject_silence()
+
+    monkeypatch.setattr(SimulatedCoilBoard, "__init__", silent_init)
+    svc = Service(sim_config(tmp_path))
+
+    async def main():
+        task = asyncio.get_running_loop().create_task(svc.run())
+        try:
+            await wait_for(lambda: svc.devices["coil"].state == "configuring", 15, "the HELLO sent")
+            await asyncio.sleep(0.3)
+            svc.request_stop("test")
+            rc = await asyncio.wait_for(asyncio.shield(task), 10.0)
+        finally:
+            await stopped_anyway(svc, task)
+        left = [t.get_name() for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        return rc, left
+
+    rc, left = asyncio.run(main())
+    assert rc == 0 and left == [], left
+    assert svc.devices["coil"].state == "stopped" and svc.rig.board.state != P.BoardState.ARMED

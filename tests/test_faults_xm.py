@@ -71,6 +71,55 @@ def test_xm_link_lost_and_back_publishes_again_within_3_s_and_shows_the_gap(tmp_
     assert after.counters["pipeline_errors"] == 0
 
 
+
+def test_the_status_tells_what_holds_during_a_long_outage_and_forgets_it_after(tmp_path, monkeypatch):
+    """An XM lost for 4 s, with fault events shown for only 0.5 s: the XM's fault stays in the status
+    while the XM is away (a condition, not an event that expires: before 2026-12-24 an outage longer
+    than the 60 s an event is shown went on with no fault), once however often the reconnect fails;
+    the MTx are "stale" and their liveliness tokens go with the XM's (they said "streaming" through
+    the outage); all of it clears when the XM streams again."""
+    import zenoh
+
+    import tracker.service as service_module
+    from tracker.client import session_config
+
+    monkeypatch.setattr(service_module, "FAULT_SHOWN_S", 0.5)
+    cfg = sim_config(tmp_path)
+    svc = Service(cfg)
+
+    def tokens() -> set[str]:
+        with zenoh.open(session_config(connect=cfg.zenoh.listen, mode="client")) as s:
+            return {str(r.ok.key_expr) for r in s.liveliness().get("wearable/demo/**", timeout=2.0) if r.ok}
+
+    async def main():
+        task = await started(svc)
+        try:
+            await asyncio.sleep(1.0)
+            before = svc.status(), await asyncio.to_thread(tokens)
+            svc.rig.xm.disconnect(reconnect_after_s=4.0)
+            await wait_for(lambda: svc.devices["xm"].state not in ("streaming", "configuring"), 3, "XM lost")
+            await asyncio.sleep(2.5)  # reconnects fail meanwhile (the pty is gone)
+            during = svc.status(), await asyncio.to_thread(tokens)
+            await wait_for(lambda: svc.devices["xm"].state == "streaming", 10, "the XM back")
+            await asyncio.sleep(1.5)
+            after = svc.status(), await asyncio.to_thread(tokens)
+        finally:
+            await stopped_anyway(svc, task)
+        return before, during, after
+
+    (st0, tok0), (st1, tok1), (st2, tok2) = asyncio.run(main())
+    mtx = [d for d in st0.devices if d.startswith("mtx-")]
+    assert len(mtx) == 2 and all(st0.devices[d] == "streaming" for d in mtx)
+    assert {f"wearable/demo/devices/{d}" for d in mtx} <= tok0
+    assert st1.state == "degraded" and all(st1.devices[d] == "stale" for d in mtx), st1.devices
+    xm_faults = [f for f in st1.faults if f.startswith("xm:")]
+    assert xm_faults and len(set(st1.faults)) == len(st1.faults), st1.faults
+    assert not {f"wearable/demo/devices/{d}" for d in mtx} & tok1, tok1
+    assert st2.state == "streaming" and all(st2.devices[d] == "streaming" for d in mtx)
+    assert not [f for f in st2.faults if f.startswith("xm:")], st2.faults
+    assert {f"wearable/demo/devices/{d}" for d in mtx} <= tok2, tok2
+
+
 def test_twenty_unplug_cycles_leak_no_file_descriptors_tasks_or_memory(tmp_path):
     out = Timed()
     svc = Service(sim_config(tmp_path), on_pose=out)

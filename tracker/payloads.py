@@ -344,11 +344,16 @@ class Status:
     state: str = "starting"  # starting | streaming | degraded | stopping
     index: int = 0  # last sample index seen
     time_s: float = 0.0  # its sample-clock time
-    devices: dict[str, str] = field(default_factory=dict)  # device name -> state ("streaming", "lost", ...)
+    # device name -> state: xm/coil "opening", "configuring", "streaming"/"armed", "lost", "down",
+    # "stopped"; an MTx "streaming", "lost" (the XM streams without it), "stale" (the XM does not
+    # stream: no word from it), "absent" (never seen)
+    devices: dict[str, str] = field(default_factory=dict)
     rates_hz: dict[str, float] = field(default_factory=dict)  # measured: "mtdata", "poses", "pulses" ...
     counters: dict[str, int] = field(default_factory=dict)  # gaps, checksum failures, rejected updates ...
     battery_v: float | None = None  # coil board battery
-    faults: tuple[str, ...] = ()  # active faults, human-readable
+    # human-readable, each once: first what holds now (a device down, a coil open or silent), shown
+    # until it clears; then fault events of the last 60 s (service.FAULT_SHOWN_S), newest first
+    faults: tuple[str, ...] = ()
     recording: str | None = None  # current recording file, or why recording stopped
     host_time_ns: int = 0
 

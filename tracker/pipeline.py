@@ -534,7 +534,7 @@ class Pipeline:
         self._armed: ScheduleArmed | None = None
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
-        self._failed_coils: set[int] = set()
+        self.failed_coils: set[int] = set()  # reported open by the board: not expected to be heard
         self._silent_runs: dict[int, int] = {}  # coil -> pulses in a row heard far below prediction
         self.silent_coils: set[int] = set()
         self._mirrored_magnetic: MagneticOptions | None = None  # options.magnetic on the far side
@@ -656,7 +656,7 @@ class Pipeline:
 
     def on_fault(self, fault: CoilFault) -> None:
         if fault.kind == CoilFaultKind.OPEN_COIL and fault.coil is not None:
-            self._failed_coils.add(fault.coil)
+            self.failed_coils.add(fault.coil)
             for seg in self._segments:
                 seg.demod.coil_failed(fault.coil)
 

@@ -69,6 +69,7 @@ from tracker.sdnotify import Notifier, watchdog_interval_s
 EX_OK, EX_SOFTWARE, EX_UNAVAILABLE = 0, 70, 69
 SUMMARY_S = 10.0  # a log line with rates and counters this often (never a line per packet)
 STATUS_S = 1.0
+FAULT_SHOWN_S = 60.0  # a fault event stays in the status this long (a condition, while it holds)
 MAX_RESTARTS = 5  # task deaths within RESTART_WINDOW_S before the service gives up
 RESTART_WINDOW_S = 60.0
 STOP_BUDGET_S = 1.5  # for coils off + XM to Config; the rest (recording, zenoh) follows
@@ -448,7 +449,29 @@ class Service:
             self.notifier.watchdog()
 
     def _fault(self, text: str) -> None:
+        """A fault event (shown for FAULT_SHOWN_S): a repeat moves the entry, it is not added twice
+        (a link that fails on every retry would fill the list with one fault)."""
+        for entry in [e for e in self._faults if e[1] == text]:
+            self._faults.remove(entry)
         self._faults.append((time.monotonic(), text))
+
+    def _conditions(self) -> list[str]:
+        """Faults that hold now, whatever their age: shown until they clear (an event's entry expires
+        after FAULT_SHOWN_S, but an XM still down or a coil still open is still a fault)."""
+        out = [f"{name}: {d.reason}" for name, d in self.devices.items()
+               if d.state in ("lost", "down") and d.reason]
+        out += [f"mtx-{did:08X}: delivers nothing" for did, ok in self._mtx_alive.items()
+                if ok is False and self.devices["xm"].state == "streaming"]
+        if self.pipeline is not None:
+            out += [f"coil {'XYZ'[c]}: open (the board reported it); tracking on the other coils"
+                    for c in sorted(self.pipeline.failed_coils)]
+            out += [f"coil silent: coil {'XYZ'[c]} reported firing, but no field is heard"
+                    for c in sorted(self.pipeline.silent_coils)]
+            out += [
+                f"segment {name}: on the far side of the configured [magnetic] hemisphere, as its motion "
+                "showed (now tracked there); configure the side it is on"
+                for name, st in self.pipeline.segment_stats().items() if st.hemisphere_sign < 0]
+        return out
 
     def _listener_error(self, exc: BaseException, channel: str) -> None:
         self.counters.listener_errors += 1
@@ -740,6 +763,15 @@ class Service:
     async def _shutdown(self) -> None:
         """Coils off and XM to Config (bounded), then recording, zenoh and the simulated rig."""
         self._stop.set()
+        if self.publisher is not None:
+            # subscribers see "stopping" before the liveliness tokens go (the status loop is cancelled
+            # below, and its last status said "streaming")
+            try:
+                self.publisher.publish_status(self.status())
+            except Exception as exc:
+                self.log.warning("last status not published", error=repr(exc))
+        for t in list(self._side_tasks):
+            t.cancel()  # a reload half-way must not start a recording after the stop
         tasks = list(self._tasks.values())
         # coil first: cancelling its task runs CoilDriver.close() (STOP, acknowledged) in the task
         for name in ("coil", "xm", "status"):
@@ -750,6 +782,9 @@ class Service:
             done, pending = await asyncio.wait(tasks, timeout=STOP_BUDGET_S)
             for t in pending:
                 self.log.warning("task did not stop in time", task=t.get_name())
+                t.cancel()  # again: one that caught the first cancellation (a wait that ate it) ends now
+            if pending:
+                await asyncio.wait(pending, timeout=0.5)
             for t in done:
                 if not t.cancelled() and t.exception() is not None:
                     self.log.error("task failed while stopping", task=t.get_name(), error=repr(t.exception()))
@@ -782,6 +817,12 @@ class Service:
         level("device state", device=device, state=state, reason=reason or None)
         if self.publisher is not None:
             self.publisher.device_alive(device, state in ("streaming", "armed"))
+            if device == "xm":
+                # the MTx are heard only through a streaming XM: their tokens go with it, and come back
+                # with it for those its samples still carry (the sample path withdraws the others)
+                for did, ok in self._mtx_alive.items():
+                    if ok:
+                        self.publisher.device_alive(f"mtx-{did:08X}", state == "streaming")
         self._status_text = ", ".join(f"{k} {v.state}" for k, v in self.devices.items())
         self.notifier.status(self._status_text)
         if state in ("lost", "down") and reason:
@@ -959,9 +1000,12 @@ class Service:
         )
 
     async def _coil_session(self, drv: CoilDriver) -> None:
-        """Open, then arm per XM run and watch the events until the link goes (always ends raising)."""
+        """Open, then arm per XM run and watch the events until the link goes (always ends raising, but
+        for a stop requested while it opened)."""
         self._set_state("coil", "configuring")
         self._board_info = await drv.open()
+        if self._stop.is_set():
+            return  # SIGTERM came during the HELLO/CONFIGURE exchange: arm nothing (the caller STOPs)
         self._record_device_identities()
         events = asyncio.get_running_loop().create_task(self._coil_events(drv), name="coil-events")
         arming = asyncio.get_running_loop().create_task(self._coil_arming(drv), name="coil-arming")
@@ -1123,7 +1167,12 @@ class Service:
         devices = {name: d.state for name, d in self.devices.items()}
         for did in (int(cfg.devices.source_did), *(int(d) for d in cfg.devices.segments)):
             alive = self._mtx_alive.get(did)
-            devices[f"mtx-{did:08X}"] = "absent" if alive is None else ("streaming" if alive else "lost")
+            if alive is None:
+                devices[f"mtx-{did:08X}"] = "absent"
+            elif self.devices["xm"].state != "streaming":
+                devices[f"mtx-{did:08X}"] = "stale"  # no word from any MTx while the XM does not stream
+            else:
+                devices[f"mtx-{did:08X}"] = "streaming" if alive else "lost"
         xs = self.decoder.xm
         counters = {
             "samples": self.counters.samples,
@@ -1149,14 +1198,10 @@ class Service:
             counters["compass_disturbed_samples"] = sum(s.compass_disturbed_samples for s in stats)
         if self.recorder is not None:
             counters["recorded_messages"] = self.recorder.messages
-        faults = tuple(text for t, text in self._faults if now - t < 60.0)
-        if self.pipeline is not None:
-            faults += tuple(f"coil silent: coil {'XYZ'[c]} reported firing, but no field is heard"
-                            for c in sorted(self.pipeline.silent_coils))
-            faults += tuple(
-                f"segment {name}: on the far side of the configured [magnetic] hemisphere, as its motion "
-                "showed (now tracked there); configure the side it is on"
-                for name, st in self.pipeline.segment_stats().items() if st.hemisphere_sign < 0)
+        conditions = self._conditions()
+        faults = tuple(conditions) + tuple(
+            text for t, text in reversed(self._faults) if now - t < FAULT_SHOWN_S and text not in conditions
+        )
         states = {d.state for d in self.devices.values()}
         if self._stop.is_set():
             state = "stopping"
