@@ -298,7 +298,7 @@ def test_client_commands_refuse_a_malformed_endpoint_as_a_usage_error(capsys):
     """tracker sub / status --connect: a usage error (2) naming the endpoint, not zenoh's Json5Err
     and 69 ("no daemon answers") once the session fails to open."""
     from tracker.cli import main as cli_main
-    from tracker.config import endpoint_problem
+    from tracker.endpoints import endpoint_problem
 
     for argv in (["sub", "--connect", "foo"], ["status", "--connect", "tcp/1.2.3.4:70000"]):
         with pytest.raises(SystemExit) as info:

@@ -37,3 +37,23 @@ def test_cli_lists_commands():
 
     text = build_parser().format_help()
     assert "COMMAND" in text
+
+
+def test_a_command_imports_only_its_own_modules():
+    """`tracker status` (a monitoring check, every few seconds on a battery-powered PC) imports neither
+    scipy nor the estimators (the CLI used to import every command's modules: 2 s of a core per
+    check, now 0.3 s); an unknown command is still told with the list of all of them."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; from tracker.cli import main; "
+        "rc = main(['status', '--connect', 'tcp/127.0.0.1:1', '--timeout', '0.2']); "
+        "heavy = ('scipy', 'vqf', 'tracker.config', 'tracker.pipeline'); "
+        "print(rc, sorted(m for m in heavy if m in sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.stdout.split("\n")[0] == "69 []", (r.stdout, r.stderr[-2000:])
+    r = subprocess.run([sys.executable, "-m", "tracker", "stauts"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "invalid choice: 'stauts'" in r.stderr and "'status'" in r.stderr, r.stderr

@@ -181,6 +181,32 @@ def test_sighup_reloads_logging_and_recording_and_refuses_a_bad_file(tmp_path, c
     assert np.linalg.norm(gap) < 0.01  # a fresh filter: converged onto the live one within 1 cm
 
 
+
+def test_a_sighup_while_the_daemon_starts_does_not_end_it(tmp_path):
+    """`systemctl reload` (SIGHUP) during the second or two the daemon's modules take to load: before
+    2026-12-24 its default action ended the daemon; now it is ignored until the reload handler is in
+    (which then reloads). SIGHUPs every 50 ms from 0.5 s (the interpreter is up) to 3 s."""
+    import time
+
+    f = tmp_path / "c.toml"
+    f.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[logging]\nformat = "json"\n')
+    p = subprocess.Popen([sys.executable, "-m", "tracker", "run", "--config", str(f), "--duration", "5"],
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.5 and p.poll() is None:
+            p.send_signal(signal.SIGHUP)
+            time.sleep(0.05)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err[-2000:]
+    events = [json.loads(x)["event"] for x in err.splitlines() if x.startswith("{")]
+    assert "streaming" in events and "configuration reloaded" in events
+
+
 def test_zenoh_endpoint_in_use_ends_with_a_clear_error_and_exit_69(tmp_path):
     """Another program holds the listen port: the daemon says so and exits 69 (EX_UNAVAILABLE), after
     switching the (simulated) devices it had started off again."""

@@ -25,6 +25,7 @@ from pathlib import Path, PurePath
 from typing import Any, Literal
 
 from drivers.samples import COIL_NAMES, PulseSchedule
+from tracker.endpoints import endpoint_problem
 from tracker.orientation import UNDER_COILS, OrientationOptions
 
 EX_CONFIG = 78  # sysexits.h: configuration error; systemd's RestartPreventExitStatus=78
@@ -364,36 +365,6 @@ class CoilConfig:
             raise ValueError(f"keepalive_s {self.keepalive_s:g} must be within 0.05..60 s")
 
 
-
-_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/([^#?]+)([#?].*)?")
-_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.%\w]+\]|[\w.\-]+):(\d{1,5})")
-
-
-def endpoint_problem(endpoint: str) -> str | None:
-    """What is wrong with a zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``,
-    ``unixsock-stream//run/x.sock``), or None. Checked here because zenoh refuses it only when the
-    session opens, an exit that a service manager restarts for ever."""
-    m = _ENDPOINT.fullmatch(endpoint)
-    if m is None:
-        return "is not like tcp/127.0.0.1:7447"
-    if m.group(1) == "unixsock-stream":
-        return None
-    hp = _HOST_PORT.fullmatch(m.group(2))
-    if hp is None:
-        return "needs HOST:PORT after the protocol, like tcp/127.0.0.1:7447"
-    if int(hp.group(2)) > 65535:
-        return f"has port {hp.group(2)}, beyond 65535"
-    return None
-
-
-def endpoint_argument(text: str) -> str:
-    """argparse ``type`` of a --connect / --listen endpoint: a usage error (exit 2) naming what is wrong."""
-    import argparse
-
-    problem = endpoint_problem(text)
-    if problem is not None:
-        raise argparse.ArgumentTypeError(f"{text!r} {problem}")
-    return text
 
 @dataclass(frozen=True, slots=True)
 class ZenohConfig:

@@ -17,7 +17,7 @@ import time
 import zenoh
 
 from tracker.client import DEFAULT_CONNECT, PoseClient, keyexpr_argument, non_negative
-from tracker.config import endpoint_argument
+from tracker.endpoints import endpoint_argument
 from tracker.payloads import PayloadError, Status, decode_status, status_to_json_dict
 
 NAME = "status"

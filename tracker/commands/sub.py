@@ -13,7 +13,7 @@ import zenoh
 from scipy.spatial.transform import Rotation
 
 from tracker.client import DEFAULT_KEYEXPR, PoseClient, Reading, keyexpr_argument, non_negative
-from tracker.config import endpoint_argument
+from tracker.endpoints import endpoint_argument
 from tracker.pose import flag_names
 
 NAME = "sub"
