@@ -77,6 +77,31 @@ def test_disk_filling_up_stops_the_recording_with_a_status_tracking_goes_on(tiny
     assert "devices" in r.metadata_records and r.metadata["time_base"] == "host_monotonic"
 
 
+
+def test_a_reload_after_the_disk_filled_starts_a_new_recording(tiny_disk, tmp_path):
+    """The operator frees the disk and reloads (SIGHUP): a recording that stopped on a write error is
+    started anew (before 2026-12-24 a reload with the same [recording] section left it stopped)."""
+    cfg = sim_config(tmp_path, text=f'[recording]\nenabled = true\ndirectory = "{tiny_disk}"\n')
+    svc = Service(cfg, config_path=tmp_path / "faults.toml")
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: svc.recorder is not None and svc.recorder.error is not None, 40, "a full disk")
+        [full] = list(tiny_disk.glob("*.mcap"))
+        full.unlink()  # the operator makes room
+        await svc.reload()
+        r = svc.recorder
+        await wait_for(lambda: r is not None and r.messages > 200, 15, "the new recording filling")
+        st = svc.status()
+        return await stop(svc, task), r, st
+
+    rc, r, st = asyncio.run(main())
+    assert rc == 0 and r.error is None and r.active is False  # closed at the stop, not by an error
+    assert st.recording == str(r.path) or str(r.path) in st.recording, st.recording
+    [path] = list(tiny_disk.glob("*.mcap"))
+    assert path == r.path and len(RecordingReader(path)) > 200
+
+
 def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path):
     cfg = tmp_path / "k.toml"
     cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[logging]\nformat = "json"\n')
