@@ -227,10 +227,53 @@ def test_replay_of_a_cut_recording_says_where_it_ends_and_of_a_raw_capture_what_
     assert "not a recording that can be read" in err and "not an MCAP file: starts with" in err
 
 
+
+def test_a_later_part_of_a_daemon_recording_replays_alone(tmp_path, capsys):
+    """The daemon begins every later part with its decoders' state: the parts replayed in order give
+    the live poses bit for bit (the state is not taken over by a decoder that knows it), and a later
+    part alone replays too (refused until 2026-12-24: it continued byte streams whose Configuration
+    and ARM were in part 1), on the live sample indices, its fresh filter within 1 cm by the end."""
+    from faults_support import sim_config
+
+    from tracker.cli import main as cli_main
+
+    svc = Service(sim_config(tmp_path), record_dir=tmp_path / "rec")
+
+    async def main():
+        task = await started(svc)
+        r = svc.recorder
+        r.rotate_bytes = 400_000  # the configuration's least is 1 MB: minutes of this rig
+        await wait_for(lambda: len(r.paths) >= 2, 60, "a second part")
+        await asyncio.sleep(4.0)  # part 2: enough for its fresh filter to converge
+        await stop(svc, task)
+        return r
+
+    r = asyncio.run(main())
+    parts = [str(p) for p in r.paths]
+    live = {}
+    for part in parts:
+        for _, doc in RecordingReader(part).json("poses"):
+            live[(doc["segment"], doc["index"])] = doc["position_m"]
+
+    def replayed(*paths) -> list[dict]:
+        out = tmp_path / "out.jsonl"
+        assert cli_main(["replay", *paths, "--out", str(out), "--quiet"]) == 0, capsys.readouterr().err
+        return [json.loads(line) for line in out.read_text().splitlines()]
+
+    whole = replayed(*parts)
+    assert len(whole) == len(live) > 300
+    assert all(live[(d["segment"], d["index"])] == d["position_m"] for d in whole)
+    alone = replayed(parts[1])
+    assert len(alone) > 100 and {(d["segment"], d["index"]) for d in alone} <= set(live)
+    gap_m = [np.linalg.norm(np.subtract(d["position_m"], live[(d["segment"], d["index"])])) for d in alone]
+    assert np.median(gap_m[-120:]) < 0.02  # its last second: a fresh filter, converging onto the live one
+
+
 def test_a_rotated_recording_replays_from_its_parts_in_order(tmp_path, capsys):
     """tracker replay PART1 PART2 ...: one decoder and one pipeline through the parts, the poses of the
     whole recording; a later part alone (no Configuration frame: 0 poses until 2026-12-24, exit 0) or
-    parts out of order are refused with what to do, and so is --out naming the recording itself (it
+    parts out of order are refused with what to do (a part the daemon wrote starts with the decoders'
+    state and replays alone: the next test), and so is --out naming the recording itself (it
     was truncated to 0 bytes)."""
     from regression_support import RECORDING
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import errno
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +80,10 @@ class LiveRecorder:
         attachments: Mapping[str, bytes] | None = None,
         writer_factory: WriterFactory = _default_writer,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        part_preamble: Callable[[], Iterable[tuple[str, Any]]] | None = None,
     ):
+        """``part_preamble``: (channel, JSON document) pairs written first in every part from the
+        second on (the service's decoder state, so a part replays without the ones before it)."""
         if rotate_bytes < 1024:
             raise ValueError(f"LiveRecorder: rotate_bytes {rotate_bytes} is too small (at least 1024)")
         self.base = Path(path)
@@ -90,6 +93,7 @@ class LiveRecorder:
         self.attachments = dict(attachments or {})
         self._factory = writer_factory
         self._clock_ns = clock_ns
+        self._part_preamble = part_preamble
         self._writer: RecordingWriter | None = None
         self._extra: dict[str, dict] = {}  # metadata records added later (devices), repeated in new parts
         self.part = 0
@@ -227,6 +231,10 @@ class LiveRecorder:
             self._fail(exc)
             return
         self._open_part()
+        if self._part_preamble is not None:
+            t_ns = self._clock_ns()
+            for channel, doc in self._part_preamble():
+                self.write_json(channel, t_ns, doc)
 
     def _note_error(self, exc: OSError) -> None:
         what = {

@@ -8,8 +8,8 @@ live run's poses bit for bit (the pipeline itself reads no clock).
 Channels (drivers/RECORDING_FORMAT.md): ``xbus_master`` (bytes from the XM), ``coil_host`` (bytes the
 host sent to the coil board), ``coil_board`` (bytes from it), and the json channel
 ``coil_alignment`` (``{"offset_samples": n}``, an alignment correction the daemon applied), and
-``decoder_state`` (json, :meth:`InputDecoder.state`: first in a recording that started mid-session, so
-its bytes decode without the session's start-up exchange).
+``decoder_state`` (json, :meth:`InputDecoder.state`: first in a recording that started mid-session and
+in every later part of a rotated one, so its bytes decode without the start-up exchange before them).
 """
 
 from __future__ import annotations
@@ -69,13 +69,17 @@ class InputDecoder:
         return {"xm": self.xm.state(), "coil": self.coil.state()}
 
     def resume(self, data: bytes) -> list:
-        """Take over a :meth:`state` document (JSON bytes); a damaged one is counted in ``ignored``."""
+        """Take over a :meth:`state` document (JSON bytes) where this decoder knows nothing yet; a
+        damaged one is counted in ``ignored``. A decoder that read the parts before (a rotated
+        recording replayed whole) knows it all already and goes on as the live one did."""
         try:
             state = json.loads(data)
             xm, coil = state.get("xm"), state.get("coil")
-            if xm is not None:
+            if xm is not None and self.xm.state() is None:
                 self.xm.resume(xm)
-            return self.coil.resume(coil) if coil is not None else []
+            if coil is not None and self.coil.state() is None:
+                return self.coil.resume(coil)
+            return []
         except (ValueError, KeyError, TypeError, AttributeError):
             self.ignored += 1
             return []

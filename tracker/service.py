@@ -622,7 +622,7 @@ class Service:
                 rec.COIL_CHANNEL: "raw, from the coil board",
                 rec.COIL_HOST_CHANNEL: "raw, host to the board",
                 COIL_ALIGNMENT_CHANNEL: "json {offset_samples}",
-                DECODER_STATE_CHANNEL: "json: the decoders' state where a recording began mid-session",
+                DECODER_STATE_CHANNEL: "json: the decoders' state, first in a part that starts mid-session",
                 rec.POSES_CHANNEL: "json poses",
             },
         }
@@ -637,6 +637,9 @@ class Service:
             rotate_bytes=int(self.cfg.recording.rotate_mb * 1024 * 1024),
             include_poses=self.cfg.recording.include_poses and self.track,
             attachments={"config.toml": dumps(self.cfg).encode()},
+            # each later part starts with the decoders' state: it replays alone, without the parts
+            # before it (a part continues their byte streams; its start-up exchange is in part 1)
+            part_preamble=lambda: [(DECODER_STATE_CHANNEL, self.decoder.state())],
         )
         if not r.active:
             self.log.error("recording failed to start", path=str(path), reason=r.error)

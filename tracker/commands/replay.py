@@ -15,7 +15,14 @@ from drivers.recording import RecordingReader
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS
 from tracker.pose_csv import PoseCsvWriter
-from tracker.replay import INPUT_CHANNELS, XM_CHANNEL, pipeline_for_recording, pipeline_inputs, run_records
+from tracker.replay import (
+    DECODER_STATE_CHANNEL,
+    INPUT_CHANNELS,
+    XM_CHANNEL,
+    pipeline_for_recording,
+    pipeline_inputs,
+    run_records,
+)
 from tracker.smoothing import smoothed_poses
 
 NAME = "replay"
@@ -60,7 +67,7 @@ def _parts(paths: list[Path]) -> list[RecordingReader]:
         if reader.truncated and not reader.channels:
             raise ValueError(f"{path}: not a recording that can be read ({reader.error})")
         previous = reader.metadata.get("previous")
-        if not readers and previous is not None:
+        if not readers and previous is not None and not _starts_with_decoder_state(reader):
             raise ValueError(
                 f"{path}: part {reader.metadata.get('part', '?')} of a rotated recording, which continues "
                 f"the byte streams of {previous}: replay the parts in order from the first "
@@ -70,6 +77,13 @@ def _parts(paths: list[Path]) -> list[RecordingReader]:
                              f"{previous!r}); give the parts in order")
         readers.append(reader)
     return readers
+
+
+def _starts_with_decoder_state(reader: RecordingReader) -> bool:
+    """A later part that the daemon began with its decoders' state (since 2026-12-24): it replays
+    alone, from the sample where it starts (its filter started afresh there)."""
+    first = next(iter(reader.messages()), None)
+    return first is not None and first[0] == DECODER_STATE_CHANNEL
 
 
 def _same_file(a: Path, b: Path) -> bool:
