@@ -163,7 +163,8 @@ def _result(scenario, seed, method, pos, ori, mag):
                           "position_sd_mm": pos / 3,
                           "orientation_rms_deg": ori, "orientation_sd_deg": ori / 4,
                           "magnetic_only_position_rms_mm": mag, "position_source_frame_rms_mm": pos,
-                          "source_orientation_rms_deg": 0.5, "fixes": 30, "pulses_fired_fraction": 1.0}]}
+                          "source_orientation_rms_deg": 0.5, "fixes": 30, "pulses_fired_fraction": 1.0,
+                          "n_poses": 3000 - 30 * seed, "expected_poses": 3000}]}
 
 
 def test_aggregate_means_over_runs_and_checks():
@@ -179,6 +180,7 @@ def test_aggregate_means_over_runs_and_checks():
     assert paper["position_rms_mm"] == 7.0 and paper["orientation_rms_deg"] == 2.5
     assert paper["position_sd_mm"] == pytest.approx(7.0 / 3) and paper["position_rms_sd_over_runs_mm"] == 1.0
     assert math.isnan(tight["magnetic_only_position_rms_mm"]) and tight["repetitions"] == 2
+    assert paper["runs_without_result"] == 0 and paper["poses_missing_fraction"] == pytest.approx(30 / 6000)
     judged = {(c["check"], c["method"]): c["passed"] for c in report.checks(rows, "tight")}
     assert judged[("position RMS <= 1.5 x paper", "paper")] is True  # 7.0 <= 7.5
     assert judged[("filter better than magnetic-only", "paper")] is True  # 7.0 < 8.5
