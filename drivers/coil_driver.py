@@ -184,8 +184,9 @@ class CoilDriver:
     """Asyncio driver of one coil board. Use ``async with CoilDriver(...) as drv`` or open()/close().
 
     ``keepalive_s`` is the board-side timeout: the board stops firing when it has heard no command for
-    that long; the driver sends a KEEPALIVE every third of it. ``latency_samples`` is the expected delay
-    between an XM sample and the host seeing it, used when arming from ``now_index``.
+    that long; the driver sends a KEEPALIVE when it sent nothing for a third of it, and no try of a
+    command waits longer than that for its reply (``try_timeout_s``). ``latency_samples`` is the
+    expected delay between an XM sample and the host seeing it, used when arming from ``now_index``.
     """
 
     def __init__(
@@ -227,6 +228,7 @@ class CoilDriver:
         self._reader: asyncio.Task | None = None
         self._keepalive: asyncio.Task | None = None
         self._keepalive_held = False
+        self._last_sent = 0.0  # loop time of the last command frame written (a keep-alive is due a period on)
         self._link_fault = False
         self._link_fault_since = 0.0  # loop time of the first keep-alive that went unanswered
         self._restart_asked = False  # a BoardNeedsRestart since the last arm
@@ -443,11 +445,20 @@ class CoilDriver:
         )
 
     # ------------------------------------------------------------------------------------- internals
+    @property
+    def try_timeout_s(self) -> float:
+        """How long one try of a command waits for its reply: ``reply_timeout_s``, but at most a
+        keep-alive period (a third of ``keepalive_s``), so that a lost reply is followed by a
+        retransmission (or the next keep-alive) before the board's keep-alive lapses; with a
+        keep-alive of 0.2 s and the protocol's 0.3 s, one lost reply stopped the board firing."""
+        return min(self.reply_timeout_s, self.keepalive_s / 3)
+
     async def _command(self, msg: P.Message, retries: int | None = None) -> P.Message:
         """Send ``msg``, wait for its reply, retransmitting the same frame (same seq) on timeout; the
         board answers a retransmission again without executing it twice."""
         if self._reader is None or self._reader.done():
             raise CoilBoardError(f"{self.transport.url}: link is down")
+        try_s = self.try_timeout_s
         async with self._lock:
             seq = self._seq_out
             self._seq_out = (seq + 1) & 0xFFFF
@@ -462,8 +473,9 @@ class CoilDriver:
                         # the write is bounded too: a line that takes no more bytes is a lost try.
                         # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation
                         # (SIGTERM during start-up) that races with the reply
-                        async with asyncio.timeout(self.reply_timeout_s):
+                        async with asyncio.timeout(try_s):
                             await self.transport.write(frame)
+                            self._last_sent = asyncio.get_running_loop().time()
                             reply = await asyncio.shield(fut)
                         break
                     except TimeoutError:
@@ -471,7 +483,7 @@ class CoilDriver:
                 else:
                     raise CoilBoardError(
                         f"{self.transport.url}: no reply to {type(msg).__name__} after {attempt + 1} tries "
-                        f"of {self.reply_timeout_s:g} s (board off, unplugged, or wrong port?)"
+                        f"of {try_s:g} s (board off, unplugged, or wrong port?)"
                     )
             finally:
                 self._pending.pop(seq, None)
@@ -486,10 +498,20 @@ class CoilDriver:
         return reply
 
     async def _keepalive_loop(self) -> None:
+        """A KEEPALIVE whenever no command frame went out for a third of ``keepalive_s`` (COIL_PROTOCOL.md
+        section 5, 0x08). Timed from the last frame sent, not from the last reply: each try waits at
+        most that period (try_timeout_s), so a lost reply means a retransmission one period later,
+        and a failed keep-alive is followed at once by the next."""
         period = self.keepalive_s / 3
+        loop = asyncio.get_running_loop()
+        self._last_sent = max(self._last_sent, loop.time())
         while True:
-            await asyncio.sleep(period)
+            wait = self._last_sent + period - loop.time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+                continue
             if self._keepalive_held:
+                await asyncio.sleep(period)
                 continue
             try:
                 await self._command(P.KeepAlive(), retries=1)
@@ -503,7 +525,7 @@ class CoilDriver:
             except CoilBoardError as e:
                 if not self._link_fault:
                     self._link_fault = True
-                    # the last command it surely heard came a period plus the failed tries earlier
+                    # about when the first unanswered keep-alive went out (two tries, each at most a period)
                     self._link_fault_since = asyncio.get_running_loop().time() - 2 * period
                     self._events.put_nowait(
                         CoilFault(
@@ -513,6 +535,8 @@ class CoilDriver:
                             f"{self.keepalive_s:g} s without commands",
                         )
                     )
+                if self._reader is None or self._reader.done():
+                    await asyncio.sleep(period)  # the link is down (nothing was sent): do not spin
             except TransportError:
                 return
 

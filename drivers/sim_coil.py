@@ -99,6 +99,8 @@ class SimulatedCoilBoard:
         self._open_coils: set[int] = set()
         self._lost_sync = False
         self._corrupt_next = 0
+        self._lose_replies = 0
+        self.replies_lost = 0
         self._silent = False
         self._boot(reset_cause=0)
 
@@ -187,6 +189,11 @@ class SimulatedCoilBoard:
     def inject_corrupt_frames(self, n: int = 1) -> None:
         """Corrupt the next n frames the board sends (a byte flipped on the line)."""
         self._corrupt_next += n
+
+    def inject_lost_replies(self, n: int = 1) -> None:
+        """The next n replies the board sends (to commands or their retransmissions) are lost on the
+        line: the commands were heard and executed, the host sees no answer (and a gap in the seq)."""
+        self._lose_replies += n
 
     def inject_silence(self, silent: bool = True) -> None:
         """The link is dead both ways: nothing received, nothing sent (keep-alive then lapses)."""
@@ -426,7 +433,7 @@ class SimulatedCoilBoard:
         if frame.seq == self._last_cmd_seq and self._last_reply is not None:
             self._last_cmd_t = self._clock()
             self.retransmissions_answered += 1
-            self._send(self._last_reply)  # a retransmission: answer again, do not execute again
+            self._send_reply(self._last_reply)  # a retransmission: answer again, do not execute again
             return
         msg = frame.message
         if isinstance(msg, P.Undecodable):
@@ -441,6 +448,14 @@ class SimulatedCoilBoard:
             reply = self._execute(frame.seq, msg)
         self._last_cmd_seq = frame.seq
         self._last_reply = reply
+        self._send_reply(reply)
+
+    def _send_reply(self, reply: P.Message) -> None:
+        if self._lose_replies:
+            self._lose_replies -= 1
+            self.replies_lost += 1
+            self._tx_seq = (self._tx_seq + 1) & 0xFFFF  # sent, and lost on the line
+            return
         self._send(reply)
 
     def _nak(self, seq: int, msg: P.Message, reason: P.NakReason, detail: int = 0) -> P.Nak:

@@ -87,6 +87,9 @@ class SimFaults:
     disconnect: dict[int, float | None] = field(default_factory=dict)  # before n: close; back after T s
     drop_device: dict[int, int] = field(default_factory=dict)  # at sample n the MTx at BID b leaves
     silent_mids: set[int] = field(default_factory=set)  # messages the XM ignores (a mute device)
+    # from sample n on, a stray frame (an unasked BatteryLevel) instead of each MTData: the line stays
+    # busy with frames, but no sample comes
+    stray_instead_from: int | None = None
     seed: int = 0
 
 
@@ -114,6 +117,7 @@ class SimStats:
     corrupted: int = 0
     duplicated: int = 0
     garbage_bytes: int = 0
+    strays: int = 0  # stray frames sent instead of MTData (SimFaults.stray_instead_from)
     bytes_sent: int = 0
     bytes_discarded: int = 0  # not delivered: baud mismatch, realtime overflow, disconnect
     disconnects: int = 0
@@ -677,6 +681,10 @@ class SimulatedXbusMaster:
             self.stats.samples_produced += 1
             if n in f.drop:
                 self.stats.dropped += 1
+                continue
+            if f.stray_instead_from is not None and n >= f.stray_instead_from:
+                self._emit(encode_frame(BID_MASTER, MID.BATTERY_LEVEL, bytes((self.battery_level,))))
+                self.stats.strays += 1
                 continue
             frame = bytearray(encode_frame(BID_MASTER, MID.MTDATA, layout.build(n, self._values(n))))
             if n in f.corrupt or (f.corrupt_every and k % f.corrupt_every == 0):

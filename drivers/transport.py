@@ -422,6 +422,32 @@ async def open_transport(url: str) -> Transport:
     return await opener(url)
 
 
+# schemes whose line speed the host sets (a ?baud= option): the tty kinds
+LINE_SPEED_SCHEMES = ("serial", "pty", "tty")
+
+
+def with_baud(url: str, baud: int) -> str:
+    """``url`` to reopen at ``baud`` (after the device was told to change its rate). A bare device path
+    becomes ``pty://path?baud=``. TransportError, naming the transport, for one whose line speed the
+    host does not set: tcp:// (a serial bridge's line keeps its own rate), rfcomm:// (so does the
+    Bluetooth module's UART) and any other scheme; the device would switch and the link go dead."""
+    if not isinstance(url, str) or not url.strip():
+        raise TransportError(f"transport URL {url!r} is empty: no line to set to {baud} baud")
+    if "://" not in url:
+        if not (url.startswith("/") or url.startswith(".")):
+            raise TransportError(f"{url}: not a URL (scheme://...) nor a device path")
+        url = f"pty://{os.path.abspath(url)}"
+    scheme = url.split("://", 1)[0].lower()
+    if scheme not in LINE_SPEED_SCHEMES:
+        raise TransportError(
+            f"{url}: a {scheme}:// link has no line speed the host can set, so the device cannot be "
+            f"switched to {baud} baud over it (only {', '.join(s + '://' for s in LINE_SPEED_SCHEMES)} "
+            "or a device path); set the rate where the serial line is (the bridge, the Bluetooth module)")
+    if baud <= 0 or (scheme != "serial" and getattr(termios, f"B{baud}", None) is None):
+        raise TransportError(f"{url}: baud {baud} is not a standard tty speed")
+    return with_query(url, baud=baud)
+
+
 def with_query(url: str, **options) -> str:
     """``url`` with query options replaced (e.g. the new baud rate after SetBaudrate + Reset)."""
     from urllib.parse import urlencode

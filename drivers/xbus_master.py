@@ -23,7 +23,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict, dataclass
 
 from drivers.samples import BusSample
-from drivers.transport import Transport, open_transport, with_query
+from drivers.transport import Transport, TransportError, open_transport, with_baud
 from drivers.xbus_stream import AssemblyCounters, SampleAssembler, mtdata_plausible
 from firmware_protocol.xbus import BID_MASTER, MID, Frame, FrameDecoder, encode_frame, error_meaning
 from firmware_protocol.xbus_messages import (
@@ -82,6 +82,7 @@ class XbusCounters:
     checksum_failures: int = 0
     length_errors: int = 0
     frames_rejected: int = 0  # checksum-valid but implausible (an MTData of another length): searched again
+    false_headers: int = 0  # headers given up on while waiting for a reply: a complete frame came after them
     device_errors: int = 0
     other_frames: int = 0  # frames no step was waiting for (MTData while configuring, stray acks)
 
@@ -134,7 +135,7 @@ class XbusMaster:
         d = self._decoder
         c.frames, c.bytes_in, c.bytes_skipped = d.frames, d.bytes_in, d.bytes_skipped
         c.checksum_failures, c.length_errors = d.checksum_failures, d.length_errors
-        c.frames_rejected = d.rejected
+        c.frames_rejected, c.false_headers = d.rejected, d.false_headers
         return asdict(c) | asdict(self._sample_counters)
 
     def _plausible(self, bid: int, mid: int, length: int) -> bool:
@@ -179,7 +180,22 @@ class XbusMaster:
         errors_fatal: bool = True,
     ) -> Frame:
         """Send a message and wait for its reply (MID + 1 from the same BID), skipping whatever else
-        arrives (MTData still streaming, stray acks). Error (0x42) raises XbusDeviceError."""
+        arrives (MTData still streaming, stray acks). Error (0x42) raises XbusDeviceError.
+
+        The decoder is eager meanwhile: a reply behind a false header (garbage claiming a long frame)
+        comes out when it is complete, not when the claimed length has arrived, which on the quiet
+        line of a device in Config is never (the request timed out on every try)."""
+        self._decoder.eager = True
+        try:
+            return await self._exchange(step, bid, mid, data, timeout_s=timeout_s, attempts=attempts,
+                                               errors_fatal=errors_fatal)
+        finally:
+            self._decoder.eager = False
+
+    async def _exchange(
+        self, step: str, bid: int, mid: int, data: bytes, *, timeout_s: float | None, attempts: int | None,
+        errors_fatal: bool,
+    ) -> Frame:
         reply = mid + 1
         attempts = attempts or self.retries
         timeout_s = timeout_s or self.ack_timeout_s
@@ -224,6 +240,7 @@ class XbusMaster:
     async def start(self) -> BusInfo:
         """Configure the bus and start measuring; returns what was found."""
         await self.goto_config()
+        self._assembler = None  # MTData still arriving in some earlier layout is not judged by it
         f = await self._request("InitBus", BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
         try:
             dids = parse_init_bus_results(f.data)
@@ -246,9 +263,11 @@ class XbusMaster:
             layout = XMLayout.from_configuration(cfg)
         except ValueError as e:
             raise XbusError(f"ReqConfiguration: {e}") from None
+        # the layout is known before GoToMeasurement: the MTData that arrives in one read with its ack
+        # is decoded (``accept``) by this layout, not refused by the previous run's
+        self._assembler = SampleAssembler(layout, tuple(dids), self.rate_hz, self._sample_counters)
         await self._request("GoToMeasurement", BID_MASTER, MID.GOTO_MEASUREMENT)
         self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout)
-        self._assembler = SampleAssembler(layout, tuple(dids), self.rate_hz, self._sample_counters)
         self.state = _MEASUREMENT
         return self.info
 
@@ -270,12 +289,20 @@ class XbusMaster:
         await self.transport.close()
 
     async def change_baudrate(self, baud: int) -> None:
-        """SetBaudrate, Reset, reopen the port at the new rate; leaves the XM in Config (call start())."""
+        """SetBaudrate, Reset, reopen the port at the new rate; leaves the XM in Config (call start()).
+
+        Only over a line whose speed the host sets (serial://, pty://, tty://, a device path): over
+        tcp:// or rfcomm:// the far end of the link stays at the old rate, so XbusError, naming the
+        transport, before anything is sent (it sent SetBaudrate and Reset, then failed to reopen, and
+        the XM was left at a rate nothing listened at)."""
         code = baud_to_code(baud)
+        try:
+            url = with_baud(self.transport.url, baud)
+        except TransportError as e:
+            raise XbusError(f"change_baudrate ({type(self.transport).__name__}): {e}") from None
         await self.goto_config()
         await self._request("SetBaudrate", BID_MASTER, MID.BAUDRATE, bytes((code,)))
         await self._request("Reset", BID_MASTER, MID.RESET)
-        url = with_query(self.transport.url, baud=baud)
         await self.transport.close()
         self.transport = await self._reopen(url)
         self._decoder = _carry(self._decoder)
@@ -287,20 +314,31 @@ class XbusMaster:
 
     async def samples(self) -> AsyncIterator[BusSample]:
         """Bus samples until ``stop()``; raises XbusDeviceError on a device Error, XbusTimeout when no
-        MTData comes for ``data_timeout_s``, TransportClosed when the link goes away."""
+        sample comes for ``data_timeout_s``, TransportClosed when the link goes away.
+
+        Only samples restart the data timeout: a link that keeps sending other frames (acks, stray
+        frames, garbage that decodes, MTData of another layout) but no samples times out as a silent
+        one does. It restarts when the consumer asks for the next sample, so the consumer's own time
+        does not count."""
         if self.state != _MEASUREMENT or self.info is None:
             raise XbusError("samples(): the XM is not measuring (call start() first)")
+        timeout_s = self.data_timeout_s
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        others = 0  # frames since the last sample
         while self.state == _MEASUREMENT:
-            deadline = None if self.data_timeout_s is None else time.monotonic() + self.data_timeout_s
             try:
                 frame, t_ns = await self._next_frame(deadline)
             except TimeoutError:
-                raise XbusTimeout("measurement", f"no MTData for {self.data_timeout_s:g} s") from None
+                extra = f" ({others} other frame(s), no sample)" if others else ""
+                raise XbusTimeout("measurement", f"no MTData for {timeout_s:g} s{extra}") from None
             if frame.mid == MID.MTDATA and frame.bid == BID_MASTER:
                 assert self._assembler is not None
                 s = self._assembler.sample(frame.data, t_ns)
                 if s is not None:
                     yield s
+                    others = 0
+                    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+                    continue
             elif frame.mid == MID.ERROR:
                 self._counters.device_errors += 1
                 code, bid = _error_of(frame)
@@ -310,6 +348,7 @@ class XbusMaster:
                 raise XbusError("measurement: the XM sent WakeUp (it was reset or lost power)")
             else:
                 self._counters.other_frames += 1
+            others += 1  # not a sample (a stale or duplicate MTData, or another frame): no restart
 
 
 def _error_of(frame: Frame) -> tuple[int, int | None]:
@@ -326,6 +365,7 @@ def _carry(old: FrameDecoder) -> FrameDecoder:
     new.frames, new.bytes_in, new.bytes_skipped = old.frames, old.bytes_in, old.bytes_skipped
     new.checksum_failures, new.length_errors = old.checksum_failures, old.length_errors
     new.accept, new.rejected = old.accept, old.rejected
+    new.eager, new.false_headers = old.eager, old.false_headers
     return new
 
 

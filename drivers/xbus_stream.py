@@ -13,12 +13,13 @@ daemon sees and the samples a replay sees come from one piece of code.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.samples import BusSample
-from firmware_protocol.xbus import BID_MASTER, MID, FrameDecoder
+from firmware_protocol.xbus import BID_MASTER, MID, Frame, FrameDecoder
 from firmware_protocol.xbus_messages import (
     FIXED_SCALE,
     Configuration,
@@ -252,13 +253,25 @@ class XbusSampleStream:
             self._assembler.unwrapper.resume(state["count"])
 
     def _plausible(self, bid: int, mid: int, length: int) -> bool:
-        """The layout is the one known when the chunk arrived (a Configuration in the same chunk
-        counts from the next)."""
+        """The layout is the one known at the frame: a Configuration counts from the frame after it,
+        in the same chunk too."""
         return mtdata_plausible(self._assembler, bid, mid, length)
 
     def feed(self, data: bytes, host_time_ns: int = 0) -> list[BusSample]:
+        # frame by frame (frames_in): the frames after a Configuration in the same chunk are judged by
+        # its layout. Decoding the whole chunk first judged them by the previous one, and the new
+        # layout's MTData (a restart with another bus, in one read with its Configuration) was
+        # refused and its bytes counted as garbage.
+        return self._samples(self.decoder.frames_in(data), host_time_ns)
+
+    def flush(self, host_time_ns: int = 0) -> list[BusSample]:
+        """End of the stream: the samples in the bytes held back behind a false header that will never
+        be completed (FrameDecoder.flush)."""
+        return self._samples(self.decoder.flushed_frames(), host_time_ns)
+
+    def _samples(self, frames: Iterable[Frame], host_time_ns: int) -> list[BusSample]:
         out: list[BusSample] = []
-        for frame in self.decoder.feed(data):
+        for frame in frames:
             if frame.mid == MID.MTDATA and frame.bid == BID_MASTER:
                 if self._assembler is None:
                     self.unconfigured += 1

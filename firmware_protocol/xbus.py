@@ -10,7 +10,7 @@ Pure: no I/O, no asyncio, no numpy, so the real drivers and the simulated device
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -192,6 +192,10 @@ class Frame:
         return f"Frame(bid=0x{self.bid:02X}, mid=0x{self.mid:02X} {self.name}, data={self.data.hex()})"
 
 
+# what the bytes at a preamble are (FrameDecoder._classify)
+_FRAME, _INCOMPLETE, _TOO_LONG, _BAD_CHECKSUM, _REJECTED = range(5)
+
+
 class FrameDecoder:
     """Streaming decoder: feed bytes in any chunking, get complete frames out, in order.
 
@@ -202,18 +206,27 @@ class FrameDecoder:
     8-bit checksum passes one damaged frame in 256). Everything skipped is counted. The buffer keeps
     at most one incomplete frame (at most ``max_data_length + 7`` bytes) between calls, beyond the
     chunk being fed.
+
+    ``eager`` is for request/reply traffic (the XM in Config, a quiet line): a header whose claimed
+    length runs past the bytes received is given up on (counted in ``false_headers``) as soon as a
+    complete, valid frame after its preamble ends the bytes received, so a reply behind a false header
+    is delivered at once instead of when enough further bytes arrive, which on a quiet line is never.
+    Off (the default) the output does not depend on the chunking at all: on a streaming line a real
+    frame cut by a read can hold a valid-looking frame that ends at the cut (odds about 2^-24 per data
+    byte), and eager decoding would then lose the real frame.
     """
 
     __slots__ = ("max_data_length", "_buf", "frames", "bytes_in", "bytes_skipped", "checksum_failures",
-                 "length_errors", "accept", "rejected")
+                 "length_errors", "accept", "rejected", "eager", "false_headers")
 
-    def __init__(self, max_data_length: int = MAX_DATA_LENGTH) -> None:
+    def __init__(self, max_data_length: int = MAX_DATA_LENGTH, *, eager: bool = False) -> None:
         self.max_data_length = max_data_length
         # accept(bid, mid, data_length) -> False: a frame whose checksum passed but that cannot be what
         # it says (an MTData of another length than the layout's) is treated like a bad checksum, one
         # byte dropped and the search resumed: a damaged length byte whose frame passes the 8-bit
         # checksum by chance (1 in 256) would otherwise swallow the real frame that follows it.
         self.accept: Callable[[int, int, int], bool] | None = None
+        self.eager = eager
         self.rejected = 0  # checksum-valid frames refused: by ``accept``, or holding their own header
         self._buf = bytearray()
         self.frames = 0  # good frames returned
@@ -221,6 +234,7 @@ class FrameDecoder:
         self.bytes_skipped = 0  # bytes that were not part of a good frame
         self.checksum_failures = 0
         self.length_errors = 0  # headers claiming more than max_data_length
+        self.false_headers = 0  # (eager) incomplete headers given up on for a complete frame after them
 
     @property
     def pending(self) -> int:
@@ -235,76 +249,117 @@ class FrameDecoder:
             "checksum_failures": self.checksum_failures,
             "length_errors": self.length_errors,
             "rejected": self.rejected,
+            "false_headers": self.false_headers,
         }
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+        """The frames that ``data`` completes, in order."""
+        return list(self.frames_in(data))
+
+    def frames_in(self, data: bytes | bytearray | memoryview) -> Iterator[Frame]:
+        """Like :meth:`feed`, one frame at a time: the decoding of the next frame waits until the
+        consumer asks for it, so state the consumer changes on a frame (the layout ``accept`` checks,
+        learnt from a Configuration) already holds for the frames after it in the same chunk."""
         self.bytes_in += len(data)
         buf = self._buf
         buf += data
-        out: list[Frame] = []
-        pos = self._scan(buf, 0, out, final=False)
-        if pos:
-            del buf[:pos]
-        return out
+        pos = 0
+        try:
+            while True:
+                frame, pos = self._next(buf, pos, final=False)
+                if frame is None:
+                    return
+                yield frame
+        finally:
+            if pos:
+                del buf[:pos]
 
     def flush(self) -> list[Frame]:
         """End of stream: the held-back bytes will never be completed. Resynchronise inside them (a real
         frame may follow a false preamble whose claimed length runs past the end) and count the rest
         as skipped."""
-        out: list[Frame] = []
-        self._scan(self._buf, 0, out, final=True)
-        self._buf.clear()
-        return out
+        return list(self.flushed_frames())
 
-    def _scan(self, buf: bytearray, pos: int, out: list[Frame], final: bool) -> int:
-        """Decode from ``pos``; returns where the undecided bytes start (``final``: decide all)."""
+    def flushed_frames(self) -> Iterator[Frame]:
+        """:meth:`flush` one frame at a time, as :meth:`frames_in` is to :meth:`feed`."""
+        pos = 0
+        try:
+            while True:
+                frame, pos = self._next(self._buf, pos, final=True)
+                if frame is None:
+                    return
+                yield frame
+        finally:
+            del self._buf[:pos]
+
+    def _classify(self, buf: bytearray, pos: int, n: int) -> tuple[int, int, int]:
+        """What the bytes from the preamble at ``pos`` are: (kind, header length, one past CS)."""
+        length = buf[pos + 3] if n - pos >= 4 else -1
+        header = 4
+        if length == EXTENDED_LENGTH:
+            if n - pos < 6:
+                return _INCOMPLETE, 0, 0
+            length = (buf[pos + 4] << 8) | buf[pos + 5]
+            header = 6
+            if length > self.max_data_length:
+                return _TOO_LONG, header, 0
+        end = pos + header + length + 1  # one past CS
+        if length < 0 or end > n:
+            return _INCOMPLETE, header, end
+        if sum(buf[pos + 1:end]) & 0xFF:
+            return _BAD_CHECKSUM, header, end
+        if buf.find(buf[pos:pos + header], pos + 1, end) >= 0 or (
+            self.accept is not None and not self.accept(buf[pos + 1], buf[pos + 2], length)
+        ):
+            # Its own header again inside it: a truncated frame that took the start of the next one
+            # of its kind and passed the 8-bit checksum by chance (1 in 256); a real frame's data
+            # repeats its 4-byte header with odds of 2^-32. Searched again like a bad checksum.
+            return _REJECTED, header, end
+        return _FRAME, header, end
+
+    def _frame_ends_buffer(self, buf: bytearray, pos: int, n: int) -> bool:
+        """Whether a complete frame that would be delivered starts after ``pos`` and ends at ``n``."""
+        i = buf.find(PREAMBLE, pos + 1)
+        while 0 <= i <= n - 5:
+            length = buf[i + 3]
+            if length == EXTENDED_LENGTH:
+                fits = n - i >= 7 and i + 7 + ((buf[i + 4] << 8) | buf[i + 5]) == n
+            else:
+                fits = i + 5 + length == n
+            if fits and self._classify(buf, i, n)[0] == _FRAME:
+                return True
+            i = buf.find(PREAMBLE, i + 1)
+        return False
+
+    def _next(self, buf: bytearray, pos: int, final: bool) -> tuple[Frame | None, int]:
+        """The next frame from ``pos`` and where to go on; (None, where the undecided bytes start)
+        when there is none yet (``final``: decide all)."""
         n = len(buf)
-        max_len = self.max_data_length
         find = buf.find
         while True:
             i = find(PREAMBLE, pos)
             if i < 0:
                 self.bytes_skipped += n - pos
-                return n
+                return None, n
             if i != pos:
                 self.bytes_skipped += i - pos
                 pos = i
-            length = buf[pos + 3] if n - pos >= 4 else -1
-            header = 4
-            if length == EXTENDED_LENGTH:
-                if n - pos >= 6:
-                    length = (buf[pos + 4] << 8) | buf[pos + 5]
-                    header = 6
-                    if length > max_len:
-                        self.length_errors += 1
-                        self.bytes_skipped += 1
-                        pos += 1
-                        continue
-                else:
-                    length = -1
-            end = pos + header + length + 1  # one past CS
-            if length < 0 or end > n:
+            kind, header, end = self._classify(buf, pos, n)
+            if kind == _FRAME:
+                self.frames += 1
+                return Frame(buf[pos + 1], buf[pos + 2], bytes(buf[pos + header:end - 1])), end
+            if kind == _INCOMPLETE:
                 if not final:
-                    return pos
-                # an incomplete frame at the end of the stream: drop its preamble and look again
-                self.bytes_skipped += 1
-                pos += 1
-                continue
-            if sum(buf[pos + 1:end]) & 0xFF:
+                    if not (self.eager and self._frame_ends_buffer(buf, pos, n)):
+                        return None, pos
+                    self.false_headers += 1
+                # an incomplete frame at the end of the stream (or, eager, before a complete one):
+                # drop its preamble and look again
+            elif kind == _TOO_LONG:
+                self.length_errors += 1
+            elif kind == _BAD_CHECKSUM:
                 self.checksum_failures += 1
-                self.bytes_skipped += 1
-                pos += 1
-                continue
-            if buf.find(buf[pos:pos + header], pos + 1, end) >= 0 or (
-                self.accept is not None and not self.accept(buf[pos + 1], buf[pos + 2], length)
-            ):
-                # Its own header again inside it: a truncated frame that took the start of the next one
-                # of its kind and passed the 8-bit checksum by chance (1 in 256); a real frame's data
-                # repeats its 4-byte header with odds of 2^-32. Searched again like a bad checksum.
+            else:
                 self.rejected += 1
-                self.bytes_skipped += 1
-                pos += 1
-                continue
-            out.append(Frame(buf[pos + 1], buf[pos + 2], bytes(buf[pos + header:end - 1])))
-            self.frames += 1
-            pos = end
+            self.bytes_skipped += 1
+            pos += 1

@@ -725,3 +725,43 @@ def test_the_boards_currents_come_from_the_pulses_that_reach_the_asked_times():
         board.record_pulse(p)
     t2 = np.linspace(0.0, 3.0, 361)
     assert np.allclose(board.currents_at(t2), every_pulse(second, t2, board.rise_tau_s), atol=1e-12)
+
+
+async def _until(cond, timeout_s: float = 5.0) -> None:
+    """Wait for ``cond()`` (a bound for a failure, not a measurement)."""
+    async with asyncio.timeout(timeout_s):
+        while not cond():
+            await asyncio.sleep(0.005)
+
+
+def test_a_lost_reply_with_a_short_keepalive_does_not_stop_the_board():
+    """keepalive_s = 0.2 s: a keep-alive goes out every 67 ms, but a try waited the protocol's 0.3 s for
+    its reply before retransmitting, so one lost reply (to a keep-alive, or to any command while the
+    keep-alive loop waited for it) left the board 0.3 s without a command and it stopped firing. A try
+    now waits at most a keep-alive period: the retransmission comes in time."""
+
+    async def scenario():
+        async with Rig(keepalive_s=0.2) as rig:
+            drv, board = rig.driver, rig.board
+            await drv.open()
+            quiet = await drv.read_status()
+            await drv.arm(reference=(quiet.sync_count + 1, N0), start_index=N0 + 100_000)  # stays ARMED
+            seen = board.commands_seen
+            await _until(lambda: board.commands_seen >= seen + 3)  # keep-alives flow
+            board.inject_lost_replies(1)  # the next keep-alive's ack
+            await _until(lambda: board.retransmissions_answered >= 1)
+            seen = board.commands_seen
+            await _until(lambda: board.commands_seen >= seen + 5)  # 5 keep-alives later
+            state_after_keepalive = board.state
+            board.inject_lost_replies(1)
+            status = await drv.read_status()  # a lost reply while the keep-alives wait for the lock
+            seen = board.commands_seen
+            await _until(lambda: board.commands_seen >= seen + 5)
+            return rig, state_after_keepalive, status, board.state, board.replies_lost
+
+    rig, after_keepalive, status, state, lost = run(scenario())
+    assert lost == 2 and rig.driver.stats.retransmits >= 2
+    assert after_keepalive == P.BoardState.ARMED and status.state == P.BoardState.ARMED
+    assert state == P.BoardState.ARMED
+    assert not rig.board.fault_flags & P.FaultFlags.KEEPALIVE_TIMEOUT
+    assert not rig.of(CoilFault)

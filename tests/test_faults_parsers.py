@@ -12,6 +12,7 @@ import copy
 import math
 import tomllib
 
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -80,30 +81,76 @@ def _chunks(data: bytes, sizes: list[int]):
 # Xbus
 # ---------------------------------------------------------------------------------------------------
 @FUZZ
-@given(st.binary(max_size=3000), splits)
-def test_xbus_frame_decoder_never_raises_on_random_bytes(data, sizes):
-    d = FrameDecoder()
+@given(st.binary(max_size=3000), splits, st.booleans())
+def test_xbus_frame_decoder_never_raises_on_random_bytes(data, sizes, eager):
+    """Whatever comes out is a frame that was in the input, and every byte is accounted for: in a
+    frame delivered, or counted as skipped (nothing held back after the end of the stream)."""
+    d = FrameDecoder(eager=eager)
+    out = []
     for c in _chunks(data, sizes):
-        for f in d.feed(c):
-            assert 0 <= f.mid <= 255
-    d.flush()
-    assert d.pending <= len(data)
+        out += d.feed(c)
+    out += d.flush()
+    assert d.pending == 0 and d.frames == len(out) and d.bytes_in == len(data)
+    assert d.bytes_skipped + sum(len(f.encode()) for f in out) == len(data)
+    at = 0
+    for f in out:  # in order, each one a run of the input
+        at = data.index(f.encode(), at) + len(f.encode())
+
+
+FRAME_LEN = len(XM_STREAM) // 40
+assert XM_STREAM.count(0xFA) == 40  # the preambles only: no byte of the data can start a false frame
+# at most one damaged byte per frame (frame number -> (offset in it, new value)), often in the header
+# (preamble, BID, MID, length: the cases resynchronisation is about)
+damage = st.dictionaries(
+    st.integers(0, 39),
+    st.tuples(st.one_of(st.integers(0, 3), st.integers(0, FRAME_LEN - 1)), st.integers(0, 255)),
+    max_size=12,
+)
 
 
 @FUZZ
-@given(mutations, st.one_of(st.none(), st.integers(0, len(XM_STREAM))), splits)
-def test_xbus_sample_stream_takes_damaged_streams_and_keeps_the_intact_frames(flips, cut, sizes):
-    """Intact frames after the damage still come out: the decoder resynchronises."""
+@given(damage, st.one_of(st.none(), st.integers(0, len(XM_STREAM))), splits)
+def test_xbus_sample_stream_recovers_every_intact_frame_of_a_damaged_stream(damaged, cut, sizes):
+    """One byte of some frames changed (never to 0xFA: a stray preamble can start a false frame that
+    passes the 8-bit checksum, 1 in 256, and swallows intact ones, the protocol's own limit), the stream
+    cut anywhere: every intact frame before the cut is a sample, in order, with its values, and the
+    counters say exactly what was lost (the decoder resynchronises one byte at a time; a damaged
+    length that passes the checksum is refused by the layout)."""
+    b = bytearray(XM_STREAM)
+    for k, (off, val) in damaged.items():
+        i = k * FRAME_LEN + off
+        b[i] = next(v for v in (val, b[i] ^ 0x01, b[i] ^ 0x02) if v not in (b[i], 0xFA))
+    data = bytes(b[:cut])
+    n = len(data)
+    intact = [k for k in range(40) if k not in damaged and (k + 1) * FRAME_LEN <= n]
     cfg_frame = encode_frame(BID_MASTER, MID.CONFIGURATION, _configuration_payload())
     stream = XbusSampleStream()
-    damaged = cfg_frame + _mutated(XM_STREAM, flips, cut)
-    samples = []
-    for c in _chunks(damaged, sizes):
+    samples = stream.feed(cfg_frame, 0)
+    for c in _chunks(data, sizes):
         samples += stream.feed(c, 0)
-    idx = [s.index for s in samples]
-    assert idx == sorted(set(idx))  # forward only, no duplicates
-    if not flips and cut is None:
-        assert len(samples) == 40
+    samples += stream.flush()
+    assert [s.counter for s in samples] == [s.index for s in samples] == intact
+    for s in samples:
+        assert s.acc_mps2[2, 0] == np.float32(0.1 * s.counter) and s.mag_norm[1, 2] == np.float32(-0.9)
+    c = stream.counters
+    steps = np.diff(intact)
+    assert (c.samples, c.gaps, c.gap_events) == (len(intact), int(np.sum(steps - 1)), int(np.sum(steps > 1)))
+    assert c.duplicates == c.backwards == c.restarts == c.bad_mtdata == stream.unconfigured == 0
+    d = stream.decoder
+    assert d.frames == 1 + len(intact) and d.pending == 0 and d.length_errors == 0
+    assert d.bytes_skipped == n - len(intact) * FRAME_LEN
+    # each damaged frame whose preamble is left and whose (damaged) claimed length ends within the
+    # stream fails once: its checksum, or the layout (a damaged length whose checksum passes by chance)
+    failing = 0
+    for k, (off, _) in damaged.items():
+        start = k * FRAME_LEN
+        if off == 0 or start + 4 > n:
+            continue
+        length, header = b[start + 3], 4
+        if length == 0xFF:
+            length, header = int.from_bytes(b[start + 4:start + 6], "big"), 6
+        failing += start + header + length + 1 <= n
+    assert d.checksum_failures + d.rejected == failing
 
 
 def _configuration_payload() -> bytes:
@@ -147,13 +194,33 @@ def test_coil_decoders_never_raise_on_random_bytes(data, sizes):
         s.feed_host(c)
 
 
+COIL_MSGS = (C.Hello(), C.GetStatus(), C.KeepAlive(), C.Stop())
+COIL_SENT = {C.encode_frame(m, i): (i, m) for i, m in enumerate(COIL_MSGS)}  # frame -> (seq, message)
+assert b"".join(COIL_SENT) == COIL_STREAM
+
+
 @FUZZ
-@given(mutations, st.one_of(st.none(), st.integers(0, len(COIL_STREAM))))
-def test_coil_decoder_on_damaged_frames(flips, cut):
+@given(mutations, st.one_of(st.none(), st.integers(0, len(COIL_STREAM))), splits)
+def test_coil_decoder_on_damaged_frames(flips, cut, sizes):
+    """Frames end at the 0x00 delimiter whatever the damage: the streaming decoder, fed in any chunks,
+    gives what each delimited run alone gives (every intact frame as sent), and its counters are the
+    sum of theirs (nothing lost or counted twice across frames)."""
+    data = _mutated(COIL_STREAM, flips, cut) + b"\x00"
     d = C.FrameDecoder(report_undecodable=True)
-    frames = d.feed(_mutated(COIL_STREAM, flips, cut) + b"\x00")
+    frames = [f for c in _chunks(data, sizes) for f in d.feed(c)]
+    expected, stats = [], C.DecoderStats()
+    for run in data.split(b"\x00")[:-1]:
+        alone = C.FrameDecoder(report_undecodable=True)
+        got = alone.feed(run + b"\x00")
+        if run + b"\x00" in COIL_SENT:  # intact: exactly the frame sent
+            assert [(f.seq, f.message) for f in got] == [COIL_SENT[run + b"\x00"]]
+        expected += got
+        for name in C.DecoderStats.__dataclass_fields__:
+            setattr(stats, name, getattr(stats, name) + getattr(alone.stats, name))
+    assert frames == expected and d.stats == stats
     if not flips and cut is None:
         assert [type(f.message) for f in frames] == [C.Hello, C.GetStatus, C.KeepAlive, C.Stop]
+        assert d.stats.dropped == 0 and d.stats.bytes_skipped == 1  # the empty frame of the extra 0x00
 
 
 @FUZZ

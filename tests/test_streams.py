@@ -216,3 +216,44 @@ def test_a_damaged_decoder_state_is_counted_not_raised(doc):
     dec = InputDecoder()
     dec.feed("decoder_state", json.dumps(doc).encode(), 0)
     assert dec.ignored <= 1
+
+
+def test_mtdata_in_the_same_read_as_a_new_configuration_is_decoded_by_its_layout():
+    """A restart with another bus (an MTx dropped off, other outputs) whose Configuration arrives in one
+    read with the new layout's MTData: the MTData was judged by the old layout (all frames of a chunk
+    were decoded before its Configuration was taken), refused, and its bytes counted as garbage."""
+    from drivers.xbus_stream import XbusSampleStream
+    from firmware_protocol.xbus import BID_MASTER, MID, encode_frame
+    from firmware_protocol.xbus_messages import (
+        BlockLayout,
+        Configuration,
+        DeviceConfig,
+        MTDataBlock,
+        OutputMode,
+        XMLayout,
+        build_configuration,
+    )
+
+    def run_of(dids, mode, counters):
+        size = BlockLayout(mode, 0).size
+        cfg = Configuration(0x00500321, 960, devices=tuple(DeviceConfig(d, size, mode, 0) for d in dids))
+        layout = XMLayout.from_configuration(cfg)
+        kw = {"orientation": (1.0, 0.0, 0.0, 0.0)} if mode & OutputMode.ORIENTATION else {}
+        block = MTDataBlock(acc_mps2=(0.0, 0.0, 9.81), gyr_radps=(0.1, 0.0, 0.0), mag_norm=(0.4, 0.0, -0.9),
+                            **kw)
+        data = [encode_frame(BID_MASTER, MID.MTDATA, layout.build(c, [block] * len(dids))) for c in counters]
+        return encode_frame(BID_MASTER, MID.CONFIGURATION, build_configuration(cfg)), data
+
+    first_cfg, first = run_of((1, 2, 3), int(OutputMode.CALIBRATED), range(100, 103))
+    mode = int(OutputMode.CALIBRATED | OutputMode.ORIENTATION)
+    second_cfg, second = run_of((1, 3), mode, range(5))
+    assert len(first[0]) != len(second[0])  # 110 and 106 data bytes
+    ack = encode_frame(BID_MASTER, MID.GOTO_MEASUREMENT_ACK)
+    stream = XbusSampleStream()
+    out = stream.feed(first_cfg + b"".join(first), 1_000_000_000)
+    out += stream.feed(second_cfg + ack + b"".join(second), 3_000_000_000)  # one read
+    assert [s.dids for s in out] == [(1, 2, 3)] * 3 + [(1, 3)] * 5
+    assert [s.counter for s in out] == [100, 101, 102, 0, 1, 2, 3, 4]
+    d = stream.decoder
+    assert d.rejected == 0 and d.bytes_skipped == 0 and d.frames == 3 + 5 + 3
+    assert stream.counters.samples == 8 and stream.counters.bad_mtdata == 0

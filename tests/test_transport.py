@@ -13,6 +13,7 @@ from drivers.transport import (
     TransportError,
     open_transport,
     register_scheme,
+    with_baud,
     with_query,
 )
 
@@ -233,3 +234,24 @@ def test_with_query_replaces_the_baud_rate():
     assert with_query("serial:///dev/ttyUSB0?baud=115200&stopbits=2", baud=921600) == \
         "serial:///dev/ttyUSB0?baud=921600&stopbits=2"
     assert with_query("serial:///dev/ttyUSB0", baud=460800) == "serial:///dev/ttyUSB0?baud=460800"
+
+
+def test_with_baud_names_the_transports_that_have_no_line_speed(tmp_path, monkeypatch):
+    assert with_baud("serial:///dev/ttyUSB0?baud=115200&stopbits=2", 921600) == \
+        "serial:///dev/ttyUSB0?baud=921600&stopbits=2"
+    assert with_baud("pty:///dev/pts/3", 460800) == "pty:///dev/pts/3?baud=460800"
+    assert with_baud("tty:///dev/ttyS0", 9600) == "tty:///dev/ttyS0?baud=9600"
+    # a bare path is a tty opened raw (pty://); with_query made "/dev/ttyUSB0?baud=..." of it, a path
+    # that does not exist
+    assert with_baud("/dev/ttyUSB0", 921600) == "pty:///dev/ttyUSB0?baud=921600"
+    monkeypatch.chdir(tmp_path)
+    assert with_baud("./xm", 921600) == f"pty://{tmp_path}/xm?baud=921600"
+    for url, scheme in (("tcp://10.0.0.2:4001", "tcp"), ("rfcomm://00:11:22:33:44:55?channel=1", "rfcomm"),
+                        ("replay:///tmp/r.mcap", "replay")):
+        no_speed = f"^{url.split('?')[0]}.*a {scheme}:// link has no line speed"
+        with pytest.raises(TransportError, match=no_speed):
+            with_baud(url, 921600)
+    with pytest.raises(TransportError, match="is empty"):
+        with_baud("", 921600)
+    with pytest.raises(TransportError, match="not a standard tty speed"):
+        with_baud("pty:///dev/pts/3", 123456)

@@ -1,6 +1,7 @@
 """XbusMaster against the simulated Xbus Master over a real pty and the real pyserial path."""
 
 import asyncio
+import contextlib
 import os
 
 import numpy as np
@@ -475,3 +476,177 @@ def test_a_line_that_takes_no_more_bytes_is_a_timeout_not_a_hang():
             os.close(s)
 
     asyncio.run(main())
+
+
+def _garbage_before(sim: SimulatedXbusMaster, garbage: dict[int, bytes]) -> None:
+    """The sim sends ``garbage[mid]`` just before its first frame with that MID (a noisy line)."""
+    emit = sim._emit
+
+    def noisy(data: bytes) -> None:
+        if len(data) >= 4 and data[0] == 0xFA and data[2] in garbage:
+            emit(garbage.pop(data[2]))
+        emit(data)
+
+    sim._emit = noisy
+
+
+def test_a_reply_behind_a_false_header_is_taken_on_a_quiet_line():
+    """Garbage holding a preamble, a BID, a MID and a large length in front of a reply: the decoder
+    waited for the 240 (200) bytes it claimed, and in Config the line stays quiet, so every try of the
+    request timed out. The reply is taken at once; one try is enough."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=10) as sim:
+            _garbage_before(sim, {MID.GOTO_CONFIG_ACK: b"\x00\xfa\xff\x32\xf0\x11",
+                                  MID.INIT_BUS_RESULTS: b"\xfa\x01\x0d\xc8"})
+            xm = await _connect(sim, retries=1, ack_timeout_s=1.0)
+            info = await xm.start()
+            samples = await _collect(xm, 9)
+            await xm.close()
+            return info, samples, xm.counters()
+
+    info, samples, c = run(main())
+    assert info.dids == DIDS and [s.index for s in samples] == list(range(10))
+    assert c["false_headers"] == 2
+
+
+def test_mtdata_in_one_read_with_the_go_to_measurement_ack_is_judged_by_the_new_layout():
+    """start() again with other outputs (52-byte blocks instead of 36): the first MTData came in one
+    read with the GoToMeasurementAck and was judged by the previous run's layout, refused and counted
+    as garbage, so the new run began with samples lost."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=20) as sim:
+            emit, held, hold = sim._emit, [], [False]
+
+            def one_read(data: bytes) -> None:  # the ack and the first 3 MTData in one write
+                if held or (hold[0] and data[2:3] == bytes((MID.GOTO_MEASUREMENT_ACK,))):
+                    held.append(data)
+                    if len(held) == 4:
+                        hold[0] = False
+                        emit(b"".join(held))
+                        held.clear()
+                    return
+                emit(data)
+
+            sim._emit = one_read
+            xm = await _connect(sim)
+            await xm.start()
+            first = await _collect(xm, 9)
+            await xm.stop()
+            xm.output_mode = int(OutputMode.CALIBRATED | OutputMode.ORIENTATION)
+            hold[0] = True
+            info = await xm.start()
+            second = await _collect(xm, 9)
+            await xm.close()
+            return first, info, second, xm.counters()
+
+    first, info, second, c = run(main())
+    assert [s.counter for s in first] == list(range(10))
+    assert all(d.data_length == 52 for d in info.configuration.devices)
+    assert [s.counter for s in second] == list(range(10))
+    assert c["frames_rejected"] == 0 and c["bad_mtdata"] == 0
+
+
+def test_a_link_that_sends_only_other_frames_times_out():
+    """From sample 20 on the XM sends a stray frame instead of each MTData: frames keep coming but no
+    sample. Every frame restarted the data timeout, so it never expired and the daemon waited for ever
+    on a link that gave no samples."""
+
+    async def main():
+        faults = SimFaults(stray_instead_from=20)
+        async with SimulatedXbusMaster(DIDS, source, realtime=True, faults=faults) as sim:
+            xm = await _connect(sim, data_timeout_s=0.3)
+            await xm.start()
+            got = []
+            try:
+                async with asyncio.timeout(10):  # a bound for the failure (no timeout), not a measurement
+                    async for s in xm.samples():
+                        got.append(s.index)
+            except XbusTimeout as e:
+                return got, e, xm.counters(), sim.stats.strays
+            finally:
+                await xm.close()
+
+    got, e, c, strays = run(main())
+    assert got == list(range(20))
+    assert str(e).startswith("measurement: no MTData for 0.3 s (") and "no sample" in str(e)
+    assert strays > 0 and c["other_frames"] > 0
+
+
+async def _tcp_bridge(sim: SimulatedXbusMaster):
+    """A serial-to-network bridge on 127.0.0.1 (ser2net's role): the sim's pty at the far end."""
+    tasks: set[asyncio.Task] = set()
+
+    async def pump(read, write) -> None:
+        with contextlib.suppress(Exception):
+            while True:
+                await write(await read())
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        line = await open_transport(f"serial://{sim.path}")
+
+        async def to_tcp(data: bytes) -> None:
+            writer.write(data)
+            await writer.drain()
+
+        async def from_tcp() -> bytes:
+            data = await reader.read(4096)
+            if not data:
+                raise EOFError
+            return data
+
+        for t in (pump(line.read, to_tcp), pump(from_tcp, line.write)):
+            tasks.add(asyncio.ensure_future(t))
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    return server, tasks
+
+
+def test_change_baudrate_over_tcp_is_refused_naming_the_transport_before_anything_is_sent():
+    """Over tcp:// the bridge's serial line keeps its rate: the driver sent SetBaudrate and Reset, then
+    failed to reopen "tcp://...?baud=921600" (unknown option), leaving the XM at a rate nothing
+    listened at. It is refused first, naming the transport; the XM is untouched and still answers."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=5) as sim:
+            server, tasks = await _tcp_bridge(sim)
+            port = server.sockets[0].getsockname()[1]
+            xm = XbusMaster(await open_transport(f"tcp://127.0.0.1:{port}"), rate_hz=RATE_HZ)
+            try:
+                with pytest.raises(XbusError) as e:
+                    await xm.change_baudrate(921600)
+                untouched = sim.pending_baud_code is None and sim.baudrate is None
+                await xm.start()  # the same link still works
+                samples = await _collect(xm, 4)
+            finally:
+                await xm.close()
+                for t in tasks:
+                    t.cancel()
+                server.close()
+            return e.value, untouched, samples
+
+    e, untouched, samples = run(main())
+    assert "tcp://127.0.0.1:" in str(e) and "a tcp:// link has no line speed" in str(e)
+    assert "921600" in str(e) and untouched
+    assert [s.index for s in samples] == list(range(5))
+
+
+def test_change_baudrate_on_a_bare_device_path_reopens_it_at_the_new_rate():
+    """A bare path (a tty opened raw): the reopen URL was "<path>?baud=921600", a file that does not
+    exist, after the XM had switched. It is reopened as pty://<path>?baud=921600."""
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=5) as sim:
+            xm = XbusMaster(await open_transport(str(sim.path)), rate_hz=RATE_HZ)
+            await xm.change_baudrate(921600)
+            url = xm.transport.url
+            # the sim discards what it sends when the host's line speed differs
+            await xm.start()
+            samples = await _collect(xm, 4)
+            await xm.close()
+            return url, sim.baudrate, samples, str(sim.path)
+
+    url, baud, samples, path = run(main())
+    assert url == f"pty://{path}?baud=921600" and baud == 921600
+    assert [s.index for s in samples] == list(range(5))

@@ -219,3 +219,74 @@ def test_a_run_of_preambles_passing_the_checksum_by_chance_hides_no_frame():
     d = FrameDecoder()
     assert d.feed(data) + d.flush() == [real] == reference_decode(data)
     assert d.rejected == 1
+
+
+def test_eager_decoding_delivers_a_reply_behind_a_false_header_without_more_bytes():
+    """A quiet line (the XM in Config): garbage holding FA + BID + MID + a large length, then the real
+    ack. Streaming decoding waits for the 240 bytes claimed (on a quiet line they never come); eager
+    decoding, for request/reply traffic, gives the header up as soon as a complete frame ends the bytes
+    received, in one chunk or several."""
+    ack = encode_frame(0xFF, MID.GOTO_CONFIG_ACK)
+    false = b"\x17\xfa\xff\x32\xf0" + b"\x01\x02"  # junk, then a header claiming 240 bytes of MTData
+    streaming = FrameDecoder()
+    assert streaming.feed(false + ack) == [] and streaming.pending == len(false + ack) - 1
+    d = FrameDecoder(eager=True)
+    assert d.feed(false + ack) == [Frame(0xFF, MID.GOTO_CONFIG_ACK)]
+    assert d.false_headers == 1 and d.bytes_skipped == len(false) and d.pending == 0
+    # the false header, then the ack cut in two reads, then a second false header (an extended length)
+    # in front of the next reply
+    d = FrameDecoder(eager=True)
+    assert d.feed(false) == [] and d.feed(ack[:3]) == []
+    assert d.feed(ack[3:]) == [Frame(0xFF, MID.GOTO_CONFIG_ACK)]
+    did = encode_frame(0xFF, MID.DEVICE_ID, bytes.fromhex("00500321"))
+    assert d.feed(b"\xfa\x01\x0d\xff\x07\xd0" + b"\xfa\xff\x03\xc8" + did) == [
+        Frame(0xFF, MID.DEVICE_ID, bytes.fromhex("00500321"))]
+    assert d.false_headers == 3 and d.counters()["false_headers"] == 3 and d.pending == 0
+
+
+def test_eager_decoding_still_waits_for_a_frame_that_is_merely_cut():
+    """A real frame cut by a read is not given up on: nothing complete ends the bytes received."""
+    frames = [encode_frame(0xFF, 0x32, bytes(range(k, k + 110))) for k in range(3)]
+    stream = b"".join(frames)
+    d = FrameDecoder(eager=True)
+    out = []
+    for cut in range(0, len(stream), 37):
+        out += d.feed(stream[cut:cut + 37])
+    assert [f.encode() for f in out] == frames and d.false_headers == 0 and d.bytes_skipped == 0
+
+
+clean_frames_st = st.builds(
+    Frame,
+    st.integers(0, 0xF9),
+    st.integers(0, 0xF9),
+    st.binary(max_size=40).map(lambda b: b.replace(b"\xfa", b"\x00")),
+)
+# a header claiming more than the whole test stream: it never completes, only resynchronisation (or,
+# eager, a complete frame ending a read) gets past it. No other 0xFA in it: a second preamble could
+# (1 in 256) start a checksum-valid frame that swallows a real one, in any decoder
+false_header_st = st.tuples(
+    st.integers(0, 0xF9), st.integers(0, 0xF9),
+    st.integers(1500, MAX_DATA_LENGTH).filter(lambda v: v & 0xFF != 0xFA),
+).map(lambda t: bytes((0xFA, t[0], t[1], 0xFF)) + t[2].to_bytes(2, "big"))
+
+
+@given(st.lists(st.tuples(st.one_of(garbage_st, false_header_st), clean_frames_st), max_size=12),
+       st.lists(st.integers(0, 10_000), max_size=30))
+def test_eager_decoding_delivers_every_frame_that_ends_a_read(pairs, cuts):
+    """Eager: whenever a read ends where a frame ends, every frame up to there has come out; in the end
+    the same frames as streaming decoding (and the reference decoder) give."""
+    stream = b"".join(g + f.encode() for g, f in pairs)
+    ends, at = {}, 0
+    for k, (g, f) in enumerate(pairs):
+        at += len(g) + len(f.encode())
+        ends[at] = k + 1
+    d = FrameDecoder(eager=True)
+    out, at = [], 0
+    for chunk in _chunked(stream, cuts):
+        out += d.feed(chunk)
+        at += len(chunk)
+        if at in ends:
+            assert out == [f for _, f in pairs[:ends[at]]]
+    out += d.flush()
+    assert out == [f for _, f in pairs] == reference_decode(stream)
+    assert d.bytes_skipped + sum(len(f.encode()) for f in out) == len(stream)
