@@ -398,6 +398,16 @@ class CoilDriver:
             if mask & (P.FaultFlags.OPEN_X << k | P.FaultFlags.OVER_CURRENT_X << k):
                 self.failed_coils.discard(k)
 
+    async def clear_open_coils(self, coils) -> None:
+        """CLEAR_FAULTS of these coils' OPEN flags alone: re-enabled, each fires again, or latches and
+        reports OPEN_COIL again at its next pulse if it is still open. (An over-current, a short,
+        stays latched: no current flows in an open coil, one does in a short.)"""
+        mask = 0
+        for c in coils:
+            mask |= P.FaultFlags.OPEN_X << int(c)
+        if mask:
+            await self.clear_faults(mask)
+
     def hold_keepalive(self, hold: bool = True) -> None:
         """Stop (or resume) sending keep-alives: a fault drill for 'the driver died'."""
         self._keepalive_held = hold

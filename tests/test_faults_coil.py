@@ -26,33 +26,54 @@ def _sane(poses) -> bool:
     return bool(np.isfinite(pos).all() and (np.linalg.norm(pos, axis=1) < 1.5).all())
 
 
-def test_open_coil_fault_is_in_the_status_and_tracking_carries_on(tmp_path, monkeypatch):
+def test_open_coil_fault_is_in_the_status_and_tracking_carries_on_and_a_mended_coil_comes_back(
+        tmp_path, monkeypatch):
+    """Coil Y's wire breaks: the fault is in the status while it lasts (its event is shown 1 s here),
+    the fixes go on without Y, and the daemon re-tests the coil (CLEAR_FAULTS of its OPEN flag, every
+    1 s here, 30 s by default): still open, it latches and reports again; mended (a connector
+    re-seated), it fires again and the pipeline takes it back, without a restart (until 2026-12-24 an
+    open coil stayed out until the daemon restarted)."""
     import tracker.service as service_module
 
-    # the board's fault event is shown 1 s here: the coil's open state stays after it (a condition)
     monkeypatch.setattr(service_module, "FAULT_SHOWN_S", 1.0)
+    monkeypatch.setattr(service_module, "OPEN_COIL_RETEST_S", 1.0)
     out = Timed()
     svc = Service(sim_config(tmp_path), on_pose=out)
 
     async def main():
         task = await started(svc)
-        await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
-        svc.rig.board.inject_open_coil(1)  # coil Y's wire breaks
-        t0 = time.monotonic()
-        await asyncio.sleep(0.5)
-        st_event = svc.status()
-        await asyncio.sleep(2.5)
-        st = svc.status()
-        return await stop(svc, task), st_event, st, t0
+        try:
+            await wait_for(lambda: len(out.poses) > 360, 10, "3 s of poses")
+            board = svc.rig.board
+            board.inject_open_coil(1)  # coil Y's wire breaks
+            t0 = time.monotonic()
+            await asyncio.sleep(0.5)
+            st_event = svc.status()
+            await asyncio.sleep(2.5)
+            st = svc.status()
+            failed_while_open = set(svc.pipeline.failed_coils)
+            board.inject_open_coil(1, is_open=False)  # mended
+            await wait_for(lambda: 1 not in svc.pipeline.failed_coils, 10, "coil Y taken back")
+            accepted = svc.status().counters["updates_accepted"]
+            await wait_for(lambda: svc.status().counters["updates_accepted"] > accepted + 2, 10, "fixes")
+            st_back = svc.status()
+        finally:
+            await stopped_anyway(svc, task)
+        return task.result(), st_event, st, st_back, failed_while_open, t0
 
-    rc, st_event, st, t0 = asyncio.run(main())
+    rc, st_event, st, st_back, failed_while_open, t0 = asyncio.run(main())
     assert rc == 0
     assert any("open_coil" in f for f in st_event.faults), st_event.faults
-    assert "coil Y: open (the board reported it); tracking on the other coils" in st.faults, st.faults
-    assert st.counters["coil_faults"] >= 1 and st.counters["pipeline_errors"] == 0
+    assert any(f.startswith("coil Y: open (the board reported it); tracking on the other coils")
+               for f in st.faults), st.faults
+    # re-tested while open: it latched and reported again (the board reports a latched fault once)
+    assert st.counters["coil_faults"] >= 2 and st.counters["pipeline_errors"] == 0
+    assert failed_while_open == {1}  # the fixes went on without coil Y
     after = _poses_after(out, t0)
     assert len(after) > 300 and _sane(after)  # ~120 Hz on, no divergence
-    assert 1 in svc.pipeline.failed_coils  # the fixes go on without coil Y
+    assert not [f for f in st_back.faults if f.startswith("coil Y")], st_back.faults
+    fired = [p for p in svc.rig.board.pulses if p.coil == 1 and p.t_on_s > 0]
+    assert fired[-1].amps > 0  # firing again
 
 
 @pytest.fixture(scope="module")

@@ -661,6 +661,12 @@ class Pipeline:
                 seg.demod.coil_failed(fault.coil)
 
     def on_pulse(self, event: PulseEvent) -> None:
+        if event.coil in self.failed_coils and event.current_a > 0:
+            # current flows again: the fault was cleared (the service re-tests an open coil with
+            # CLEAR_FAULTS) and the coil is back, from this pulse on
+            self.failed_coils.discard(event.coil)
+            for seg in self._segments:
+                seg.demod.coil_failed(event.coil, False)
         self._coil_windows.append((event.start_index, event.end_index))
         for seg in self._segments:
             for f in self._fields_ready(seg, seg.demod.add_pulse(event)):

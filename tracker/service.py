@@ -70,6 +70,7 @@ EX_OK, EX_SOFTWARE, EX_UNAVAILABLE = 0, 70, 69
 SUMMARY_S = 10.0  # a log line with rates and counters this often (never a line per packet)
 STATUS_S = 1.0
 FAULT_SHOWN_S = 60.0  # a fault event stays in the status this long (a condition, while it holds)
+OPEN_COIL_RETEST_S = 30.0  # an open coil's fault is cleared this often, to see whether it is back
 MAX_RESTARTS = 5  # task deaths within RESTART_WINDOW_S before the service gives up
 RESTART_WINDOW_S = 60.0
 STOP_BUDGET_S = 1.5  # for coils off + XM to Config; the rest (recording, zenoh) follows
@@ -279,6 +280,7 @@ class Service:
         self.battery_v: float | None = None
         self.board_status: BoardStatus | None = None
         self._faults: deque[tuple[float, str]] = deque(maxlen=8)
+        self._open_coils: set[int] = set()  # reported open: re-tested (_open_coil_retest)
         self._streamed_once = False
         wd = watchdog_interval_s()
         self._wd_interval = None if wd is None else max(0.05, wd)
@@ -312,9 +314,13 @@ class Service:
                 self._on_sample(item)
             elif isinstance(item, PulseEvent):
                 self.counters.pulses += 1
+                if item.current_a > 0:
+                    self._open_coils.discard(item.coil)  # current flows: back (the pipeline agrees)
             elif isinstance(item, CoilFault):
                 self.counters.faults += 1
                 self._fault(f"coil {item.kind.name.lower()}: {item.detail}")
+                if item.kind == CoilFaultKind.OPEN_COIL and item.coil is not None:
+                    self._open_coils.add(item.coil)
             if pipeline is None:
                 continue
             pose = None
@@ -463,7 +469,9 @@ class Service:
         out += [f"mtx-{did:08X}: delivers nothing" for did, ok in self._mtx_alive.items()
                 if ok is False and self.devices["xm"].state == "streaming"]
         if self.pipeline is not None:
-            out += [f"coil {'XYZ'[c]}: open (the board reported it); tracking on the other coils"
+            out += [f"coil {'XYZ'[c]}: " + ("open (the board reported it); tracking on the other coils, the "
+                    f"coil re-tested every {OPEN_COIL_RETEST_S:g} s" if c in self._open_coils else
+                    "over current (the board switched it off); tracking on the other coils until a restart")
                     for c in sorted(self.pipeline.failed_coils)]
             out += [f"coil silent: coil {'XYZ'[c]} reported firing, but no field is heard"
                     for c in sorted(self.pipeline.silent_coils)]
@@ -1010,8 +1018,10 @@ class Service:
         if self._stop.is_set():
             return  # SIGTERM came during the HELLO/CONFIGURE exchange: arm nothing (the caller STOPs)
         self._record_device_identities()
-        events = asyncio.get_running_loop().create_task(self._coil_events(drv), name="coil-events")
-        arming = asyncio.get_running_loop().create_task(self._coil_arming(drv), name="coil-arming")
+        loop = asyncio.get_running_loop()
+        events = loop.create_task(self._coil_events(drv), name="coil-events")
+        arming = loop.create_task(self._coil_arming(drv), name="coil-arming")
+        retest = loop.create_task(self._open_coil_retest(drv), name="coil-retest")
         try:
             done, _ = await asyncio.wait({events, arming}, return_when=asyncio.FIRST_COMPLETED)
             for t in done:
@@ -1019,9 +1029,9 @@ class Service:
                     raise CoilBoardError(f"{drv.transport.url}: link lost")
                 t.result()  # arming ends only by raising; events raises when the board must restart
         finally:
-            for t in (events, arming):
+            for t in (events, arming, retest):
                 t.cancel()
-            for t in (events, arming):
+            for t in (events, arming, retest):
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await t
 
@@ -1044,6 +1054,21 @@ class Service:
                     self._set_state("coil", "lost", "the board does not answer; tracking goes on inertially")
                     with contextlib.suppress(Exception):
                         await asyncio.wait_for(drv.stop(), 0.5)
+
+    async def _open_coil_retest(self, drv: CoilDriver) -> None:
+        """Clear an open coil's latched fault every OPEN_COIL_RETEST_S (COIL_PROTOCOL.md 0x07): a
+        connector re-seated brings the coil back without a restart (its next pulse carries current;
+        the pipeline takes it back then), one still open latches and reports again at its next pulse.
+        Open coils only: no current flows in one, where an over-current (a short) stays off until
+        the daemon restarts."""
+        while True:
+            await asyncio.sleep(OPEN_COIL_RETEST_S)
+            coils = set(self._open_coils)
+            if not coils:
+                continue
+            with contextlib.suppress(CoilBoardError, TransportError, TimeoutError):
+                await drv.clear_open_coils(coils)
+                self.log.info("open coil re-tested", coils=["XYZ"[c] for c in sorted(coils)])
 
     async def _coil_arming(self, drv: CoilDriver) -> None:
         """Arm the board for every XM run (epoch); exact while the XM is quiet, else from the index.
