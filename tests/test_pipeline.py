@@ -791,3 +791,19 @@ def test_a_loose_fix_carries_the_source_orientations_error_in_its_covariance():
                   == np.sign(expected[np.abs(expected) > 0.2 * scale.max()]))
     off = Pipeline(1, {2: "arm"}, replace(o, tight=replace(o.tight, source_orientation_std_rad=0.0)))
     assert np.array_equal(off._with_source_orientation(np.eye(6), R_gm @ v_m), np.eye(6))
+
+
+def test_a_coil_switched_off_by_the_board_is_out_until_current_flows_in_it_again():
+    """OPEN_COIL and OVER_CURRENT both switch the coil off on the board (latched until CLEAR_FAULTS):
+    its pulses are expected silent (an over-current was not, before 2026-12-24); a pulse with current
+    (the fault cleared, the coil fine) takes it back."""
+    from drivers.samples import CoilFault, CoilFaultKind, PulseEvent
+
+    for kind in (CoilFaultKind.OPEN_COIL, CoilFaultKind.OVER_CURRENT):
+        p = Pipeline(1, {2: "thigh"}, PipelineOptions())
+        p.feed(CoilFault(kind, 100, coil=2))
+        assert p.failed_coils == {2}, kind
+        p.feed(PulseEvent(2, 0, 2, 120, 127, 0.06, 0.0))  # walked through its slot, no current
+        assert p.failed_coils == {2}, kind
+        p.feed(PulseEvent(2, 1, 2, 192, 199, 0.06, 1.5))
+        assert p.failed_coils == set(), kind

@@ -655,7 +655,8 @@ class Pipeline:
             seg.orientation.set_coil_schedule(coil_on)
 
     def on_fault(self, fault: CoilFault) -> None:
-        if fault.kind == CoilFaultKind.OPEN_COIL and fault.coil is not None:
+        # both switch the coil off on the board until CLEAR_FAULTS (COIL_PROTOCOL.md section 6)
+        if fault.kind in (CoilFaultKind.OPEN_COIL, CoilFaultKind.OVER_CURRENT) and fault.coil is not None:
             self.failed_coils.add(fault.coil)
             for seg in self._segments:
                 seg.demod.coil_failed(fault.coil)
