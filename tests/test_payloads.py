@@ -261,3 +261,52 @@ def test_status_round_trip():
 def test_unknown_encoding_is_a_payload_error():
     with pytest.raises(PayloadError, match="unknown encoding"):
         decode_pose(b"{}", "text/plain")
+
+
+def _pose_json_with(field: str, raw: str) -> bytes:
+    """The pose JSON with one field's value replaced by raw JSON text (integers beyond float64)."""
+    d = json.loads(encode_pose_json(_pose()))
+    d[field] = "@@"
+    return json.dumps(d).replace('"@@"', raw).encode()
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (b"[" * 100_000, "nested too deeply"),  # RecursionError, no ValueError, got out before
+        (b'{"a":' * 100_000, "nested too deeply"),
+        (_pose_json_with("time_s", "1" + "0" * 400), "time_s is out of float64 range"),  # OverflowError
+        (_pose_json_with("innovation_nis", "9" * 400), "innovation_nis is out of float64 range"),
+        (_pose_json_with("position_m", f"[{'1' * 400}, 0, 0]"), r"position_m\[0\] is out of float64 range"),
+        (_pose_json_with("flags", "-1"), "flags must be within 0..65535, got -1"),  # read as 511
+        (_pose_json_with("flags", str(1 << 16)), "flags must be within"),
+    ],
+    ids=["deep-array", "deep-object", "time_s-1e400", "nis-1e400", "position-1e400", "flags-1", "flags-2^16"],
+)
+def test_hostile_pose_json_is_a_payload_error(bad, message):
+    """What json.loads accepts but a pose cannot be: PayloadError, never RecursionError or
+    OverflowError (which reached a subscriber's zenoh callback as a traceback), nor a state."""
+    with pytest.raises(PayloadError, match=message):
+        decode_pose_json(bad)
+
+
+@pytest.mark.parametrize(
+    "field, raw",
+    [("time_s", "1" + "0" * 400), ("battery_v", "1" + "0" * 400),
+     ("rates_hz", '{"mtdata": 1' + "0" * 400 + "}"), ("recording", "[1]")],
+    ids=["time_s", "battery_v", "rates_hz", "recording"],
+)  # fmt: skip
+def test_hostile_status_json_is_a_payload_error(field, raw):
+    d = json.loads(encode_status(Status(subject="demo")))
+    d[field] = "@@"
+    with pytest.raises(PayloadError, match="status JSON: bad or missing field"):
+        decode_status(json.dumps(d).replace('"@@"', raw))
+    with pytest.raises(PayloadError, match="nested too deeply"):
+        decode_status(b"[" * 100_000)
+
+
+def test_unknown_flags_within_16_bits_still_read():
+    """A newer daemon's flag is kept as its bit (forward compatible), the known ones by name."""
+    d = json.loads(encode_pose_json(_pose(flags=PoseFlags.GAP)))
+    d["flags"] = int(PoseFlags.GAP) | 1 << 12
+    assert decode_pose_json(json.dumps(d)).flags == int(PoseFlags.GAP) | 1 << 12

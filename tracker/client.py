@@ -8,13 +8,20 @@ From asyncio: ``queue = client.subscribe_asyncio(keyexpr)`` then ``reading = awa
 zenoh calls back on its own threads; the readings are handed to the loop with
 ``loop.call_soon_threadsafe`` (a slow callback would hold up zenoh's thread, so callbacks here only
 decode and hand over).
+
+The queues are bounded and keep the newest readings: a consumer that falls behind loses the oldest
+ones, counted in the queue's ``dropped`` (a tracker's consumer wants the current pose, and an
+unbounded queue behind a stalled consumer grew by 1.6 kB per JSON pose without end). A payload that is no
+pose goes to ``on_error`` with its key, never as an exception on zenoh's thread.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import queue
+import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -34,6 +41,8 @@ from tracker.pose import Pose
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 DEFAULT_KEYEXPR = "wearable/*/*/pose"
+# readings a queue holds before it drops the oldest: ~1.2 s of seven segments at 120 Hz
+DEFAULT_QUEUE_SIZE = 1024
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +60,14 @@ class Reading:
     covariance: np.ndarray  # (6, 6) over position (m) and orientation error (rad)
     pose: Pose | None = None
     ros: RosPose | None = None
+
+    @property
+    def smoothed(self) -> bool:
+        """From the smoothed stream (``.../pose/smoothed[/cdr]``): a CDR pose carries no flags to say so."""
+        parts = self.key.split("/")
+        if parts[-1] == "cdr":
+            parts.pop()
+        return parts[-1] == "smoothed"
 
     def to_json_dict(self) -> dict:
         if self.pose is not None:
@@ -114,12 +131,16 @@ def parse_pose_key(key: str) -> tuple[str | None, str] | None:
 
 
 def decode_sample(key: str, payload: bytes, encoding: str) -> Reading:
-    """A Reading from one sample's key, payload and encoding; PayloadError if it is not a pose."""
+    """A Reading from one sample's key, payload and encoding; PayloadError, naming the key (a
+    wildcard subscription spans many), if it is not a pose."""
     names = parse_pose_key(key)
     if names is None:
         raise PayloadError(f"{key}: not a pose key (<prefix>/<subject>/<segment>/pose)")
     subject, segment = names
-    msg = decode_pose(payload, encoding)
+    try:
+        msg = decode_pose(payload, encoding)
+    except PayloadError as exc:
+        raise PayloadError(f"{key}: {exc}") from None
     if isinstance(msg, Pose):
         return Reading(
             key, subject, msg.segment, encoding, msg.time_s, msg.position_m, msg.quat_global_sensor,
@@ -145,8 +166,84 @@ def session_config(
     return zc
 
 
+class ReadingQueue(queue.Queue):
+    """A bounded thread-safe queue of readings that keeps the newest: ``put_latest`` drops the oldest
+    when full and counts it in ``dropped``."""
+
+    def __init__(self, maxsize: int = DEFAULT_QUEUE_SIZE):
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
+        super().__init__(maxsize)
+        self.dropped = 0
+        self._producer = threading.Lock()  # zenoh may call back on several threads
+
+    def put_latest(self, item: Reading) -> None:
+        with self._producer:
+            while True:
+                try:
+                    self.put_nowait(item)
+                    return
+                except queue.Full:
+                    try:
+                        self.get_nowait()
+                    except queue.Empty:  # the consumer took one meanwhile
+                        continue
+                    self.task_done()  # the dropped one is done, or join() would wait for it forever
+                    self.dropped += 1
+
+
+class AsyncReadingQueue(asyncio.Queue):
+    """A bounded asyncio.Queue of readings that keeps the newest; ``dropped`` counts what a slow
+    consumer lost (here and in the hand-over from zenoh's threads, bounded alike)."""
+
+    def __init__(self, maxsize: int = DEFAULT_QUEUE_SIZE):
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
+        super().__init__(maxsize)
+        self.dropped = 0
+        self._lock = threading.Lock()  # dropped is counted on zenoh's threads and on the loop
+        self._pending: collections.deque[Reading] = collections.deque()
+        self._wake_pending = False
+        self.loop_closed = False  # readings stop when the loop closed (the application is ending)
+
+    def _from_thread(self, loop: asyncio.AbstractEventLoop, reading: Reading) -> None:
+        """On zenoh's thread: into the pending buffer, and at most one call_soon_threadsafe in flight
+        (one per reading piled up without bound in a loop that was blocked or stopped)."""
+        if self.loop_closed:
+            return
+        with self._lock:
+            if len(self._pending) >= self.maxsize:
+                self._pending.popleft()
+                self.dropped += 1
+            self._pending.append(reading)
+            if self._wake_pending:
+                return
+            self._wake_pending = True
+        try:
+            loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed: the application is shutting down
+            self.loop_closed = True
+
+    def _drain(self) -> None:
+        """On the loop: the pending readings into the queue, the oldest dropped when it is full."""
+        with self._lock:
+            self._wake_pending = False
+            items = list(self._pending)
+            self._pending.clear()
+            for reading in items:
+                if self.full():
+                    self.get_nowait()
+                    self.task_done()
+                    self.dropped += 1
+                self.put_nowait(reading)
+
+
 class PoseClient:
-    """Subscriptions and queries on one zenoh session (opened here unless one is handed in)."""
+    """Subscriptions and queries on one zenoh session (opened here unless one is handed in).
+
+    ``mode="peer"`` (the default) waits for the daemon and connects when it appears; ``"client"``
+    fails at once (zenoh.ZError) when no router is up. Both reconnect by themselves when the daemon
+    restarts (about 2 s), and the subscriptions carry on."""
 
     def __init__(
         self,
@@ -158,6 +255,7 @@ class PoseClient:
         self._own = session is None
         self.session = zenoh.open(session_config(connect, mode)) if session is None else session
         self._subs: list[zenoh.Subscriber] = []
+        self._lock = threading.Lock()
         self.decode_errors = 0
         self.last_error = ""
 
@@ -168,11 +266,14 @@ class PoseClient:
                 return  # deletes and non-pose keys (status, config) under a broad key expression
             try:
                 reading = decode_sample(key, sample.payload.to_bytes(), str(sample.encoding))
-            except PayloadError as exc:
-                self.decode_errors += 1
-                self.last_error = str(exc)
+            except Exception as exc:  # noqa: BLE001 - PayloadError; anything else is a bad payload too
+                message = str(exc) if isinstance(exc, PayloadError) else (
+                    f"{key}: cannot decode ({type(exc).__name__}: {exc})")
+                with self._lock:
+                    self.decode_errors += 1
+                    self.last_error = message
                 if on_error is not None:
-                    on_error(str(exc))
+                    on_error(message)
                 return
             on_reading(reading)
 
@@ -184,35 +285,43 @@ class PoseClient:
         on_reading: Callable[[Reading], None] = print,
         on_error: Callable[[str], None] | None = None,
     ) -> zenoh.Subscriber:
-        """Call ``on_reading`` (on zenoh's thread) for each pose under ``keyexpr``."""
+        """Call ``on_reading`` (on zenoh's thread: keep it short) for each pose under ``keyexpr``, and
+        ``on_error`` with a message naming the key for each sample there that is no pose (counted in
+        ``decode_errors`` either way)."""
         sub = self.session.declare_subscriber(keyexpr, self._callback(on_reading, on_error))
         self._subs.append(sub)
         return sub
 
-    def subscribe_queue(self, keyexpr: str = DEFAULT_KEYEXPR) -> queue.SimpleQueue[Reading]:
-        """Readings into a thread-safe queue, for plain threaded programs."""
-        q: queue.SimpleQueue[Reading] = queue.SimpleQueue()
-        self.subscribe(keyexpr, q.put)
+    def subscribe_queue(
+        self,
+        keyexpr: str = DEFAULT_KEYEXPR,
+        maxsize: int = DEFAULT_QUEUE_SIZE,
+        on_error: Callable[[str], None] | None = None,
+    ) -> ReadingQueue:
+        """Readings into a thread-safe queue, for plain threaded programs; when the consumer falls
+        ``maxsize`` behind, the oldest are dropped (``queue.dropped``)."""
+        q = ReadingQueue(maxsize)
+        self.subscribe(keyexpr, q.put_latest, on_error)
         return q
 
     def subscribe_asyncio(
-        self, keyexpr: str = DEFAULT_KEYEXPR, loop: asyncio.AbstractEventLoop | None = None
-    ) -> asyncio.Queue[Reading]:
-        """Readings into an asyncio.Queue of ``loop`` (default: the running one), via call_soon_threadsafe."""
+        self,
+        keyexpr: str = DEFAULT_KEYEXPR,
+        loop: asyncio.AbstractEventLoop | None = None,
+        maxsize: int = DEFAULT_QUEUE_SIZE,
+        on_error: Callable[[str], None] | None = None,
+    ) -> AsyncReadingQueue:
+        """Readings into an asyncio.Queue of ``loop`` (default: the running one), via
+        call_soon_threadsafe; bounded like :meth:`subscribe_queue` (``queue.dropped``). ``on_error``
+        runs on zenoh's thread. Once the loop is closed, readings are let go without a word."""
         loop = loop or asyncio.get_running_loop()
-        q: asyncio.Queue[Reading] = asyncio.Queue()
-
-        def hand_over(reading: Reading) -> None:
-            try:
-                loop.call_soon_threadsafe(q.put_nowait, reading)
-            except RuntimeError:  # the loop is closed: the application is shutting down
-                pass
-
-        self.subscribe(keyexpr, hand_over)
+        q = AsyncReadingQueue(maxsize)
+        self.subscribe(keyexpr, lambda reading: q._from_thread(loop, reading), on_error)
         return q
 
     def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes, str]]:
-        """(key, payload, encoding) of every reply to ``selector`` (e.g. "wearable/demo/*")."""
+        """(key, payload, encoding) of every reply to ``selector`` (e.g. "wearable/demo/*"), sorted;
+        empty when nothing answers within ``timeout_s`` (at once when no queryable matches)."""
         out = []
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:
@@ -223,20 +332,35 @@ class PoseClient:
     def status(
         self, prefix: str = "wearable", subject: str = "demo", timeout_s: float = 2.0
     ) -> Status | None:
+        """The daemon's status; None when no daemon answers within ``timeout_s``, PayloadError when
+        the answer is no status."""
         replies = self.get(f"{prefix}/{subject}/status", timeout_s)
         return decode_status(replies[0][1]) if replies else None
 
     def config(self, prefix: str = "wearable", subject: str = "demo", timeout_s: float = 2.0) -> dict | None:
+        """The daemon's running configuration; None when no daemon answers within ``timeout_s``,
+        PayloadError when the answer is no JSON object."""
         replies = [r for r in self.get(f"{prefix}/{subject}/config", timeout_s) if r[2] == ENCODING_JSON]
-        return json.loads(replies[0][1]) if replies else None
+        if not replies:
+            return None
+        key, payload, _ = replies[0]
+        try:
+            doc = json.loads(payload)
+        except (ValueError, RecursionError) as exc:
+            raise PayloadError(f"{key}: the configuration is not valid JSON: {exc}") from None
+        if not isinstance(doc, dict):
+            raise PayloadError(f"{key}: the configuration is not a JSON object")
+        return doc
 
     def alive(self, keyexpr: str = "wearable/**", timeout_s: float = 2.0) -> list[str]:
-        """Keys of the liveliness tokens now present under ``keyexpr`` (daemons and devices)."""
+        """Keys of the liveliness tokens now present under ``keyexpr`` (daemons and devices); empty
+        when none answers within ``timeout_s``."""
         return sorted(
             str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout_s) if r.ok
         )
 
     def close(self) -> None:
+        """Undeclare the subscriptions and close the session if it is ours (twice is harmless)."""
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()

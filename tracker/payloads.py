@@ -152,7 +152,10 @@ def _array(d: dict, key: str, n: int) -> np.ndarray:
         if x is None:
             out[i] = math.nan
         elif isinstance(x, (int, float)) and not isinstance(x, bool):
-            out[i] = x
+            try:
+                out[i] = x
+            except OverflowError:  # an integer literal beyond float64 (1e400 as digits)
+                raise PayloadError(f"pose JSON: {key}[{i}] is out of float64 range") from None
         else:
             raise PayloadError(f"pose JSON: {key}[{i}] is not a number: {x!r}")
     return out
@@ -164,7 +167,10 @@ def _number(d: dict, key: str, null: float) -> float:
         return null
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise PayloadError(f"pose JSON: {key} is not a number: {v!r}")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:  # an integer literal beyond float64
+        raise PayloadError(f"pose JSON: {key} is out of float64 range") from None
 
 
 def _integer(d: dict, key: str) -> int:
@@ -186,8 +192,13 @@ def pose_from_json_dict(d: dict) -> Pose:
     segment = d.get("segment")
     if not isinstance(segment, str):
         raise PayloadError("pose JSON: segment must be a string")
+    flag_value = _integer(d, "flags")
+    # IntFlag read -1 as every flag set (511); bits beyond 16 would be no state either, and each
+    # distinct value stays in flag_names' cache: room for new flags, not for garbage
+    if not 0 <= flag_value < 1 << 16:
+        raise PayloadError(f"pose JSON: flags must be within 0..65535, got {flag_value}")
     try:
-        flags = PoseFlags(_integer(d, "flags"))
+        flags = PoseFlags(flag_value)
     except ValueError as exc:
         raise PayloadError(f"pose JSON: flags: {exc}") from None
     return Pose(
@@ -208,10 +219,14 @@ def pose_from_json_dict(d: dict) -> Pose:
 
 
 def _loads(data: bytes | bytearray | memoryview | str, what: str):
+    """json.loads, any failure a PayloadError: deep nesting (``[[[[...``) raises RecursionError,
+    which is no ValueError, and reached a subscriber's zenoh callback as a traceback."""
     try:
         return json.loads(bytes(data) if not isinstance(data, str) else data)
     except (ValueError, UnicodeDecodeError) as exc:
         raise PayloadError(f"{what}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise PayloadError(f"{what}: not valid JSON: nested too deeply") from None
 
 
 def decode_pose_json(data: bytes | bytearray | memoryview | str) -> Pose:
@@ -396,11 +411,19 @@ def decode_status(data: bytes | bytearray | memoryview | str) -> Status:
             counters={str(k): int(v) for k, v in d["counters"].items()},
             battery_v=None if d.get("battery_v") is None else float(d["battery_v"]),
             faults=tuple(str(f) for f in d.get("faults", ())),
-            recording=d.get("recording"),
+            recording=_optional_str(d.get("recording"), "recording"),
             host_time_ns=int(d.get("host_time_ns", 0)),
         )
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
+        # OverflowError: float() of an integer literal beyond float64 (no ValueError)
         raise PayloadError(f"status JSON: bad or missing field: {exc}") from None
+
+
+def _optional_str(v: object, name: str) -> str | None:
+    """A string field that may be null (a list there was taken as the recording's name)."""
+    if v is not None and not isinstance(v, str):
+        raise TypeError(f"{name} must be a string or null, got {v!r}")
+    return v
 
 
 def decode_pose(data: bytes | bytearray | memoryview, encoding: str) -> Pose | RosPose:

@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--count", type=non_negative(int), default=0, metavar="N",
                         help="exit after N poses (0: run until interrupted)")
     parser.add_argument("--timeout", type=non_negative(float), default=0.0, metavar="S",
-                        help="give up after S seconds (exit 1; 0: never)")
+                        help="stop after S seconds (0: never); exit 1 if fewer than --count poses came "
+                             "(without --count: none)")
     parser.add_argument("--json", action="store_true", help="JSON lines even on a terminal")
 
 
@@ -80,6 +81,9 @@ def _json_line(d: dict) -> str:
         return json.dumps(_finite(d), separators=(",", ":"), allow_nan=False)
 
 
+QUEUE_SIZE = 10_000  # ~12 s of seven segments at 120 Hz behind a slow reader before the oldest go
+
+
 def main(args: argparse.Namespace) -> int:
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     try:
@@ -91,25 +95,38 @@ def main(args: argparse.Namespace) -> int:
         )
         return EX_UNAVAILABLE
     as_table = sys.stdout.isatty() and not args.json
-    q = client.subscribe_queue(args.keyexpr)
+    first_error: list[str] = []
+
+    def on_error(message: str) -> None:
+        """The first payload that is no pose, at once (a subscription to a foreign stream printed
+        nothing at all until it ended); the rest counted in the summary at the end."""
+        if not first_error:
+            first_error.append(message)
+            print(f"tracker sub: not a pose: {message}", file=sys.stderr, flush=True)
+
+    q = client.subscribe_queue(args.keyexpr, QUEUE_SIZE, on_error)
     start = time.monotonic()
     deadline = start + args.timeout if args.timeout > 0 else None
     latest: dict[str, Reading] = {}
     counts: dict[str, int] = {}
     n = 0
+    rc = 0
     last_draw = 0.0
     out = sys.stdout
     try:
         while not args.count or n < args.count:
+            # the deadline is checked before each get: a steady stream never leaves the queue empty
+            if deadline is not None and time.monotonic() >= deadline:
+                if n == 0 or (args.count and n < args.count):
+                    print(
+                        f"tracker sub: timeout: {n} of {args.count or 'any'} poses received", file=sys.stderr
+                    )
+                    rc = 1
+                break
             wait = 0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))
             try:
                 r = q.get(timeout=wait)
             except queue.Empty:
-                if deadline is not None and time.monotonic() >= deadline:
-                    print(
-                        f"tracker sub: timeout: {n} of {args.count or 'any'} poses received", file=sys.stderr
-                    )
-                    return 1
                 continue
             n += 1
             if as_table:
@@ -135,4 +152,7 @@ def main(args: argparse.Namespace) -> int:
                 f"tracker sub: {client.decode_errors} undecodable samples ({client.last_error})",
                 file=sys.stderr,
             )
-    return 0
+        if q.dropped:
+            print(f"tracker sub: {q.dropped} poses dropped (the output was slower than the stream)",
+                  file=sys.stderr)
+    return rc
