@@ -448,6 +448,18 @@ def with_baud(url: str, baud: int) -> str:
     return with_query(url, baud=baud)
 
 
+def with_default_baud(url: str, baud: int) -> str:
+    """``url`` with ``?baud=`` ``baud`` where it is a line whose speed the host sets (serial://, pty://,
+    tty://) and names no rate itself; any other URL as it is. How the configuration's devices.baud
+    reaches the XM's line (the URL's own ``?baud=`` wins): it was validated and then ignored, the line
+    opened at 115200 whatever it said."""
+    if "://" not in url or url.split("://", 1)[0].lower() not in LINE_SPEED_SCHEMES:
+        return url
+    if "baud" in parse_qs(urlsplit(url).query):
+        return url
+    return with_query(url, baud=baud)
+
+
 def with_query(url: str, **options) -> str:
     """``url`` with query options replaced (e.g. the new baud rate after SetBaudrate + Reset)."""
     from urllib.parse import urlencode

@@ -142,6 +142,9 @@ def _err(text: str) -> str:
         ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
         ("[orientation]\nearth_field_norm = 1.0\n", "config.toml: orientation: orientation options: give"),
         ("[orientation]\ntau = 1.0\n", "config.toml: orientation.tau: unknown key"),
+        # the example the configuration's comments gave until 2026-12-24: it failed only when opened
+        ('[devices]\ntransport = "rfcomm:///dev/rfcomm0"\n[coil]\ntransport = "usb://1209:c011"\n',
+         "config.toml: devices.transport: transport 'rfcomm:///dev/rfcomm0': rfcomm:// takes a Bluetooth"),
     ],
 )
 def test_each_mistake_names_file_key_and_problem(text, message):

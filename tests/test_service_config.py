@@ -228,3 +228,37 @@ def test_zenoh_endpoint_in_use_ends_with_a_clear_error_and_exit_69(tmp_path):
     lines = [json.loads(x) for x in p.stderr.splitlines() if x.startswith("{")]
     [err] = [x for x in lines if x["level"] == "error"]
     assert err["event"] == "stopped" and f"tcp/127.0.0.1:{port}" in err["reason"] and err["exit_status"] == 69
+
+
+def test_the_configured_baud_rate_is_the_lines(tmp_path):
+    """[devices] baud = 460800 with a transport that names no rate: the daemon opens the XM's line at
+    460800 (the simulated XM, set to 460800, sends nothing a host at another rate could read). Until
+    2026-12-24 the key was validated and ignored: the line opened at 115200 and no sample came."""
+    from faults_support import started, stop
+
+    from tracker.config import load_config
+    from tracker.simrig import SimRig
+
+    async def main():
+        rig = SimRig(load_config())  # the embedded default's devices, streamed by the test
+        rig.xm.baudrate = 460800
+        await rig.start()
+        try:
+            f = tmp_path / "real.toml"
+            h = rig.hemisphere()
+            f.write_text(
+                f'[devices]\ntransport = "serial://{rig.xm.path}"\nbaud = 460800\n'
+                f'[coil]\ntransport = "{rig.coil_url}"\n'
+                f"[magnetic]\nhemisphere = [{h[0]:.6f}, {h[1]:.6f}, {h[2]:.6f}]\n"
+                f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[logging]\nlevel = "warning"\n'
+            )
+            svc = Service(load_config(f), config_path=f)
+            assert not svc.cfg.simulated
+            task = await started(svc, 20.0)
+            n = svc.counters.samples
+            await stop(svc, task)
+            return n
+        finally:
+            await rig.stop()
+
+    assert asyncio.run(main()) > 0  # started() waited for poses: without the rate, none came

@@ -255,3 +255,16 @@ def test_with_baud_names_the_transports_that_have_no_line_speed(tmp_path, monkey
         with_baud("", 921600)
     with pytest.raises(TransportError, match="not a standard tty speed"):
         with_baud("pty:///dev/pts/3", 123456)
+
+
+def test_the_configured_baud_goes_to_a_line_that_names_none():
+    """devices.baud (validated, then ignored until 2026-12-24: the XM's line opened at 115200 whatever
+    it said) reaches the line's URL; a ?baud= of its own wins; links without a line speed unchanged."""
+    from drivers.transport import with_default_baud
+
+    assert with_default_baud("serial:///dev/ttyUSB0", 460800) == "serial:///dev/ttyUSB0?baud=460800"
+    assert with_default_baud("serial:///dev/ttyUSB0?stopbits=1", 460800) == \
+        "serial:///dev/ttyUSB0?stopbits=1&baud=460800"
+    assert with_default_baud("serial:///dev/ttyUSB0?baud=921600", 460800) == "serial:///dev/ttyUSB0?baud=921600"
+    for url in ("tcp://bridge:4001", "rfcomm://00:11:22:33:44:55?channel=1", "sim://", "/dev/ttyUSB0"):
+        assert with_default_baud(url, 460800) == url

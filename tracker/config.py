@@ -276,10 +276,19 @@ def check_key_chunk(what: str, text: str) -> None:
         )
 
 
+_RFCOMM = re.compile(r"rfcomm://([0-9A-Fa-f]{2}:){5}[0-9A-Fa-f]{2}([?].*)?")
+
+
 def _check_transport(url: str) -> None:
     if not re.fullmatch(r"[a-z][a-z0-9+]*://.*", url):
         raise ValueError(
             f"transport {url!r} is not a URL like sim://, serial:///dev/ttyUSB0 or usb://1209:c011"
+        )
+    if url.startswith("rfcomm://") and not _RFCOMM.fullmatch(url):
+        # the documented example was rfcomm:///dev/rfcomm0 until 2026-12-24, and it failed to open
+        raise ValueError(
+            f"transport {url!r}: rfcomm:// takes a Bluetooth address (rfcomm://AA:BB:CC:DD:EE:FF?channel=1); "
+            "a port bound with `rfcomm bind` is a tty: serial:///dev/rfcomm0"
         )
 
 

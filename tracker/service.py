@@ -55,7 +55,7 @@ from drivers.coil_driver import (
 )
 from drivers.samples import BusSample, CoilFault, CoilFaultKind, PulseEvent, ScheduleArmed
 from drivers.tap import Tap
-from drivers.transport import TransportError, open_transport
+from drivers.transport import TransportError, open_transport, with_default_baud
 from drivers.xbus_master import XbusError, XbusMaster
 from tracker import recorder as rec
 from tracker.config import Config, ConfigError, config_to_dict, dumps, load_config
@@ -256,7 +256,9 @@ class Service:
         self._exit_reason = ""
         self._tasks: dict[str, asyncio.Task] = {}
         self._task_deaths: deque[float] = deque()
-        self._xm_url = cfg.devices.transport
+        # the configured rate on a tty the host sets (the URL's own ?baud= wins); the simulated XM's
+        # URL comes from its rig (_start)
+        self._xm_url = with_default_baud(cfg.devices.transport, cfg.devices.baud)
         self._coil_url = cfg.coil.transport
         # the XM's phase, for arming: "down" -> "quiet" (in Config) -> "starting" -> "streaming"
         self._xm_phase = "down"

@@ -681,7 +681,10 @@ def main(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             print(f"{prog}: {exc}", file=sys.stderr)
             return exc.exit_status
-        xm_url = xm_url or cfg.devices.transport
+        if not xm_url:
+            from drivers.transport import with_default_baud
+
+            xm_url = with_default_baud(cfg.devices.transport, cfg.devices.baud)  # as tracker run opens it
         coil_url = coil_url or cfg.coil.transport
     if not xm_url and not coil_url:
         print(f"{prog}: nothing to probe: give --xm URL and/or --coil URL, or --config FILE", file=sys.stderr)
