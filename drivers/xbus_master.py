@@ -271,6 +271,17 @@ class XbusMaster:
         self.state = _MEASUREMENT
         return self.info
 
+    async def request(self, step: str, bid: int, mid: int, data: bytes = b"", *,
+                      timeout_s: float | None = None, attempts: int | None = None) -> Frame:
+        """One request and its reply, with the driver's retries and resynchronisation, for a tool that
+        asks what start() does not (tracker probe: ReqDID, ReqFWRev ... in Config). Raises
+        XbusTimeout, XbusDeviceError."""
+        return await self._request(step, bid, mid, data, timeout_s=timeout_s, attempts=attempts)
+
+    async def read_configuration(self) -> Configuration:
+        """ReqConfiguration, parsed (in Config, after InitBus). Raises XbusTimeout, XbusError."""
+        return await self._configuration("ReqConfiguration")
+
     async def _configuration(self, step: str) -> Configuration:
         f = await self._request(step, BID_MASTER, MID.REQ_CONFIGURATION)
         try:

@@ -243,30 +243,27 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
         if channel == "xm":
             mtdata[0] += sum(1 for f in seen.feed(data) if f.mid == MID.MTDATA)
 
-    class ProbingMaster(XbusMaster):
-        """The driver's request machinery (retries, resync, WakeUp acks), for requests start() has no
-        public form of: the probe needs InitBus and the Req* messages without the rest of start()."""
+    def no_reply(step: str, xm: XbusMaster) -> ProbeFailed:
+        return ProbeFailed(f"{url}: no reply to {step} after {TRIES} tries of {xm.ack_timeout_s:g} s: "
+                           f"{_xm_hint(step, report.line_baud)}")
 
-        async def ask(self, step: str, bid: int, mid: int, *, optional: bool = False) -> bytes | None:
-            try:
-                frame = await self._request(step, bid, mid, attempts=1 if optional else TRIES)
-            except (XbusDeviceError, XbusTimeout) as exc:
-                if optional:
-                    return None
-                if isinstance(exc, XbusTimeout):
-                    hint = _xm_hint(step, report.line_baud)
-                    raise ProbeFailed(f"{url}: no reply to {step} after {TRIES} tries of "
-                                      f"{self.ack_timeout_s:g} s: {hint}") from None
-                raise ProbeFailed(f"{url}: {exc}") from None
-            return frame.data
+    async def ask(xm: XbusMaster, step: str, bid: int, mid: int, *, optional: bool = False) -> bytes | None:
+        """A request's reply data; an optional one None when unanswered (asked once)."""
+        try:
+            frame = await xm.request(step, bid, mid, attempts=1 if optional else TRIES)
+        except (XbusDeviceError, XbusTimeout) as exc:
+            if optional:
+                return None
+            if isinstance(exc, XbusTimeout):
+                raise no_reply(step, xm) from None
+            raise ProbeFailed(f"{url}: {exc}") from None
+        return frame.data
 
-        async def configuration(self) -> Configuration:
-            try:
-                return await self._configuration("ReqConfiguration")
-            except XbusTimeout:
-                hint = _xm_hint("ReqConfiguration", report.line_baud)
-                raise ProbeFailed(f"{url}: no reply to ReqConfiguration after {TRIES} tries of "
-                                  f"{self.ack_timeout_s:g} s: {hint}") from None
+    async def configuration(xm: XbusMaster) -> Configuration:
+        try:
+            return await xm.read_configuration()
+        except XbusTimeout:
+            raise no_reply("ReqConfiguration", xm) from None
 
     try:
         async with asyncio.timeout(timeout_s):
@@ -277,8 +274,8 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
     except (TransportError, OSError) as exc:
         raise ProbeFailed(f"cannot open the XM: {exc}") from None
     transport: Transport = Tap(inner, "xm", "host", [watch])
-    xm = ProbingMaster(transport, ack_timeout_s=timeout_s / TRIES, retries=TRIES,
-                       init_bus_timeout_s=timeout_s / TRIES)
+    xm = XbusMaster(transport, ack_timeout_s=timeout_s / TRIES, retries=TRIES,
+                    init_bus_timeout_s=timeout_s / TRIES)
 
     def parsed(parse: Callable[[bytes], Any], data: bytes | None) -> Any:
         """An optional detail: None when the XM did not answer it or answered nonsense."""
@@ -301,26 +298,26 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
             report.notes.append("the XM was measuring when probed (is tracker run or another program using "
                                 "it?); it is in Config now")
         FF = BID_MASTER
-        did = await xm.ask("ReqDID", FF, MID.REQ_DID)
+        did = await ask(xm, "ReqDID", FF, MID.REQ_DID)
         try:
             report.master_did = _hex8(parse_device_id(did or b""))
         except ValueError as exc:
             raise ProbeFailed(f"{url}: ReqDID: {exc}") from None
-        report.product_code = parsed(parse_product_code, await xm.ask("ReqProductCode", FF,
+        report.product_code = parsed(parse_product_code, await ask(xm, "ReqProductCode", FF,
                                                                         MID.REQ_PRODUCT_CODE, optional=True))
-        fw = parsed(parse_fw_rev, await xm.ask("ReqFWRev", FF, MID.REQ_FW_REV, optional=True))
+        fw = parsed(parse_fw_rev, await ask(xm, "ReqFWRev", FF, MID.REQ_FW_REV, optional=True))
         report.firmware = _version(fw) if fw else None
-        code = await xm.ask("ReqBaudrate", FF, MID.BAUDRATE, optional=True)
+        code = await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True)
         report.baud = parsed(lambda d: code_to_baud(d[0]) if len(d) == 1 else None, code)
-        power = parsed(parse_u16, await xm.ask("ReqBusPower", FF, MID.BUS_POWER, optional=True))
+        power = parsed(parse_u16, await ask(xm, "ReqBusPower", FF, MID.BUS_POWER, optional=True))
         report.bus_power = None if power is None else bool(power)
-        level = await xm.ask("ReqBatteryLevel", FF, MID.REQ_BATTERY_LEVEL, optional=True)
+        level = await ask(xm, "ReqBatteryLevel", FF, MID.REQ_BATTERY_LEVEL, optional=True)
         report.battery_level = level[0] if level is not None and len(level) == 1 else None
-        sync = await xm.ask("ReqSyncMode", FF, MID.SYNC_MODE, optional=True)
+        sync = await ask(xm, "ReqSyncMode", FF, MID.SYNC_MODE, optional=True)
         report.sync_mode = sync[0] if sync is not None and len(sync) == 1 else None
 
         try:
-            raw = await xm.ask("InitBus", FF, MID.INIT_BUS)
+            raw = await ask(xm, "InitBus", FF, MID.INIT_BUS)
         except ProbeFailed as exc:
             if report.bus_power is False:
                 raise ProbeFailed(f"{exc} (the XM reports bus power off)") from None
@@ -331,7 +328,7 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
             raise ProbeFailed(f"{url}: InitBus: {exc}") from None
         if not dids:
             raise ProbeFailed(f"{url}: InitBus found no MTx on the bus: are they plugged in, bus power on?")
-        cfg = await xm.configuration()
+        cfg = await configuration(xm)
         if cfg.dids != tuple(dids):
             report.notes.append(f"ReqConfiguration lists {[_hex8(d) for d in cfg.dids]}, InitBus "
                                 f"{[_hex8(d) for d in dids]}: the bus order below is InitBus's")
@@ -343,8 +340,8 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
             mode = dev.output_mode if dev else 0
             settings = dev.output_settings if dev else 0
             mode_text, settings_text = describe_output(mode, settings) if dev else ("-", "-")
-            pc = await xm.ask(f"ReqProductCode (BID {k})", k, MID.REQ_PRODUCT_CODE, optional=True)
-            mfw = parsed(parse_fw_rev, await xm.ask(f"ReqFWRev (BID {k})", k, MID.REQ_FW_REV,
+            pc = await ask(xm, f"ReqProductCode (BID {k})", k, MID.REQ_PRODUCT_CODE, optional=True)
+            mfw = parsed(parse_fw_rev, await ask(xm, f"ReqFWRev (BID {k})", k, MID.REQ_FW_REV,
                                                       optional=True))
             report.mtx.append(MtxInfo(
                 bid=k, did=_hex8(d), data_length=dev.data_length if dev else 0, output_mode=mode,
