@@ -27,7 +27,7 @@ import asyncio
 import json
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -221,7 +221,7 @@ def _xm_hint(step: str, line_baud: int | None) -> str:
 async def probe_xm(url: str, timeout_s: float) -> XmReport:
     """Identify the XM and its bus, leaving it in Config; ProbeFailed names the URL and the step."""
     from drivers.tap import Tap
-    from drivers.transport import TransportClosed, TransportError, open_transport
+    from drivers.transport import TransportError, open_transport
     from drivers.xbus_master import XbusDeviceError, XbusError, XbusMaster, XbusTimeout
     from firmware_protocol.xbus import BID_MASTER, MID, FrameDecoder
     from firmware_protocol.xbus_messages import (
@@ -352,15 +352,10 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
         return report
     except XbusError as exc:  # a malformed reply the driver refused (a Configuration of the wrong size)
         raise ProbeFailed(f"{url}: {exc}") from None
-    except TransportClosed as exc:
-        raise ProbeFailed(f"{url}: the link went away during the probe ({exc})") from None
     except (TransportError, OSError) as exc:
-        raise ProbeFailed(f"{url}: {exc}") from None
+        raise _link_failed(url, exc) from None
     finally:
-        try:
-            await xm.close()
-        except (TransportError, OSError):
-            pass
+        await _close_quietly(xm.close)
 
 
 # ------------------------------------------------------------------------------------ the coil probe
@@ -408,7 +403,7 @@ class BoardLink:
 async def probe_coil(url: str, timeout_s: float) -> CoilReport:
     """Identify the coil board and read its status, leaving it idle; ProbeFailed names the URL."""
     import drivers.usb_transport  # noqa: F401  (registers usb://)
-    from drivers.transport import TransportClosed, TransportError, open_transport
+    from drivers.transport import TransportError, open_transport
     from firmware_protocol import coil as P
 
     report = CoilReport(url=url)
@@ -456,15 +451,29 @@ async def probe_coil(url: str, timeout_s: float) -> CoilReport:
         report.uptime_s = status.uptime_ms / 1000
         report.ok = True
         return report
-    except TransportClosed as exc:
-        raise ProbeFailed(f"{url}: the link went away during the probe ({exc})") from None
     except (TransportError, OSError) as exc:
-        raise ProbeFailed(f"{url}: {exc}") from None
+        raise _link_failed(url, exc) from None
     finally:
-        try:
-            await transport.close()
-        except (TransportError, OSError):
-            pass
+        await _close_quietly(transport.close)
+
+
+def _link_failed(url: str, exc: OSError) -> ProbeFailed:
+    """A link error during a probe, naming the URL."""
+    from drivers.transport import TransportClosed
+
+    if isinstance(exc, TransportClosed):
+        return ProbeFailed(f"{url}: the link went away during the probe ({exc})")
+    return ProbeFailed(f"{url}: {exc}")
+
+
+async def _close_quietly(close: Callable[[], Awaitable[None]]) -> None:
+    """Close a probed device's link; one already gone is no news."""
+    from drivers.transport import TransportError
+
+    try:
+        await close()
+    except (TransportError, OSError):
+        pass
 
 
 def _state_name(P: Any, state: int) -> str:
