@@ -261,3 +261,18 @@ def test_the_readmes_examples_run_against_a_daemon(daemon, which):
     else:
         assert len(lines) == 10 and all(x.startswith(SEGMENT_KEY) for x in lines)
         assert {x.split()[1] for x in lines} <= {"True", "False"}
+
+
+def test_tracker_sub_ended_by_sigterm_closes_and_says_so(daemon):
+    """SIGTERM (a supervisor, `timeout`): whole lines, the session closed, exit 143 (128 + SIGTERM);
+    it was killed mid-run with -15 before 2026-12-24."""
+    sub = _sub("--connect", daemon.endpoint)
+    try:
+        first = sub.stdout.readline()
+        assert json.loads(first)["key"].endswith("/pose")
+        sub.send_signal(signal.SIGTERM)
+        rest, err = sub.communicate(timeout=30)
+    finally:
+        sub.kill()
+    assert sub.returncode == 143, (sub.returncode, err)
+    assert "Traceback" not in err and all(json.loads(line) for line in rest.splitlines())

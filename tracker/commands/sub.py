@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import queue
+import signal
 import sys
 import time
 
@@ -105,6 +106,15 @@ def main(args: argparse.Namespace) -> int:
             print(f"tracker sub: not a pose: {message}", file=sys.stderr, flush=True)
 
     q = client.subscribe_queue(args.keyexpr, QUEUE_SIZE, on_error)
+    terminated: list[int] = []
+
+    def on_sigterm(signum, _frame) -> None:
+        # as Ctrl-C: the session closed and the summary printed (a kill ended it mid-line, zenoh's
+        # threads unclosed, exit -15); then 128 + 15, a shell's "ended by SIGTERM"
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     start = time.monotonic()
     deadline = start + args.timeout if args.timeout > 0 else None
     latest: dict[str, Reading] = {}
@@ -141,8 +151,10 @@ def main(args: argparse.Namespace) -> int:
                 out.write(_json_line(r.to_json_dict()) + "\n")
                 out.flush()
     except KeyboardInterrupt:
-        pass
+        if terminated:
+            rc = 128 + signal.SIGTERM
     finally:
+        signal.signal(signal.SIGTERM, previous)
         client.close()
         if as_table and latest:  # the last state, not the one from up to 0.1 s before
             out.write(_table(latest, counts, time.monotonic() - start))
