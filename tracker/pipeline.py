@@ -534,7 +534,7 @@ class Pipeline:
         self._armed: ScheduleArmed | None = None
         self._coil_on_table: tuple[ScheduleArmed, tuple[bool, ...]] | None = None  # (armed, per cycle sample)
         self._coil_windows: deque[tuple[int, int]] = deque(maxlen=16)  # [start, end) of known pulses
-        self.failed_coils: set[int] = set()  # reported open by the board: not expected to be heard
+        self.failed_coils: set[int] = set()  # switched off by the board (open, over current): silent
         self._silent_runs: dict[int, int] = {}  # coil -> pulses in a row heard far below prediction
         self.silent_coils: set[int] = set()
         self._mirrored_magnetic: MagneticOptions | None = None  # options.magnetic on the far side

@@ -82,8 +82,9 @@ class LiveRecorder:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         part_preamble: Callable[[], Iterable[tuple[str, Any]]] | None = None,
     ):
-        """``part_preamble``: (channel, JSON document) pairs written first in every part from the
-        second on (the service's decoder state, so a part replays without the ones before it)."""
+        """``part_preamble``: (channel, JSON document) pairs written first in every part (the
+        service's decoder state, so a recording begun mid-session, or a later part, replays without
+        the start-up exchange before it)."""
         if rotate_bytes < 1024:
             raise ValueError(f"LiveRecorder: rotate_bytes {rotate_bytes} is too small (at least 1024)")
         self.base = Path(path)
@@ -104,6 +105,7 @@ class LiveRecorder:
         self.closed = False
         self._last_flush_ns = 0
         self._open_part()
+        self._write_preamble()
 
     # -- state -------------------------------------------------------------------------------------------
     @property
@@ -231,10 +233,14 @@ class LiveRecorder:
             self._fail(exc)
             return
         self._open_part()
-        if self._part_preamble is not None:
-            t_ns = self._clock_ns()
-            for channel, doc in self._part_preamble():
-                self.write_json(channel, t_ns, doc)
+        self._write_preamble()
+
+    def _write_preamble(self) -> None:
+        if self._part_preamble is None:
+            return
+        t_ns = self._clock_ns()
+        for channel, doc in self._part_preamble():
+            self.write_json(channel, t_ns, doc)
 
     def _note_error(self, exc: OSError) -> None:
         what = {

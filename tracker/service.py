@@ -647,9 +647,7 @@ class Service:
             rotate_bytes=int(self.cfg.recording.rotate_mb * 1024 * 1024),
             include_poses=self.cfg.recording.include_poses and self.track,
             attachments={"config.toml": dumps(self.cfg).encode()},
-            # each later part starts with the decoders' state: it replays alone, without the parts
-            # before it (a part continues their byte streams; its start-up exchange is in part 1)
-            part_preamble=lambda: [(DECODER_STATE_CHANNEL, self.decoder.state())],
+            part_preamble=self._decoder_state_preamble,
         )
         if not r.active:
             self.log.error("recording failed to start", path=str(path), reason=r.error)
@@ -658,13 +656,15 @@ class Service:
             return
         self.recorder = r
         self._recording_note = None
-        state = self.decoder.state()
-        if any(v is not None for v in state.values()):
-            # started mid-session (a reload): the start-up exchange that set the decoders up is not in
-            # this file, so it begins with the decoders' state (replay takes it over from there)
-            r.write_json(DECODER_STATE_CHANNEL, time.monotonic_ns(), state)
         self._record_device_identities()
         self.log.info("recording", path=str(path))
+
+    def _decoder_state_preamble(self) -> list[tuple[str, dict]]:
+        """What a recording's part begins with (LiveRecorder part_preamble): the decoders' state, once
+        they know any. A recording begun mid-session (a reload) and every later part of a rotated one
+        lack the start-up exchange that set the decoders up; replay takes the state over there."""
+        state = self.decoder.state()
+        return [(DECODER_STATE_CHANNEL, state)] if any(v is not None for v in state.values()) else []
 
     def stop_recording(self, why: str = "stopped") -> None:
         r, self.recorder = self.recorder, None
