@@ -33,10 +33,15 @@ def test_imports_go_downward_only(package):
 
 
 def test_cli_lists_commands():
-    from tracker.cli import build_parser
+    """`tracker --help` lists every command; it loads their modules, not the configuration and the
+    estimators behind `run`, `record` and `config` (imported when one of them runs)."""
+    import subprocess
+    import sys
 
-    text = build_parser().format_help()
-    assert "COMMAND" in text
+    probe = ("import sys; from tracker.cli import build_parser; text = build_parser().format_help(); "
+             "print('run' in text and 'COMMAND' in text, 'tracker.config' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.stdout.split("\n")[0] == "True False", (r.stdout, r.stderr[-2000:])
 
 
 def test_a_command_imports_only_its_own_modules():

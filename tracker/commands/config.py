@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tracker.config import ConfigError, dumps, load_config
-
 NAME = "config"
 HELP = "validate a configuration file (exit 78 on errors) and print the effective configuration"
 
@@ -19,6 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from tracker.config import ConfigError, dumps, load_config
     from tracker.simrig import check_simulation
 
     try:

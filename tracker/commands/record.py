@@ -11,8 +11,6 @@ import asyncio
 import sys
 from pathlib import Path
 
-from tracker.config import ConfigError
-
 NAME = "record"
 HELP = "record the devices' bytes into an MCAP file without tracking (replay it with tracker replay)"
 
@@ -25,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from tracker.commands.run import load, writable_directory
+    from tracker.config import ConfigError
 
     try:
         cfg = load(args, "tracker record")

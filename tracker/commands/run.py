@@ -13,8 +13,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-from tracker.config import ConfigError, load_config
-
 NAME = "run"
 HELP = "run the tracker daemon (no --config: simulated devices, poses on zenoh at tcp/127.0.0.1:7447)"
 
@@ -33,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load(args: argparse.Namespace, prog: str = "tracker run"):
     """The validated configuration with the command-line overrides, or ConfigError."""
+    from tracker.config import ConfigError, load_config
     from tracker.simrig import check_simulation
 
     cfg = load_config(args.config)
@@ -55,6 +54,8 @@ def writable_directory(path: Path, option: str, create: bool = True) -> None:
     directory is wanted, a directory that cannot be made or written in (a recording asked for on
     the command line that silently did not happen, while the run reported success). ConfigError
     names the option and the reason."""
+    from tracker.config import ConfigError
+
     if path.exists() and not path.is_dir():
         raise ConfigError(option, "", f"{path} is not a directory")
     try:
@@ -69,6 +70,8 @@ def writable_directory(path: Path, option: str, create: bool = True) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from tracker.config import ConfigError  # here, not at the top: `tracker --help` imports every command
+
     try:
         cfg = load(args)
     except ConfigError as exc:
