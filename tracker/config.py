@@ -426,7 +426,7 @@ class LoggingConfig:
 class SimulationConfig:
     """Used only when devices are simulated (sim://): what the simulated body does."""
 
-    scenario: str = "arm_abduction"  # a name in config/scenarios or a path (relative to the config file)
+    scenario: str = "arm_abduction"  # a name in tracker/simulation/scenarios or a path (relative to the file)
     seed: int = 0
     profile: str = "paper"  # noise profile of the simulated MTx: paper, datasheet, noiseless
     loop: bool = True
@@ -563,7 +563,7 @@ def config_from_dict(table: dict, *, file: str = EMBEDDED_DEFAULT, base_dir: Pat
         coil = dataclasses.replace(coil, calibration_file=_resolve(coil.calibration_file, base_dir))
     rec = dataclasses.replace(cfg.recording, directory=_resolve(cfg.recording.directory, base_dir))
     sim = cfg.simulation
-    if sim.scenario.endswith(".toml") or "/" in sim.scenario:  # a file, not a name in config/scenarios
+    if sim.scenario.endswith(".toml") or "/" in sim.scenario:  # a file, not a name in the library
         sim = dataclasses.replace(sim, scenario=_resolve(sim.scenario, base_dir))
     cfg = dataclasses.replace(cfg, coil=coil, recording=rec, simulation=sim, source=file)
     cfg = _derive_magnetic(cfg, sections.get("magnetic", {}), file)

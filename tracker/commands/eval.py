@@ -33,7 +33,7 @@ def _seed(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", default="all", metavar="all|NAME,...",
-                        help="Table I scenarios from config/scenarios (default all)")
+                        help="Table I scenarios from tracker/simulation/scenarios (default all)")
     parser.add_argument("--repetitions", type=int, default=10,
                         help="runs per scenario, seeds 0.. (default 10)")
     parser.add_argument("--first-seed", type=_seed, default=0,

@@ -13,7 +13,7 @@ HELP = "simulate a scenario and write an MCAP recording: Xbus Master bytes, coil
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--scenario", help="a name in config/scenarios (bench, arm_abduction, ...) or a TOML file"
+        "--scenario", help="a name in tracker/simulation/scenarios (bench, arm_abduction, ...) or a TOML file"
     )
     parser.add_argument(
         "--seed", type=int, default=0, help="repetition seed (variation and noise), default 0"

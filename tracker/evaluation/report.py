@@ -491,7 +491,7 @@ def evaluate(scenarios: Sequence[str], methods: Sequence[str], repetitions: int,
              stdout: TextIO | None = None, stderr: TextIO | None = None, schedule: str | None = None) -> dict:
     """Run, aggregate, print the table, write results.json (and the figures); returns the document.
     ``schedule``: a pulse schedule of tracker.magnetic.schedules for every scenario (None: each
-    scenario's own, the paper's in config/scenarios)."""
+    scenario's own, the paper's in tracker/simulation/scenarios)."""
     from tracker.magnetic.schedules import get_schedule
     from tracker.pipeline import DEFAULT_METHOD
 

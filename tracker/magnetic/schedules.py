@@ -1,7 +1,7 @@
 """Named pulse schedules of the coil source.
 
 ``paper``: Roetenberg et al.'s 60 ms pulses X, Y, Z, 100 ms apart, once every 600 ms (1.67 Hz): the
-design's schedule and every Table I scenario's (config/scenarios). ``fast``: 30 ms pulses 50 ms
+design's schedule and every Table I scenario's (tracker/simulation/scenarios). ``fast``: 30 ms pulses 50 ms
 apart, once every 300 ms (3.33 Hz). Both keep the coils on 30 % of the time, so at the same currents
 they cost the same energy and heat; ``fast`` halves the time the filter goes between corrections,
 and its inertial drift between them (the largest part of the causal error: README, "A faster

@@ -402,7 +402,7 @@ def generate(
     currents_at: CurrentsAt | None = None,
     oversample: int = 10,
 ) -> SimResult:
-    """Run a whole scenario (a Scenario, a name in config/scenarios or a TOML path)."""
+    """Run a whole scenario (a Scenario, a name in tracker/simulation/scenarios or a TOML path)."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     sim = Simulator(sc, seed, profile, loop=loop, currents_at=currents_at, vary=vary, oversample=oversample)
     chunks = [sim.run_chunk(c, keep_internal) for c in range(sim.n_chunks)]

@@ -1,6 +1,6 @@
 """Scenario files (TOML): the bodies, their motion, the source, the sensors, the world; loaded and checked.
 
-The format is documented in config/scenarios/README.md. Every problem is reported as
+The format is documented in tracker/simulation/scenarios/README.md. Every problem is reported as
 ``ScenarioError("<file>: <key>: <problem>")`` (a ValueError), naming the file, the key path (e.g.
 ``body 'arm'.keyframes[3].t``) and what is wrong, so a user writing a scenario can fix it. Unknown keys
 are errors too (a typo must not be ignored silently).
@@ -24,7 +24,9 @@ from drivers.samples import COIL_NAMES, PulseSchedule
 from tracker.simulation.trajectory import Channels, Periodic, Trajectory, _intrinsic_axes
 from tracker.simulation.world import CoilFailure, Dropout, EarthField, FerromagneticSphere, Magnet
 
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+# package data, so an installed tracker (pip install ., not only -e) has its library: the embedded
+# default's simulated rig, tracker simulate and tracker eval load their scenarios from here
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
@@ -147,7 +149,7 @@ def vary_trajectory(tr: Trajectory, amplitude: float, tempo: float) -> Trajector
 
 
 def find_scenario(name_or_path: str | Path) -> Path:
-    """A path to a TOML file, or the name of one in config/scenarios (``bench``, ``arm_abduction``...)."""
+    """A path to a TOML file, or the name of one in SCENARIO_DIR (``bench``, ``arm_abduction``...)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
