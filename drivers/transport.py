@@ -271,14 +271,17 @@ def _missing(url: str, path: str, e: OSError) -> TransportError:
     return TransportError(f"{url}: cannot open {path}: {e.strerror or e}")
 
 
+_SERIAL_OPTIONS = {"baud": int, "stopbits": int, "lowlatency": _bool}
+
+
 async def _open_serial(url: str) -> Transport:
     import serial  # pyserial
 
     parts = urlsplit(url)
     path = _path(url, parts)
-    opts = _query(url, parts, {"baud": int, "stopbits": int, "lowlatency": _bool})
-    baud = opts.get("baud", 115200)
-    stopbits = opts.get("stopbits", 2)
+    opts = _query(url, parts, _SERIAL_OPTIONS)
+    baud = opts.get("baud", SERIAL_BAUD)
+    stopbits = opts.get("stopbits", SERIAL_STOP_BITS)
     if stopbits not in (1, 2):
         raise TransportError(f"{url}: stopbits must be 1 or 2, got {stopbits}")
     if baud <= 0:
@@ -424,6 +427,24 @@ async def open_transport(url: str) -> Transport:
 
 # schemes whose line speed the host sets (a ?baud= option): the tty kinds
 LINE_SPEED_SCHEMES = ("serial", "pty", "tty")
+# what serial:// opens a line at unless its URL says otherwise: the XM's factory rate, 8N2
+SERIAL_BAUD = 115200
+SERIAL_STOP_BITS = 2
+
+
+def serial_line(url: str) -> tuple[int, int] | None:
+    """(baud, stop bits) of the UART a serial:// URL opens, as :func:`open_transport` would; None for
+    a link whose rate the URL does not set (pty://, tcp://, rfcomm://, sim://) and for a Bluetooth
+    RFCOMM tty (``/dev/rfcomm*``: its line speed is a setting the kernel ignores, the radio sets the
+    rate). TransportError for a malformed ``?baud=`` or ``?stopbits=``."""
+    if "://" not in url or url.split("://", 1)[0].lower() != "serial":
+        return None
+    parts = urlsplit(url)
+    if os.path.basename(_path(url, parts)).startswith("rfcomm"):
+        return None
+    opts = _query(url, parts, _SERIAL_OPTIONS)
+    return opts.get("baud", SERIAL_BAUD), opts.get("stopbits", SERIAL_STOP_BITS)
+
 
 
 def with_baud(url: str, baud: int) -> str:

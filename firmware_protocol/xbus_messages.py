@@ -11,7 +11,7 @@ import struct
 from dataclasses import dataclass, replace
 from enum import IntEnum, IntFlag
 
-from firmware_protocol.xbus import XM_MAX_PAYLOAD, error_meaning
+from firmware_protocol.xbus import EXTENDED_LENGTH, XM_MAX_PAYLOAD, error_meaning
 
 # ---------------------------------------------------------------------------------------------------
 # simple values
@@ -72,6 +72,14 @@ def rate_to_period(rate_hz: float) -> int:
     return p
 
 
+def wire_bits_per_s(payload_bytes: int, rate_hz: float, stop_bits: int = 2) -> float:
+    """The line rate (bit/s) that one message of ``payload_bytes`` per sample needs: preamble, BID,
+    MID, LEN and checksum around the payload (two more length bytes from 255 up), each byte framed
+    by a start bit and ``stop_bits`` (xbus.md: (payload + 5) x 11 bits with the XM's two)."""
+    overhead = 5 if payload_bytes < EXTENDED_LENGTH else 7
+    return (payload_bytes + overhead) * (1 + 8 + stop_bits) * rate_hz
+
+
 def period_to_rate(period: int) -> float:
     if not 1 <= period <= 0xFFFF:
         raise ValueError(f"sample period {period} must be 1..65535 (units of 1/115200 s)")
@@ -96,6 +104,13 @@ def baud_to_code(baud: int) -> int:
         return BAUD_CODES[baud]
     except KeyError:
         raise ValueError(f"baud rate {baud} not supported; use one of {sorted(BAUD_CODES)}") from None
+
+
+def xm_baud_needed(n_mtx: int, rate_hz: float, stop_bits: int = 2) -> int | None:
+    """The lowest Xbus Master baud rate whose line carries ``n_mtx`` MTx of calibrated data (what the
+    tracker asks of each: acc, gyr, mag) at ``rate_hz``; None when none does."""
+    need = wire_bits_per_s(XMLayout.uniform(n_mtx).size, rate_hz, stop_bits)
+    return next((b for b in sorted(BAUD_CODES) if b >= need), None)
 
 
 def code_to_baud(code: int) -> int:

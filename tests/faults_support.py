@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from firmware_protocol.xbus_messages import xm_baud_needed
 from tracker.bench.daemon import SEGMENT_DIDS, SEGMENT_NAMES, free_port
 from tracker.config import Config, DeviceId, load_config
 from tracker.service import Service
@@ -27,6 +28,7 @@ def sim_config(tmp_path: Path, n_segments: int = 1, text: str = "") -> Config:
         devices = dataclasses.replace(
             cfg.devices,
             expected_mtx=n_segments + 1,
+            baud=xm_baud_needed(n_segments + 1, cfg.devices.rate_hz),
             segments={DeviceId(d): n for d, n in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments],
                                                       strict=True)},
         )

@@ -126,6 +126,7 @@ def _walk7_config(tmp: Path):
     """The embedded default with the rig's ``walk`` and six segments (tracker.bench.daemon's layout)."""
     import dataclasses
 
+    from firmware_protocol.xbus_messages import xm_baud_needed
     from tracker.bench.daemon import SEGMENT_DIDS, SEGMENT_NAMES
     from tracker.config import DeviceId, load_config
 
@@ -133,7 +134,8 @@ def _walk7_config(tmp: Path):
     f.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:7455"]\n[recording]\ninclude_poses = false\n'
                  '[logging]\nlevel = "warning"\n')
     cfg = load_config(f)
-    devices = dataclasses.replace(cfg.devices, expected_mtx=7, segments={
+    devices = dataclasses.replace(cfg.devices, expected_mtx=7, baud=xm_baud_needed(7, cfg.devices.rate_hz),
+                                  segments={
         DeviceId(d): n for d, n in zip(SEGMENT_DIDS, SEGMENT_NAMES, strict=True)})
     return dataclasses.replace(cfg, devices=devices,
                                simulation=dataclasses.replace(cfg.simulation, scenario="walk"))

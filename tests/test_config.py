@@ -26,6 +26,10 @@ def _err(text: str) -> str:
     return str(info.value)
 
 
+THREE_SEGMENTS = '[devices.segments]\n"00300101" = "a"\n"00300102" = "b"\n"00300103" = "c"\n'
+USB_COIL = '[coil]\ntransport = "usb://1209:c011"\n'
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
@@ -142,6 +146,18 @@ def _err(text: str) -> str:
         ("devices = 3\n", "config.toml: devices: expected a table, got 3"),
         ("[orientation]\nearth_field_norm = 1.0\n", "config.toml: orientation: orientation options: give"),
         ("[orientation]\ntau = 1.0\n", "config.toml: orientation.tau: unknown key"),
+        # a bus the XM's line cannot carry (xbus.md: (payload + 5) x 11 bits per sample): the hardware
+        # example said 115200 for four MTx at 120 Hz (199 kbit/s) until 2026-12-25
+        ('[devices]\ntransport = "serial:///dev/ttyUSB0"\nexpected_mtx = 4\n' + THREE_SEGMENTS + USB_COIL,
+         "config.toml: devices.baud: baud 115200: 4 MTx at 120 Hz send 199 kbit/s (151-byte frames, 8N2), "
+         "more than 115200 baud carries; set the XM to 230400 or faster"),
+        ('[devices]\ntransport = "serial:///dev/ttyUSB0?baud=115200&stopbits=1"\nbaud = 921600\n'
+         'expected_mtx = 4\n' + THREE_SEGMENTS + USB_COIL,
+         "config.toml: devices.transport: transport 115200: 4 MTx at 120 Hz send 181 kbit/s"),
+        ("[devices]\nexpected_mtx = 4\n" + THREE_SEGMENTS, "config.toml: devices.baud: baud 115200: 4 MTx"),
+        ("[devices]\nexpected_mtx = 8\nbaud = 921600\n",
+         "config.toml: devices.expected_mtx: expected_mtx 8: the MTData of 8 MTx is 290 bytes, over the Xbus "
+         "Master's limit of 254"),
         # the example the configuration's comments gave until 2026-12-24: it failed only when opened
         ('[devices]\ntransport = "rfcomm:///dev/rfcomm0"\n[coil]\ntransport = "usb://1209:c011"\n',
          "config.toml: devices.transport: transport 'rfcomm:///dev/rfcomm0': rfcomm:// takes a Bluetooth"),
@@ -209,7 +225,7 @@ def test_orientation_keys_change_the_trackers_settings_not_vqfs_defaults():
 
 def test_dids_accept_label_hex_and_toml_integers():
     cfg = loads(
-        '[devices]\nexpected_mtx = 3\nsource_did = 0x00300100\n'
+        '[devices]\nexpected_mtx = 3\nbaud = 230400\nsource_did = 0x00300100\n'
         '[devices.segments]\n"0x00300101" = "a"\n"300102" = "b"\n'
     )
     assert cfg.devices.source_did == 0x00300100
@@ -282,7 +298,8 @@ def test_check_refuses_what_tracker_run_refuses(tmp_path, capsys):
     scenario does not carry, which tracker run then refused with 78)."""
     from tracker.commands.config import main as config_main
 
-    for text, message in (("[devices]\nexpected_mtx = 5\n", "devices.expected_mtx: 5, but the simulated bus"),
+    for text, message in (("[devices]\nexpected_mtx = 5\nbaud = 460800\n",
+                           "devices.expected_mtx: 5, but the simulated bus"),
                           ("[simulation]\nseed = -3\n", "simulation.seed: -3 must be >= 0")):
         bad = tmp_path / "c.toml"
         bad.write_text(text)

@@ -26,7 +26,7 @@ from drivers.xbus_master import XbusMaster
 from firmware_protocol import coil as P
 from firmware_protocol.xbus import MID
 from tracker.cli import main
-from tracker.commands.probe import EX_UNAVAILABLE, MtxInfo, XmReport, probe_xm
+from tracker.commands.probe import EX_UNAVAILABLE, MtxInfo, XmReport, probe_xm, snippet
 from tracker.config import DeviceId, load_config
 from tracker.simrig import SimRig
 
@@ -45,7 +45,7 @@ class Rig:
     def __init__(self, tmp_path: Path) -> None:
         segments = "\n".join(f'"{d}" = "{n}"' for d, n in SEGMENTS.items())
         f = tmp_path / "rig.toml"
-        f.write_text(f'[devices]\nexpected_mtx = 4\nsource_did = "{SOURCE}"\n'
+        f.write_text(f'[devices]\nexpected_mtx = 4\nbaud = 460800\nsource_did = "{SOURCE}"\n'
                      f'[devices.segments]\n{segments}\n')
         # the built-in "walk" carries as many MTx as the configuration has segments (as faults_support)
         cfg = load_config(f)
@@ -144,6 +144,23 @@ def test_report_and_snippet_name_the_rigs_devices_and_the_snippet_loads(rig: Rig
     assert rig.rig.board.state == P.BoardState.IDLE and rig.rig.board.config is None
 
 
+def test_a_bus_the_xms_rate_cannot_carry_is_named_in_the_snippet(tmp_path: Path):
+    """Four MTx at 120 Hz send 199 kbit/s: an XM at its factory 115200 cannot stream them, and tracker
+    config refuses the pasted snippet; the snippet says so where the rate is, with the rate that does."""
+    mtx = [MtxInfo(k, f"0030010{k}", 36, 2, "calibrated", 0, "") for k in range(1, 5)]
+    xm = XmReport(url="serial:///dev/ttyUSB0", ok=True, master_did="00200001", baud=115200, mtx=mtx)
+    toml = snippet(xm, None)
+    assert "# CHANGE: 4 MTx at 120 Hz need 230400 baud or more: set the XM's rate to it" in toml, toml
+    f = tmp_path / "pasted.toml"
+    f.write_text(toml + '[coil]\ntransport = "usb://1209:c011"\n')
+    with pytest.raises(ValueError, match="devices.baud: baud 115200: 4 MTx at 120 Hz send 199 kbit/s"):
+        load_config(f)
+    f.write_text(toml.replace("baud = 115200", "baud = 230400") + '[coil]\ntransport = "usb://1209:c011"\n')
+    assert load_config(f).devices.baud == 230400
+    xm.mtx = mtx[:2]  # two fit the factory rate (104 kbit/s)
+    assert "CHANGE" not in snippet(xm, None)
+
+
 def test_json_round_trips(rig: Rig, capsys):
     rc, out, err = probe(capsys, "--xm", rig.rig.xm_url, "--coil", rig.rig.coil_url, "--json")
     assert rc == 0, err
@@ -152,7 +169,7 @@ def test_json_round_trips(rig: Rig, capsys):
     xm, coil = doc["xm"], doc["coil"]
     assert xm["ok"] and xm["master_did"] == XM_DID and xm["left_in"] == "config" and not xm["was_measuring"]
     assert [m["did"] for m in xm["mtx"]] == DIDS and [m["bid"] for m in xm["mtx"]] == [1, 2, 3, 4]
-    assert xm["baud"] == 115200 and xm["mtx"][0]["output_mode_text"] == "calibrated"
+    assert xm["baud"] == 460800 and xm["mtx"][0]["output_mode_text"] == "calibrated"
     assert coil["ok"] and coil["serial"] == BOARD_SERIAL and coil["state"] == "IDLE" and coil["faults"] == []
     assert coil["sync_sources"] == ["XM_SYNC", "INTERNAL"] and coil["max_current_a"] == 1.5
     # the document rebuilds the report the probe returns (a second probe of the same rig)

@@ -48,7 +48,8 @@ MISTAKES = {
     "client without a router": ('[zenoh]\nmode = "client"\nlisten = []\n', "zenoh", "connect endpoint"),
     "unknown scenario": ('[simulation]\nscenario = "moonwalk"\n', "simulation.scenario", "no scenario named"),
     "scenario without the configured segments": (
-        '[devices]\nexpected_mtx = 3\n[devices.segments]\n"00300101" = "upper_arm"\n"00300102" = "forearm"\n',
+        '[devices]\nexpected_mtx = 3\nbaud = 230400\n[devices.segments]\n"00300101" = "upper_arm"\n'
+        '"00300102" = "forearm"\n',
         "simulation.scenario",
         "has 1 remote MTx",
     ),

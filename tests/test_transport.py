@@ -13,6 +13,7 @@ from drivers.transport import (
     TransportError,
     open_transport,
     register_scheme,
+    serial_line,
     with_baud,
     with_query,
 )
@@ -268,3 +269,13 @@ def test_the_configured_baud_goes_to_a_line_that_names_none():
     assert with_default_baud("serial:///dev/ttyUSB0?baud=921600", 460800) == "serial:///dev/ttyUSB0?baud=921600"
     for url in ("tcp://bridge:4001", "rfcomm://00:11:22:33:44:55?channel=1", "sim://", "/dev/ttyUSB0"):
         assert with_default_baud(url, 460800) == url
+
+
+def test_serial_line_is_what_serial_opens_and_none_where_the_url_sets_no_uart():
+    assert serial_line("serial:///dev/ttyUSB0") == (115200, 2)
+    assert serial_line("serial:///dev/ttyUSB0?baud=460800&stopbits=1") == (460800, 1)
+    for url in ("serial:///dev/rfcomm0", "pty:///dev/pts/3?baud=921600", "tcp://host:4001", "sim://",
+                "rfcomm://AA:BB:CC:DD:EE:FF", "/dev/ttyUSB0"):
+        assert serial_line(url) is None, url
+    with pytest.raises(TransportError, match="baud='fast' is not a valid int"):
+        serial_line("serial:///dev/ttyUSB0?baud=fast")

@@ -30,6 +30,8 @@ from firmware_protocol.xbus_messages import (
     parse_init_bus_results,
     period_to_rate,
     rate_to_period,
+    wire_bits_per_s,
+    xm_baud_needed,
 )
 
 
@@ -251,3 +253,15 @@ def test_xm_layout_from_configuration_and_mismatch():
         XMLayout.from_configuration(bad)
     with pytest.raises(ValueError, match="configuration says"):
         xm.unpack(bytes(10))
+
+
+def test_wire_rate_of_the_xms_mtdata_and_the_baud_it_needs():
+    """xbus.md: (payload + 5) x 11 bits with 2 stop bits; two more length bytes from 255 up. The
+    factory 115200 carries two calibrated MTx at 120 Hz (79-byte frames, 104 kbit/s), not three."""
+    assert wire_bits_per_s(74, 120.0) == 79 * 11 * 120
+    assert wire_bits_per_s(74, 120.0, stop_bits=1) == 79 * 10 * 120
+    assert wire_bits_per_s(254, 1.0) == 259 * 11 and wire_bits_per_s(255, 1.0) == 262 * 11
+    assert [xm_baud_needed(n, 120.0) for n in range(1, 8)] == [
+        57600, 115200, 230400, 230400, 460800, 460800, 460800]
+    assert xm_baud_needed(7, 512.0) is None  # 1.46 Mbit/s: no rate of the XM
+    assert xm_baud_needed(2, 120.0) in BAUD_CODES

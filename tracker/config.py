@@ -25,6 +25,9 @@ from pathlib import Path, PurePath
 from typing import Any, Literal
 
 from drivers.samples import COIL_NAMES, PulseSchedule
+from drivers.transport import SERIAL_STOP_BITS, TransportError, serial_line, with_default_baud
+from firmware_protocol.xbus import XM_MAX_PAYLOAD
+from firmware_protocol.xbus_messages import BAUD_CODES, XMLayout, wire_bits_per_s, xm_baud_needed
 from tracker.endpoints import endpoint_problem
 from tracker.orientation import UNDER_COILS, OrientationOptions
 
@@ -292,6 +295,37 @@ def _check_transport(url: str) -> None:
         )
 
 
+def _check_xm_line(d: DevicesConfig) -> None:
+    """Refuse a bus the Xbus Master cannot send: its MTData of ``expected_mtx`` calibrated blocks over
+    the payload limit (error 26), or more bits per second than its line's rate carries (the factory
+    115200 holds two MTx at 120 Hz, not four: 199 kbit/s). A pty passes bytes at any rate, so before
+    this check a simulated rig ran what the hardware could not; the simulated XM's line runs at
+    ``baud`` (tracker.simrig)."""
+    n, rate = d.expected_mtx, d.rate_hz
+    layout = XMLayout.uniform(n)  # what the driver asks of every MTx: calibrated acc, gyr, mag
+    if layout.size > XM_MAX_PAYLOAD:
+        raise ValueError(f"expected_mtx {n}: the MTData of {n} MTx is {layout.size} bytes, over the Xbus "
+                         f"Master's limit of {XM_MAX_PAYLOAD} (error 26): at most 7 MTx on one XM")
+    if d.transport.startswith("sim://"):
+        line: tuple[int, int] | None = (d.baud, SERIAL_STOP_BITS)
+    else:
+        try:
+            line = serial_line(with_default_baud(d.transport, d.baud))
+        except TransportError as exc:
+            raise ValueError(f"transport {d.transport!r}: {exc}") from None
+    if line is None:
+        return
+    baud, stop_bits = line
+    need = wire_bits_per_s(layout.size, rate, stop_bits)
+    if need > baud:
+        enough = xm_baud_needed(n, rate, stop_bits)
+        where = "transport" if "baud=" in d.transport else "baud"
+        raise ValueError(
+            f"{where} {baud}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({layout.size + 5}-byte "
+            f"frames, 8N{stop_bits}), more than {baud} baud carries; "
+            + (f"set the XM to {enough} or faster (MT Manager) and here" if enough else "lower rate_hz"))
+
+
 @dataclass(frozen=True, slots=True)
 class DevicesConfig:
     """The Xbus Master and its MTx: which DID is on the source and which segment each other one is on."""
@@ -305,7 +339,7 @@ class DevicesConfig:
 
     def __post_init__(self):
         _check_transport(self.transport)
-        if self.baud not in (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600):
+        if self.baud not in BAUD_CODES:
             raise ValueError(f"baud {self.baud} is not one the Xbus Master supports (9600..921600)")
         if not 0 < self.rate_hz <= 512:
             raise ValueError(f"rate_hz {self.rate_hz:g} must be in (0, 512]")
@@ -327,6 +361,7 @@ class DevicesConfig:
             raise ValueError(
                 f"expected_mtx {self.expected_mtx} is less than the source plus {len(self.segments)} segments"
             )
+        _check_xm_line(self)
 
 
 @dataclass(frozen=True, slots=True)

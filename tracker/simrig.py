@@ -193,6 +193,7 @@ class SimRig:
         self.xm = SimulatedXbusMaster(
             self.dids,
             self.source,
+            baudrate=cfg.devices.baud,  # its line's rate, as a real XM's (config checks the bus fits)
             on_tick=self.board.on_sync_tick,
             realtime=realtime,
             max_samples=limit,

@@ -192,6 +192,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     seconds after start-up: its CPU share and peak RSS, and the latency of every pose of the window."""
     import numpy as np
 
+    from firmware_protocol.xbus_messages import xm_baud_needed
     from tracker.config import DeviceId, load_config
     from tracker.simrig import SimRig
     from tracker.simulation.profiles import get_profile
@@ -204,6 +205,7 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     devices = dataclasses.replace(
         base.devices,
         expected_mtx=n_segments + 1,
+        baud=xm_baud_needed(n_segments + 1, base.devices.rate_hz),
         segments={
             DeviceId(d): n for d, n in zip(SEGMENT_DIDS[:n_segments], SEGMENT_NAMES[:n_segments], strict=True)
         },

@@ -524,6 +524,8 @@ def snippet(xm: XmReport | None, coil: CoilReport | None, cfg: Any = None) -> st
     """The ready-to-paste TOML: [devices] and [devices.segments] from the bus found, [coil]. With a
     configuration, its source DID and segment names are kept for the DIDs found; new ones get
     placeholders."""
+    from firmware_protocol.xbus_messages import xm_baud_needed
+
     tables = (["[devices]", "[devices.segments]"] if xm is not None and xm.ok else []) + (
         ["[coil]"] if coil is not None and coil.ok else [])
     rows: list[tuple[str, str]] = [
@@ -536,11 +538,19 @@ def snippet(xm: XmReport | None, coil: CoilReport | None, cfg: Any = None) -> st
         configured_source = str(cfg.devices.source_did) if cfg is not None else None
         source = configured_source if configured_source in dids else dids[0]
         rate = cfg.devices.rate_hz if cfg is not None else DEFAULT_RATE_HZ
+        baud = xm.baud or xm.line_baud or 115200
         rows += [
             ("[devices]", ""),
             (f"transport = {_toml_string(config_url(xm.url))}", f"XM {xm.master_did}"),
-            (f"baud = {xm.baud or xm.line_baud or 115200}",
-             "the XM's own setting" if xm.baud else "the line's (the XM did not say)"),
+            (f"baud = {baud}", "the XM's own setting" if xm.baud else "the line's (the XM did not say)"),
+        ]
+        needed = xm_baud_needed(len(dids), rate)
+        if needed is None or needed > baud:
+            # tracker config refuses the snippet as it is: say why and what to do, here
+            rows += [("", f"CHANGE: {len(dids)} MTx at {rate:g} Hz need "
+                          + (f"{needed} baud or more: set the XM's rate to it (MT Manager), then baud here"
+                             if needed else "more than 921600 baud: a lower rate_hz"))]
+        rows += [
             (f"expected_mtx = {len(dids)}", "MTx found on the bus, the source's included"),
             (f"rate_hz = {rate!r}", ""),
         ]
