@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -40,6 +39,7 @@ def _run(job):
 
 
 def main(args: argparse.Namespace) -> int:
+    from tracker.evaluation.report import worker_pool
     from tracker.pipeline import DEFAULT_METHOD, METHODS
 
     methods = [m.strip() for m in (args.method or DEFAULT_METHOD).split(",") if m.strip()]
@@ -67,7 +67,7 @@ def main(args: argparse.Namespace) -> int:
             for m in methods for seed in range(args.repetitions)]
     workers = max(1, min(args.jobs or os.cpu_count() or 1, len(jobs)))
     print(f"eval-long: {len(jobs)} runs of {args.minutes:g} min in {workers} processes ...", file=sys.stderr)
-    with ProcessPoolExecutor(workers) as ex:
+    with worker_pool(workers) as ex:
         runs = list(ex.map(_run, jobs))
     heads = [f"{r.method} s{r.seed}" for r in runs]
     width = max(14, *(len(h) for h in heads))

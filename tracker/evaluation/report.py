@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import platform
 import subprocess
@@ -122,6 +123,16 @@ def _plain_result(r) -> dict:
     return d
 
 
+def worker_pool(n_workers: int) -> ProcessPoolExecutor:
+    """Processes for the evaluation's runs, started by a fork server, not forked from this process:
+    a fork of a process with threads (zenoh's runtime, BLAS) may copy a lock one of them held and
+    deadlock the child (Python 3.12 warns; 3.14 makes the fork server Linux's default). The server
+    imports the simulation and the pipeline once, and each worker is forked from it."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["tracker.evaluation.table"])
+    return ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+
+
 def run_jobs(jobs: Sequence, worker: Callable[[Any], dict], n_jobs: int,
              progress: Progress | None = None) -> list[dict]:
     """Run ``worker(job)`` for every job, ``n_jobs`` processes at a time; results in the jobs' order."""
@@ -132,7 +143,7 @@ def run_jobs(jobs: Sequence, worker: Callable[[Any], dict], n_jobs: int,
             if progress:
                 progress.done(job.label, out[i])
         return out  # type: ignore[return-value]
-    with ProcessPoolExecutor(max_workers=min(n_jobs, len(jobs))) as pool:
+    with worker_pool(min(n_jobs, len(jobs))) as pool:
         futures = {pool.submit(worker, job): i for i, job in enumerate(jobs)}
         for fut in as_completed(futures):
             i = futures[fut]
