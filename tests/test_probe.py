@@ -42,10 +42,10 @@ SHORT = ["--timeout", "0.9"]  # three tries of 0.3 s, for the devices that do no
 class Rig:
     """A SimRig serving on an event loop in its own thread; ``call`` runs a coroutine there."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, baud: int = 460800) -> None:
         segments = "\n".join(f'"{d}" = "{n}"' for d, n in SEGMENTS.items())
         f = tmp_path / "rig.toml"
-        f.write_text(f'[devices]\nexpected_mtx = 4\nbaud = 460800\nsource_did = "{SOURCE}"\n'
+        f.write_text(f'[devices]\nexpected_mtx = 4\nbaud = {baud}\nsource_did = "{SOURCE}"\n'
                      f'[devices.segments]\n{segments}\n')
         # the built-in "walk" carries as many MTx as the configuration has segments (as faults_support)
         cfg = load_config(f)
@@ -150,7 +150,7 @@ def test_a_bus_the_xms_rate_cannot_carry_is_named_in_the_snippet(tmp_path: Path)
     mtx = [MtxInfo(k, f"0030010{k}", 36, 2, "calibrated", 0, "") for k in range(1, 5)]
     xm = XmReport(url="serial:///dev/ttyUSB0", ok=True, master_did="00200001", baud=115200, mtx=mtx)
     toml = snippet(xm, None)
-    assert "# CHANGE: 4 MTx at 120 Hz need 230400 baud or more: set the XM's rate to it" in toml, toml
+    assert "# CHANGE: 4 MTx at 120 Hz need 230400 baud or more: tracker probe --set-baud 230400" in toml, toml
     f = tmp_path / "pasted.toml"
     f.write_text(toml + '[coil]\ntransport = "usb://1209:c011"\n')
     with pytest.raises(ValueError, match="devices.baud: baud 115200: 4 MTx at 120 Hz send 199 kbit/s"):
@@ -159,6 +159,36 @@ def test_a_bus_the_xms_rate_cannot_carry_is_named_in_the_snippet(tmp_path: Path)
     assert load_config(f).devices.baud == 230400
     xm.mtx = mtx[:2]  # two fit the factory rate (104 kbit/s)
     assert "CHANGE" not in snippet(xm, None)
+
+
+def test_set_baud_switches_the_xm_and_probes_it_at_the_new_rate(tmp_path: Path, capsys):
+    """--set-baud: SetBaudrate + Reset, the line reopened at the new rate, the report and the snippet
+    of the XM there; the XM keeps the rate (the old URL then gets no answer)."""
+    r = Rig(tmp_path, baud=230400)
+    try:
+        old_url = r.rig.xm_url
+        assert old_url.endswith("?baud=230400")
+        rc, out, err = probe(capsys, "--xm", old_url, "--set-baud", "460800", "--json")
+        assert rc == 0, err
+        doc = json.loads(out)["xm"]
+        assert doc["baud"] == 460800 and doc["baud_changed_from"] == 230400 and doc["line_baud"] == 460800
+        assert doc["url"].endswith("?baud=460800") and len(doc["mtx"]) == 4
+        assert any("changed from 230400 to 460800" in n for n in doc["notes"])
+        assert r.rig.xm.baudrate == 460800 and r.rig.xm.state == "config"
+        assert 'transport = "' + doc["url"] + '"' in json.loads(out)["config_snippet"]
+        rc, out, err = probe(capsys, "--xm", old_url, "--timeout", "0.6")
+        assert rc == EX_UNAVAILABLE and "no reply to GoToConfig" in err, err
+        assert probe(capsys, "--xm", doc["url"])[0] == 0
+    finally:
+        r.close()
+
+
+def test_set_baud_usage_errors(capsys):
+    rc, out, err = probe(capsys, "--set-baud", "460800", "--coil", "serial:///dev/null")
+    assert rc == 2 and "--set-baud needs the XM" in err
+    with pytest.raises(SystemExit):
+        main(["probe", "--xm", "serial:///dev/null", "--set-baud", "460000"])
+    assert "'460000' is not a rate of the Xbus Master" in capsys.readouterr().err
 
 
 def test_json_round_trips(rig: Rig, capsys):

@@ -323,7 +323,8 @@ def _check_xm_line(d: DevicesConfig) -> None:
         raise ValueError(
             f"{where} {baud}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({layout.size + 5}-byte "
             f"frames, 8N{stop_bits}), more than {baud} baud carries; "
-            + (f"set the XM to {enough} or faster (MT Manager) and here" if enough else "lower rate_hz"))
+            + (f"set the XM to {enough} or faster (tracker probe --set-baud {enough}) and here" if enough
+               else "lower rate_hz"))
 
 
 @dataclass(frozen=True, slots=True)

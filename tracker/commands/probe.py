@@ -9,7 +9,10 @@ themselves, prints what they say and a ready-to-paste ``[devices]`` / ``[devices
 What it sends. The XM: GoToConfig, ReqDID, ReqProductCode, ReqFWRev, ReqBaudrate, BusPower
 (request), ReqBatteryLevel, SyncMode (request), InitBus, ReqConfiguration, and per MTx ReqProductCode
 and ReqFWRev; it never sends GoToMeasurement nor a Set*, so the XM is left in Config with its
-settings untouched (``tracker run`` sets the period and the output modes itself). The coil board:
+settings untouched (``tracker run`` sets the period and the output modes itself). Except when asked:
+``--set-baud N`` sends SetBaudrate and Reset (the XM keeps the rate), reopens the line at N and probes
+there, since more than two MTx at 120 Hz need more than the factory 115200 and MT Manager, which
+otherwise sets it, runs on Windows. The coil board:
 HELLO and GET_STATUS; STOP only when it finds the board armed or firing (coils off); never CONFIGURE
 or ARM. Each request gets ``--timeout`` seconds in all (three tries), opening a device too, so an
 absent device ends the probe, never hangs it. Optional details (product codes, firmware, battery
@@ -71,6 +74,7 @@ class XmReport:
     firmware: str | None = None
     baud: int | None = None  # the XM's own setting (ReqBaudrate)
     line_baud: int | None = None  # the rate the host opened the line at (the URL's ?baud=)
+    baud_changed_from: int | None = None  # --set-baud: the XM's rate before
     bus_power: bool | None = None
     battery_level: int | None = None  # raw; the XM's scale is undocumented
     sync_mode: int | None = None
@@ -133,6 +137,19 @@ def _positive(text: str) -> float:
     return value
 
 
+def _xm_baud(text: str) -> int:
+    from firmware_protocol.xbus_messages import BAUD_CODES
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value not in BAUD_CODES:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a rate of the Xbus Master "
+                                         f"({', '.join(str(b) for b in sorted(BAUD_CODES))})")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--xm", metavar="URL",
                         help="the Xbus Master: serial:///dev/ttyUSB0?baud=460800, "
@@ -142,6 +159,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE",
                         help="probe that file's transports (--xm/--coil override them) and compare the bus "
                              "with its [devices]: exit 1 when they differ")
+    parser.add_argument("--set-baud", type=_xm_baud, metavar="BAUD",
+                        help="switch the XM to BAUD first (SetBaudrate + Reset; it keeps it) and probe at "
+                             "that rate: 230400 for up to 4 MTx at 120 Hz, 460800 for up to 7; over a "
+                             "line the host sets (serial://, pty://, a device path)")
     parser.add_argument("--json", action="store_true", help="one JSON document of everything found")
     parser.add_argument("--timeout", type=_positive, default=DEFAULT_TIMEOUT_S, metavar="S",
                         help=f"give a device S seconds to answer each request, in {TRIES} tries, and to "
@@ -218,8 +239,10 @@ def _xm_hint(step: str, line_baud: int | None) -> str:
     return f"is the XM switched on, the baud rate right{at}?"
 
 
-async def probe_xm(url: str, timeout_s: float) -> XmReport:
-    """Identify the XM and its bus, leaving it in Config; ProbeFailed names the URL and the step."""
+async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> XmReport:
+    """Identify the XM and its bus, leaving it in Config; ProbeFailed names the URL and the step.
+    With ``set_baud``, the XM is switched to that rate first and the report is of the line reopened
+    at it (its ``url`` the new one)."""
     from drivers.tap import Tap
     from drivers.transport import TransportError, open_transport
     from drivers.xbus_master import XbusDeviceError, XbusError, XbusMaster, XbusTimeout
@@ -309,6 +332,22 @@ async def probe_xm(url: str, timeout_s: float) -> XmReport:
         report.firmware = _version(fw) if fw else None
         code = await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True)
         report.baud = parsed(lambda d: code_to_baud(d[0]) if len(d) == 1 else None, code)
+        if set_baud is not None and set_baud != (report.baud or report.line_baud):
+            before = report.baud or report.line_baud
+            try:
+                await xm.change_baudrate(set_baud)
+            except XbusTimeout:
+                raise ProbeFailed(f"{url}: no reply at {set_baud} baud after SetBaudrate and Reset: the XM "
+                                  f"may be at {set_baud} now (probe it with ?baud={set_baud}) or still at "
+                                  f"{before}") from None
+            except XbusError as exc:  # a link whose rate the host cannot set: nothing was sent
+                raise ProbeFailed(f"{url}: --set-baud: {exc}") from None
+            url = report.url = xm.transport.url
+            report.line_baud, report.baud_changed_from = set_baud, before
+            code = await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True)
+            report.baud = parsed(lambda d: code_to_baud(d[0]) if len(d) == 1 else None, code)
+            report.notes.append(f"the XM's rate was changed from {before} to {set_baud} baud (--set-baud; "
+                                f"it keeps it): open it at {set_baud} from now on")
         power = parsed(parse_u16, await ask(xm, "ReqBusPower", FF, MID.BUS_POWER, optional=True))
         report.bus_power = None if power is None else bool(power)
         level = await ask(xm, "ReqBatteryLevel", FF, MID.REQ_BATTERY_LEVEL, optional=True)
@@ -548,7 +587,7 @@ def snippet(xm: XmReport | None, coil: CoilReport | None, cfg: Any = None) -> st
         if needed is None or needed > baud:
             # tracker config refuses the snippet as it is: say why and what to do, here
             rows += [("", f"CHANGE: {len(dids)} MTx at {rate:g} Hz need "
-                          + (f"{needed} baud or more: set the XM's rate to it (MT Manager), then baud here"
+                          + (f"{needed} baud or more: tracker probe --set-baud {needed}, then baud here"
                              if needed else "more than 921600 baud: a lower rate_hz"))]
         rows += [
             (f"expected_mtx = {len(dids)}", "MTx found on the bus, the source's included"),
@@ -672,14 +711,15 @@ def human(xm: XmReport | None, coil: CoilReport | None, comparison: Comparison |
 
 
 # ----------------------------------------------------------------------------------------------- main
-async def _probe_all(xm_url: str | None, coil_url: str | None, timeout_s: float) -> tuple:
-    async def one(probe, url: str, report_cls):
+async def _probe_all(xm_url: str | None, coil_url: str | None, timeout_s: float,
+                     set_baud: int | None = None) -> tuple:
+    async def one(probe, url: str, report_cls, *extra):
         try:
-            return await probe(url, timeout_s)
+            return await probe(url, timeout_s, *extra)
         except ProbeFailed as exc:
             return report_cls(url=url, ok=False, error=str(exc))
 
-    xm = one(probe_xm, xm_url, XmReport) if xm_url else None
+    xm = one(probe_xm, xm_url, XmReport, set_baud) if xm_url else None
     coil = one(probe_coil, coil_url, CoilReport) if coil_url else None
     results = await asyncio.gather(*(c for c in (xm, coil) if c is not None))
     it = iter(results)
@@ -712,7 +752,10 @@ def main(args: argparse.Namespace) -> int:
                   f"probing needs a real device or a pty (give {what} serial:///dev/ttyUSB0, "
                   "usb://1209:c011, pty:///dev/pts/N ...)", file=sys.stderr)
             return EX_USAGE
-    xm, coil = asyncio.run(_probe_all(xm_url, coil_url, args.timeout))
+    if args.set_baud is not None and not xm_url:
+        print(f"{prog}: --set-baud needs the XM: give --xm URL or --config FILE", file=sys.stderr)
+        return EX_USAGE
+    xm, coil = asyncio.run(_probe_all(xm_url, coil_url, args.timeout, args.set_baud))
     comparison = compare(cfg, args.config, xm.dids) if cfg is not None and xm is not None and xm.ok else None
     toml = snippet(xm, coil, cfg)
     failed = [r for r in (xm, coil) if r is not None and not r.ok]
