@@ -86,18 +86,24 @@ class RecordingWriter:
             )
         self.path = Path(path)
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
-        self._writer.start(profile="", library=library)
         self._channels: dict[str, tuple[int, str]] = {}
         self._flush_interval_ns = int(flush_interval_ns)
         self._chunk_t0: int | None = None
         self._closed = False
-        meta = {"format_version": FORMAT_VERSION}
-        meta.update(
-            {str(k): v if isinstance(v, str) else dumps(v).decode() for k, v in (metadata or {}).items()}
-        )
-        self._writer.add_metadata(METADATA_NAME, meta)
-        self._writer.flush()
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+            self._writer.start(profile="", library=library)
+            meta = {"format_version": FORMAT_VERSION}
+            meta.update(
+                {str(k): v if isinstance(v, str) else dumps(v).decode() for k, v in (metadata or {}).items()}
+            )
+            self._writer.add_metadata(METADATA_NAME, meta)
+            self._writer.flush()
+        except BaseException:
+            # a full disk already at the header: the file is closed here, not by the collector later
+            # (whose flush of the buffered header failed again, "Exception ignored", on Python 3.13)
+            self.abort()
+            raise
 
     # -- channels and records -------------------------------------------------------------------
     def channel(self, name: str, encoding: str, metadata: Mapping[str, str] | None = None) -> int:

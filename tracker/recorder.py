@@ -205,6 +205,7 @@ class LiveRecorder:
         meta["part"] = self.part
         if self.paths:
             meta["previous"] = self.paths[-1].name
+        w = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             w = self._factory(path, meta)
@@ -218,6 +219,8 @@ class LiveRecorder:
                 w.add_metadata(name, values)
             w.flush()
         except OSError as exc:
+            if w is not None:
+                w.abort()  # closed now, its buffered bytes dropped (not flushed onto the full disk at exit)
             self.paths.append(path)
             self._fail(exc)
             return
