@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.integrate import trapezoid
 from scipy.spatial.transform import Rotation
 
 from drivers.samples import PulseSchedule, ScheduleArmed
@@ -252,7 +253,7 @@ def test_the_boards_mean_current_becomes_the_plateau_current_the_field_is_scaled
     # the mean of I (1 - e^(-s/r)) over the on-time, by quadrature, against the closed form
     for duration_s, tau_s in ((0.060, 0.5e-3), (0.020, 0.5e-3), (0.010, 2e-3)):
         s = np.linspace(0.0, duration_s, 200001)
-        mean = np.trapezoid(1.0 - np.exp(-s / tau_s), s) / duration_s
+        mean = trapezoid(1.0 - np.exp(-s / tau_s), s) / duration_s  # scipy's: numpy 1.26 has no np.trapezoid
         assert plateau_current_a(1.5 * mean, duration_s, tau_s) == pytest.approx(1.5, rel=1e-6)
     assert plateau_current_a(0.0, 0.06, 0.5e-3) == 0.0  # no current (open coil) stays none
     assert plateau_current_a(1.2, 0.06, 0.0) == 1.2  # an ideal coil: the mean is the plateau
