@@ -446,7 +446,6 @@ def serial_line(url: str) -> tuple[int, int] | None:
     return opts.get("baud", SERIAL_BAUD), opts.get("stopbits", SERIAL_STOP_BITS)
 
 
-
 def with_baud(url: str, baud: int) -> str:
     """``url`` to reopen at ``baud`` (after the device was told to change its rate). A bare device path
     becomes ``pty://path?baud=``. TransportError, naming the transport, for one whose line speed the

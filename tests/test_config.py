@@ -153,7 +153,8 @@ USB_COIL = '[coil]\ntransport = "usb://1209:c011"\n'
          "more than 115200 baud carries; set the XM to 230400 or faster"),
         ('[devices]\ntransport = "serial:///dev/ttyUSB0?baud=115200&stopbits=1"\nbaud = 921600\n'
          'expected_mtx = 4\n' + THREE_SEGMENTS + USB_COIL,
-         "config.toml: devices.transport: transport 115200: 4 MTx at 120 Hz send 181 kbit/s"),
+         "config.toml: devices.transport: transport 'serial:///dev/ttyUSB0?baud=115200&stopbits=1' at 115200 "
+         "baud: 4 MTx at 120 Hz send 181 kbit/s"),
         ("[devices]\nexpected_mtx = 4\n" + THREE_SEGMENTS, "config.toml: devices.baud: baud 115200: 4 MTx"),
         ("[devices]\nexpected_mtx = 8\nbaud = 921600\n",
          "config.toml: devices.expected_mtx: expected_mtx 8: the MTData of 8 MTx is 290 bytes, over the Xbus "

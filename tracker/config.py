@@ -319,9 +319,10 @@ def _check_xm_line(d: DevicesConfig) -> None:
     need = wire_bits_per_s(layout.size, rate, stop_bits)
     if need > baud:
         enough = xm_baud_needed(n, rate, stop_bits)
-        where = "transport" if "baud=" in d.transport else "baud"
+        # the key that sets the rate first, so the error names it: the URL's ?baud= wins over baud
+        where = f"transport {d.transport!r} at {baud} baud" if "baud=" in d.transport else f"baud {baud}"
         raise ValueError(
-            f"{where} {baud}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({layout.size + 5}-byte "
+            f"{where}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({layout.size + 5}-byte "
             f"frames, 8N{stop_bits}), more than {baud} baud carries; "
             + (f"set the XM to {enough} or faster (tracker probe --set-baud {enough}) and here" if enough
                else "lower rate_hz"))
