@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import enum
 import math
 import subprocess
@@ -14,7 +15,7 @@ from typing import Literal
 import pytest
 
 from tracker import config as C
-from tracker.config import ConfigError, from_table, load_config, loads
+from tracker.config import ConfigError, from_table, load_config, loads, xm_line
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -306,6 +307,19 @@ def test_check_refuses_what_tracker_run_refuses(tmp_path, capsys):
         bad.write_text(text)
         assert config_main(argparse.Namespace(check=bad, dump=False)) == 78
         assert message in capsys.readouterr().err
+
+
+def test_check_says_how_full_the_xms_line_is(capsys):
+    """4 MTx at 120 Hz on the hardware example's 460800 baud: 199,320 bit/s, 43 %; the embedded
+    default's 2 MTx on the factory 115200: 91 %; a link whose rate the URL does not set: nothing."""
+    from tracker.commands.config import main as config_main
+
+    example = REPO / "config" / "hardware-example.toml"
+    assert config_main(argparse.Namespace(check=str(example), dump=False)) == 0
+    assert "real devices; the XM's line 43 % of 460800 baud)" in capsys.readouterr().out
+    assert config_main(argparse.Namespace(check=None, dump=False)) == 0
+    assert "simulated devices; the XM's line 91 % of 115200 baud)" in capsys.readouterr().out
+    assert xm_line(dataclasses.replace(load_config(example).devices, transport="tcp://10.0.0.2:4001")) is None
 
 
 def test_inf_is_taken_where_the_options_own_default_is_inf():

@@ -295,17 +295,10 @@ def _check_transport(url: str) -> None:
         )
 
 
-def _check_xm_line(d: DevicesConfig) -> None:
-    """Refuse a bus the Xbus Master cannot send: its MTData of ``expected_mtx`` calibrated blocks over
-    the payload limit (error 26), or more bits per second than its line's rate carries (the factory
-    115200 holds two MTx at 120 Hz, not four: 199 kbit/s). A pty passes bytes at any rate, so before
-    this check a simulated rig ran what the hardware could not; the simulated XM's line runs at
-    ``baud`` (tracker.simrig)."""
-    n, rate = d.expected_mtx, d.rate_hz
-    layout = XMLayout.uniform(n)  # what the driver asks of every MTx: calibrated acc, gyr, mag
-    if layout.size > XM_MAX_PAYLOAD:
-        raise ValueError(f"expected_mtx {n}: the MTData of {n} MTx is {layout.size} bytes, over the Xbus "
-                         f"Master's limit of {XM_MAX_PAYLOAD} (error 26): at most 7 MTx on one XM")
+def xm_line(d: DevicesConfig) -> tuple[float, int, int] | None:
+    """(bit/s the bus of ``d`` sends, the line's baud, its stop bits) of the Xbus Master's serial
+    line, or None where the URL sets no UART rate (pty://, tcp://, rfcomm://, a Bluetooth tty). The
+    simulated XM's line runs at ``baud`` (tracker.simrig). ValueError for a malformed URL option."""
     if d.transport.startswith("sim://"):
         line: tuple[int, int] | None = (d.baud, SERIAL_STOP_BITS)
     else:
@@ -314,15 +307,31 @@ def _check_xm_line(d: DevicesConfig) -> None:
         except TransportError as exc:
             raise ValueError(f"transport {d.transport!r}: {exc}") from None
     if line is None:
-        return
+        return None
     baud, stop_bits = line
-    need = wire_bits_per_s(layout.size, rate, stop_bits)
+    return wire_bits_per_s(XMLayout.uniform(d.expected_mtx).size, d.rate_hz, stop_bits), baud, stop_bits
+
+
+def _check_xm_line(d: DevicesConfig) -> None:
+    """Refuse a bus the Xbus Master cannot send: its MTData of ``expected_mtx`` calibrated blocks over
+    the payload limit (error 26), or more bits per second than its line's rate carries (the factory
+    115200 holds two MTx at 120 Hz, not four: 199 kbit/s). A pty passes bytes at any rate, so before
+    this check a simulated rig ran what the hardware could not."""
+    n, rate = d.expected_mtx, d.rate_hz
+    size = XMLayout.uniform(n).size  # what the driver asks of every MTx: calibrated acc, gyr, mag
+    if size > XM_MAX_PAYLOAD:
+        raise ValueError(f"expected_mtx {n}: the MTData of {n} MTx is {size} bytes, over the Xbus "
+                         f"Master's limit of {XM_MAX_PAYLOAD} (error 26): at most 7 MTx on one XM")
+    line = xm_line(d)
+    if line is None:
+        return
+    need, baud, stop_bits = line
     if need > baud:
         enough = xm_baud_needed(n, rate, stop_bits)
         # the key that sets the rate first, so the error names it: the URL's ?baud= wins over baud
         where = f"transport {d.transport!r} at {baud} baud" if "baud=" in d.transport else f"baud {baud}"
         raise ValueError(
-            f"{where}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({layout.size + 5}-byte "
+            f"{where}: {n} MTx at {rate:g} Hz send {need / 1000:.0f} kbit/s ({size + 5}-byte "
             f"frames, 8N{stop_bits}), more than {baud} baud carries; "
             + (f"set the XM to {enough} or faster (tracker probe --set-baud {enough}) and here" if enough
                else "lower rate_hz"))

@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from tracker.config import ConfigError, dumps, load_config
+    from tracker.config import ConfigError, dumps, load_config, xm_line
     from tracker.simrig import check_simulation
 
     try:
@@ -29,8 +29,10 @@ def main(args: argparse.Namespace) -> int:
     if args.dump:
         sys.stdout.write(dumps(cfg))
     else:
+        line = xm_line(cfg.devices)
+        load = f"; the XM's line {100 * line[0] / line[1]:.0f} % of {line[1]} baud" if line else ""
         print(
             f"{cfg.source}: OK ({len(cfg.segment_names)} segments: {', '.join(cfg.segment_names)}; "
-            f"{'simulated' if cfg.simulated else 'real'} devices)"
+            f"{'simulated' if cfg.simulated else 'real'} devices{load})"
         )
     return 0
