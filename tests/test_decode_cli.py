@@ -233,7 +233,8 @@ def test_bench_daemon_run_times_every_pose_of_every_segment_from_the_pty_to_a_su
     # warm-up, but on a loaded machine the daemon starts late (135 poses once, the suite beside
     # another evaluation), and this is a test of the timing, not of the speed
     assert r["poses"] > 2 * 30
-    for key in ("p50", "p99", "max", "p50_first_segment", "p50_last_segment", "read_p50"):
+    for key in ("p50", "p99", "max", "p50_first_segment", "p50_last_segment", "p99_first_segment",
+                "p99_last_segment", "read_p50"):
         assert math.isfinite(r[key]) and r[key] > 0, key
     assert r["p50_first_segment"] != r["p50_last_segment"]  # two segments, timed apart
     assert 0 < r["cpu_percent"] and r["rss_mb"] > 10

@@ -302,6 +302,9 @@ def measure(n_segments: int = N_SEGMENTS, stream_s: float = 32.0, warmup_s: floa
     return {
         "p50_first_segment": float(np.percentile(by_segment[order[0]], 50)),
         "p50_last_segment": float(np.percentile(by_segment[order[-1]], 50)),
+        # where the tail is: the last segment's waits on the others' work, the first's only on the read
+        "p99_first_segment": float(np.percentile(by_segment[order[0]], 99)),
+        "p99_last_segment": float(np.percentile(by_segment[order[-1]], 99)),
         "poses": int(lat.size),
         "cpu_percent": 100 * r["cpu"],
         "rss_mb": r["rss"],
@@ -345,6 +348,8 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         "poses_measured_2mtx": min(r["poses"] for r in runs2),
         "latency_p50_first_segment_ms": med(runs7, "p50_first_segment"),
         "latency_p50_last_segment_ms": med(runs7, "p50_last_segment"),
+        "latency_p99_first_segment_ms": med(runs7, "p99_first_segment"),
+        "latency_p99_last_segment_ms": med(runs7, "p99_last_segment"),
         "pty_to_daemon_read_p50_ms": med(runs7, "read_p50"),
         "pty_to_daemon_read_p99_ms": med(runs7, "read_p99"),
         "sample_period_ms": round(1000 / 120.0, 3),
