@@ -259,20 +259,11 @@ class FrameDecoder:
     def frames_in(self, data: bytes | bytearray | memoryview) -> Iterator[Frame]:
         """Like :meth:`feed`, one frame at a time: the decoding of the next frame waits until the
         consumer asks for it, so state the consumer changes on a frame (the layout ``accept`` checks,
-        learnt from a Configuration) already holds for the frames after it in the same chunk."""
+        learnt from a Configuration) already holds for the frames after it in the same chunk. The
+        bytes are taken at the call, whether or not the frames are then asked for."""
         self.bytes_in += len(data)
-        buf = self._buf
-        buf += data
-        pos = 0
-        try:
-            while True:
-                frame, pos = self._next(buf, pos, final=False)
-                if frame is None:
-                    return
-                yield frame
-        finally:
-            if pos:
-                del buf[:pos]
+        self._buf += data
+        return self._frames(final=False)
 
     def flush(self) -> list[Frame]:
         """End of stream: the held-back bytes will never be completed. Resynchronise inside them (a real
@@ -282,15 +273,21 @@ class FrameDecoder:
 
     def flushed_frames(self) -> Iterator[Frame]:
         """:meth:`flush` one frame at a time, as :meth:`frames_in` is to :meth:`feed`."""
+        return self._frames(final=True)
+
+    def _frames(self, final: bool) -> Iterator[Frame]:
+        """The buffer's frames, one per step; the bytes decided so far leave the buffer when the
+        consumer stops (``final``: all of them, decided at the end)."""
+        buf = self._buf
         pos = 0
         try:
             while True:
-                frame, pos = self._next(self._buf, pos, final=True)
+                frame, pos = self._next(buf, pos, final)
                 if frame is None:
                     return
                 yield frame
         finally:
-            del self._buf[:pos]
+            del buf[:pos]
 
     def _classify(self, buf: bytearray, pos: int, n: int) -> tuple[int, int, int]:
         """What the bytes from the preamble at ``pos`` are: (kind, header length, one past CS)."""
