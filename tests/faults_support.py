@@ -52,6 +52,18 @@ class Timed:
         return [p for p in self.poses if p.segment == name]
 
 
+def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str,
+               detail: Callable[[], str] | None = None) -> None:
+    """:func:`wait_for` for a test without an event loop (zenoh's callbacks fill what it waits on):
+    poll every 10 ms; AssertionError on timeout, with ``detail()`` appended (a daemon's stderr)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}"
+                                 + (f"; {detail()}" if detail is not None else ""))
+        time.sleep(0.01)
+
+
 async def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
     """Poll ``predicate`` every 10 ms; the monotonic time it became true. AssertionError on timeout."""
     deadline = time.monotonic() + timeout_s

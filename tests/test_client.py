@@ -13,12 +13,12 @@ import re
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from faults_support import wait_until
 
 from tracker.bench.daemon import free_port
 from tracker.client import (
@@ -48,12 +48,7 @@ def _json(i: int) -> bytes:
 
 
 def _wait(pred, timeout_s: float = 30.0, what: str = "condition") -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
+    wait_until(pred, timeout_s, what)
 
 
 @pytest.fixture

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from faults_support import wait_until
 
 from tracker.bench.daemon import free_port
 from tracker.client import PoseClient, Reading, ReadingQueue
@@ -30,12 +31,7 @@ SEGMENT_KEY = "wearable/demo/upper_arm/pose"
 
 
 def _wait(pred, timeout_s: float = 60.0, what: str = "condition", daemon: Daemon | None = None) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}" + (f"; daemon: {daemon.tail()}" if daemon else ""))
+    wait_until(pred, timeout_s, what, (lambda: f"daemon: {daemon.tail()}") if daemon else None)
 
 
 class Daemon:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from faults_support import wait_until
 
 from tracker.client import PoseClient, parse_pose_key
 from tracker.config import ZenohConfig, config_to_dict, load_config
@@ -54,12 +55,7 @@ def _pose(segment: str, i: int, rate_hz: float = 120.0) -> Pose:
 
 
 def _wait(pred, timeout_s=15.0, what="condition"):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
+    wait_until(pred, timeout_s, what)
 
 
 def test_subscriber_in_another_process_receives_every_pose_of_a_burst():
