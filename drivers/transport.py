@@ -230,6 +230,11 @@ def registered_schemes() -> tuple[str, ...]:
     return tuple(sorted(_SCHEMES))
 
 
+def _scheme(url: str) -> str | None:
+    """The URL's scheme, lower case (``serial`` of ``SERIAL:///dev/ttyUSB0``); None for a bare path."""
+    return url.split("://", 1)[0].lower() if "://" in url else None
+
+
 def _query(url: str, parts: SplitResult, allowed: dict[str, type]) -> dict:
     out = {}
     for key, values in parse_qs(parts.query, keep_blank_values=True, strict_parsing=False).items():
@@ -418,7 +423,7 @@ async def open_transport(url: str) -> Transport:
         if url.startswith("/") or url.startswith("."):
             return _open_tty_path(url, url)
         raise TransportError(f"{url}: not a URL (scheme://...) nor a device path")
-    scheme = url.split("://", 1)[0].lower()
+    scheme = _scheme(url)
     opener = _SCHEMES.get(scheme)
     if opener is None:
         raise TransportError(f"{url}: unknown scheme {scheme!r} (known: {', '.join(registered_schemes())})")
@@ -437,7 +442,7 @@ def serial_line(url: str) -> tuple[int, int] | None:
     a link whose rate the URL does not set (pty://, tcp://, rfcomm://, sim://) and for a Bluetooth
     RFCOMM tty (``/dev/rfcomm*``: its line speed is a setting the kernel ignores, the radio sets the
     rate). TransportError for a malformed ``?baud=`` or ``?stopbits=``."""
-    if "://" not in url or url.split("://", 1)[0].lower() != "serial":
+    if _scheme(url) != "serial":
         return None
     parts = urlsplit(url)
     if os.path.basename(_path(url, parts)).startswith("rfcomm"):
@@ -457,7 +462,7 @@ def with_baud(url: str, baud: int) -> str:
         if not (url.startswith("/") or url.startswith(".")):
             raise TransportError(f"{url}: not a URL (scheme://...) nor a device path")
         url = f"pty://{os.path.abspath(url)}"
-    scheme = url.split("://", 1)[0].lower()
+    scheme = _scheme(url)
     if scheme not in LINE_SPEED_SCHEMES:
         raise TransportError(
             f"{url}: a {scheme}:// link has no line speed the host can set, so the device cannot be "
@@ -473,7 +478,7 @@ def with_default_baud(url: str, baud: int) -> str:
     tty://) and names no rate itself; any other URL as it is. How the configuration's devices.baud
     reaches the XM's line (the URL's own ``?baud=`` wins): it was validated and then ignored, the line
     opened at 115200 whatever it said."""
-    if "://" not in url or url.split("://", 1)[0].lower() not in LINE_SPEED_SCHEMES:
+    if _scheme(url) not in LINE_SPEED_SCHEMES:
         return url
     if "baud" in parse_qs(urlsplit(url).query):
         return url
