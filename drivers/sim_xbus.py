@@ -82,11 +82,15 @@ class SimFaults:
     corrupt: set[int] = field(default_factory=set)
     corrupt_every: int = 0
     drop: set[int] = field(default_factory=set)
+    # instants the XM itself misses (a timer overflow): what follows is its error mode's (0 the
+    # counter skips nothing, 1 it jumps, 2 also an Error 30, 3 an Error 30 and back to Config)
+    missed: set[int] = field(default_factory=set)
     duplicate: set[int] = field(default_factory=set)
     stall: dict[int, float] = field(default_factory=dict)  # before sample n: send nothing for T s
     disconnect: dict[int, float | None] = field(default_factory=dict)  # before n: close; back after T s
     drop_device: dict[int, int] = field(default_factory=dict)  # at sample n the MTx at BID b leaves
     silent_mids: set[int] = field(default_factory=set)  # messages the XM ignores (a mute device)
+    refused_mids: set[int] = field(default_factory=set)  # answered Error 4 (firmware without them)
     # from sample n on, a stray frame (an unasked BatteryLevel) instead of each MTData: the line stays
     # busy with frames, but no sample comes
     stray_instead_from: int | None = None
@@ -114,6 +118,7 @@ class SimStats:
     samples_produced: int = 0  # instants (k), including dropped ones
     mtdata_sent: int = 0
     dropped: int = 0
+    missed: int = 0  # instants the XM missed (SimFaults.missed)
     corrupted: int = 0
     duplicated: int = 0
     garbage_bytes: int = 0
@@ -399,6 +404,8 @@ class SimulatedXbusMaster:
             return
         if f.mid in self.faults.silent_mids or self.state == _OFF:
             return
+        if f.mid in self.faults.refused_mids:
+            return self._error(f.bid if 1 <= f.bid <= len(self.bus) else BID_MASTER, 4)
         if f.bid == BID_MASTER:
             self._handle_master(f.mid, f.data)
         elif 1 <= f.bid <= len(self.bus):
@@ -644,6 +651,7 @@ class SimulatedXbusMaster:
         f = self.faults
         t0 = time.monotonic()
         k = 0
+        uncounted = 0  # missed instants the counter skipped (error mode 0)
         assert self._drained is not None
         while self.state == _MEASUREMENT and (limit is None or k < limit):
             n = self.counter0 + k
@@ -679,6 +687,17 @@ class SimulatedXbusMaster:
                 self.on_tick(n)
             k += 1
             self.stats.samples_produced += 1
+            if n in f.missed:
+                self.stats.missed += 1
+                if self.error_mode == 0:
+                    uncounted += 1  # the counter does not count the instant: the gap is hidden
+                elif self.error_mode >= 2:
+                    self._error(BID_MASTER, 30)
+                    if self.error_mode == 3:
+                        self.state = _CONFIG
+                        self._stop_stream(from_stream=True)
+                        return
+                continue
             if n in f.drop:
                 self.stats.dropped += 1
                 continue
@@ -686,7 +705,8 @@ class SimulatedXbusMaster:
                 self._emit(encode_frame(BID_MASTER, MID.BATTERY_LEVEL, bytes((self.battery_level,))))
                 self.stats.strays += 1
                 continue
-            frame = bytearray(encode_frame(BID_MASTER, MID.MTDATA, layout.build(n, self._values(n))))
+            frame = bytearray(encode_frame(BID_MASTER, MID.MTDATA,
+                                           layout.build(n - uncounted, self._values(n))))
             if n in f.corrupt or (f.corrupt_every and k % f.corrupt_every == 0):
                 frame[-1] ^= 0x5A
                 self.stats.corrupted += 1

@@ -2,8 +2,15 @@
 
 Start-up follows reference/xbus.md, the sequence that works on real hardware:
 GoToConfig (scanning the stream past MTData for the ack, with retries and a random back-off),
-InitBus, ReqConfiguration, SetPeriod, per MTx SetOutputMode + SetOutputSettings (timestamp bits
-cleared: the XM adds one shared counter), ReqConfiguration again, GoToMeasurement.
+InitBus, ReqConfiguration, SetPeriod, SetErrorMode 1 of the XM, per MTx SetOutputMode +
+SetOutputSettings (timestamp bits cleared: the XM adds one shared counter), ReqConfiguration again,
+GoToMeasurement.
+
+Error mode 1 (missed sampling instants counted in the sample counter, no Error sent): the XM keeps
+the mode another tool set, and in mode 2 it sends an Error for every missed instant, in mode 3 it
+also stops measuring, so one timer overflow would end the stream; in mode 0 the counter hides the
+loss and every later sample is stamped early. An XM that refuses the mode (Error 4) is used as it is;
+a timer-overflow Error while measuring (codes 27, 28, 30) is then counted and the stream goes on.
 
 Sample indices: the first sample's 16-bit counter starts the index; every later sample advances it by
 the counter difference modulo 65536, so the index runs on past 65535. A difference d > 1 means d - 1
@@ -57,6 +64,11 @@ class XbusDeviceError(XbusError):
         super().__init__(f"{step}: device error {code}: {self.meaning}{where}")
 
 
+# Error codes the XM sends while measuring when it missed a sampling instant (error mode 2 or 3)
+TIMER_OVERFLOW_CODES = frozenset({27, 28, 30})
+ERROR_MODE_COUNT = 1  # missed instants counted in the sample counter, no Error frame
+
+
 class XbusTimeout(XbusError, TimeoutError):
     """The device did not answer (or stopped streaming)."""
 
@@ -72,6 +84,7 @@ class BusInfo:
     configuration: Configuration  # the final one, read back after setting everything
     rate_hz: float
     layout: XMLayout
+    error_mode: int | None = ERROR_MODE_COUNT  # None: the XM refused SetErrorMode (mode unknown)
 
 
 @dataclass(slots=True)
@@ -84,6 +97,7 @@ class XbusCounters:
     frames_rejected: int = 0  # checksum-valid but implausible (an MTData of another length): searched again
     false_headers: int = 0  # headers given up on while waiting for a reply: a complete frame came after them
     device_errors: int = 0
+    missed_instants: int = 0  # timer-overflow Errors while measuring (an XM not in error mode 1)
     other_frames: int = 0  # frames no step was waiting for (MTData while configuring, stray acks)
 
 
@@ -250,6 +264,7 @@ class XbusMaster:
             raise XbusError("InitBus: no MTx found on the bus (are they plugged in and is bus power on?)")
         await self._configuration("ReqConfiguration")
         await self._request("SetPeriod", BID_MASTER, MID.PERIOD, u16(self.period))
+        error_mode = await self._set_error_mode()
         for k in range(1, len(dids) + 1):
             await self._request(f"SetOutputMode (BID {k})", k, MID.OUTPUT_MODE, u16(self.output_mode))
             await self._request(f"SetOutputSettings (BID {k})", k, MID.OUTPUT_SETTINGS,
@@ -267,9 +282,19 @@ class XbusMaster:
         # is decoded (``accept``) by this layout, not refused by the previous run's
         self._assembler = SampleAssembler(layout, tuple(dids), self.rate_hz, self._sample_counters)
         await self._request("GoToMeasurement", BID_MASTER, MID.GOTO_MEASUREMENT)
-        self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout)
+        self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout, error_mode)
         self.state = _MEASUREMENT
         return self.info
+
+    async def _set_error_mode(self) -> int | None:
+        """SetErrorMode 1 of the XM (the module docstring says why); None if it refuses (Error 4)."""
+        try:
+            await self._request("SetErrorMode (XM)", BID_MASTER, MID.XM_ERROR_MODE, u16(ERROR_MODE_COUNT))
+        except XbusDeviceError as e:
+            if e.code != 4:
+                raise
+            return None
+        return ERROR_MODE_COUNT
 
     async def request(self, step: str, bid: int, mid: int, data: bytes = b"", *,
                       timeout_s: float | None = None, attempts: int | None = None) -> Frame:
@@ -353,6 +378,12 @@ class XbusMaster:
             elif frame.mid == MID.ERROR:
                 self._counters.device_errors += 1
                 code, bid = _error_of(frame)
+                if code in TIMER_OVERFLOW_CODES:
+                    # an instant missed (error mode 2; in mode 3 the XM stops too, and the data
+                    # timeout then says so): the counter's jump shows the gap in the next sample
+                    self._counters.missed_instants += 1
+                    others += 1
+                    continue
                 raise XbusDeviceError(code, bid, "measurement")
             elif frame.mid == MID.WAKEUP:
                 self.state = _CONFIG

@@ -116,6 +116,7 @@ def test_report_and_snippet_name_the_rigs_devices_and_the_snippet_loads(rig: Rig
         assert f"    {bid:<4} {did}  MTx-49A53G25" in out  # bus order, with the product code
     assert "Config mode: measurement NOT started" in out
     assert "IDLE (left as found: not armed, coils off)" in out
+    assert "error mode     1 (missed instants counted; tracker run sets 1)" in out
 
     toml = snippet_of(out)
     doc = tomllib.loads(toml)
@@ -320,6 +321,15 @@ def test_a_measuring_xm_is_left_in_config_and_an_armed_board_stopped(rig: Rig, c
     assert rc == 0, err
     assert "the XM was measuring when probed" in out and "found ARMED: sent STOP, now READY" in out
     assert rig.rig.xm.state == "config" and rig.rig.board.state == P.BoardState.READY
+
+
+
+def test_an_error_mode_another_tool_left_is_shown_and_left_alone(rig: Rig, capsys):
+    rig.soon(setattr, rig.rig.xm, "error_mode", 3)
+    rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)
+    assert rc == 0, err
+    assert "error mode     3 (Error sent, measurement stops; tracker run sets 1)" in out
+    assert rig.rig.xm.error_mode == 3  # the probe only asks
 
 
 # ----------------------------------------------------------------------------------------- usage

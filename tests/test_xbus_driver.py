@@ -119,6 +119,58 @@ def test_dropped_and_corrupted_samples_are_reported_as_exact_gaps():
         assert np.array_equal(s.acc_mps2, expected(s.index)[0])
 
 
+def _missed_run(left_mode: int, refused: bool, last_index: int = 599, data_timeout_s: float = 1.0):
+    """An XM whose error mode another tool left at ``left_mode`` misses instants 100, 101 and 400
+    (timer overflows); ``refused``: its firmware answers SetErrorMode with Error 4."""
+    faults = SimFaults(missed={100, 101, 400}, refused_mids={MID.XM_ERROR_MODE} if refused else set())
+
+    async def main():
+        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=600, faults=faults) as sim:
+            sim.error_mode = left_mode
+            xm = await _connect(sim, data_timeout_s=data_timeout_s)
+            info = await xm.start()
+            samples, end = [], None
+            try:
+                async for s in xm.samples():
+                    samples.append(s)
+                    if s.index >= last_index:
+                        break
+            except XbusError as e:
+                end = e
+            sim.state_at_end = sim.state
+            await xm.close()
+            return info, samples, end, xm.counters(), sim
+
+    return run(main())
+
+
+@pytest.mark.parametrize("left_mode", [0, 2, 3])
+def test_the_error_mode_another_tool_left_is_set_to_count_missed_instants(left_mode):
+    # mode 0 would hide the loss in the counter, 2 send an Error per missed instant, 3 also stop
+    info, samples, end, c, sim = _missed_run(left_mode, refused=False)
+    assert sim.error_mode == 1 and info.error_mode == 1 and end is None
+    assert [s.index for s in samples] == [n for n in range(600) if n not in (100, 101, 400)]
+    assert {s.index: s.gap for s in samples if s.gap} == {102: 2, 401: 1}
+    assert c["missed_instants"] == 0 and c["device_errors"] == 0 and sim.stats.missed == 3
+
+
+def test_an_xm_that_refuses_the_error_mode_is_used_as_it_is():
+    # mode 2: an Error 30 per missed instant, counted; the stream goes on and the gaps show
+    info, samples, end, c, sim = _missed_run(2, refused=True)
+    assert info.error_mode is None and sim.error_mode == 2 and end is None
+    assert {s.index: s.gap for s in samples if s.gap} == {102: 2, 401: 1}
+    assert c["missed_instants"] == 3 and c["device_errors"] == 4  # and the refusal
+    # mode 3: the XM goes to Config at the first missed instant; the data timeout says so
+    info, samples, end, c, sim = _missed_run(3, refused=True, data_timeout_s=0.3)
+    assert isinstance(end, XbusTimeout) and "no MTData for 0.3 s" in str(end)
+    assert samples[-1].index == 99 and sim.state_at_end == "config" and c["missed_instants"] == 1
+    # mode 0: the counter does not count them, so the driver cannot see the loss (every sample after
+    # one is stamped an instant early): what setting mode 1 avoids
+    info, samples, end, c, sim = _missed_run(0, refused=True, last_index=596)
+    assert [s.index for s in samples] == list(range(597)) and all(s.gap == 0 for s in samples)
+    assert sim.stats.missed == 3 and np.array_equal(samples[100].acc_mps2, expected(102)[0])
+
+
 def test_garbage_between_frames_loses_nothing_valid():
     faults = SimFaults(garbage_every=3, garbage_bytes=40, garbage_preambles=True, seed=7)
 

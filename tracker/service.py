@@ -934,6 +934,12 @@ class Service:
                 missing=missing or None,
                 expected_mtx=cfg.expected_mtx,
             )
+        if info.error_mode is None:
+            self.log.warning(
+                "the XM refused SetErrorMode 1",
+                detail="a missed sampling instant then sends an Error (counted, the stream goes on) "
+                "or ends the measurement (the data timeout restarts the bus)",
+            )
         self._record_device_identities()
         first = True
         async for s in xm.samples():

@@ -78,6 +78,7 @@ class XmReport:
     bus_power: bool | None = None
     battery_level: int | None = None  # raw; the XM's scale is undocumented
     sync_mode: int | None = None
+    error_mode: int | None = None  # the XM's ReqErrorMode (tracker run sets 1)
     period: int | None = None
     rate_hz: float | None = None  # the stored period's rate; tracker run sets devices.rate_hz
     was_measuring: bool = False  # MTData arrived before GoToConfig took effect
@@ -226,6 +227,8 @@ def describe_output(mode: int, settings: int) -> tuple[str, str]:
 
 
 _SYNC_MODES = {0x00: "off", 0x01: "PWM", 0x10: "master", 0x20: "slave", 0x40: "toggle"}
+_ERROR_MODES = {0: "missed instants hidden", 1: "missed instants counted", 2: "counted, Error sent",
+                3: "Error sent, measurement stops"}
 
 
 # -------------------------------------------------------------------------------------- the XM probe
@@ -354,6 +357,8 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
         report.battery_level = level[0] if level is not None and len(level) == 1 else None
         sync = await ask(xm, "ReqSyncMode", FF, MID.SYNC_MODE, optional=True)
         report.sync_mode = sync[0] if sync is not None and len(sync) == 1 else None
+        report.error_mode = parsed(parse_u16, await ask(xm, "ReqErrorMode", FF, MID.XM_ERROR_MODE,
+                                                        optional=True))
 
         try:
             raw = await ask(xm, "InitBus", FF, MID.INIT_BUS)
@@ -645,12 +650,15 @@ def _xm_lines(xm: XmReport) -> list[str]:
     period = ("-" if xm.rate_hz is None
               else f"{xm.period} ({xm.rate_hz:g} Hz; tracker run sets devices.rate_hz)")
     power = "-" if xm.bus_power is None else "on" if xm.bus_power else "off"
+    error_mode = ("-" if xm.error_mode is None
+                  else f"{xm.error_mode} ({_ERROR_MODES.get(xm.error_mode, '?')}; tracker run sets 1)")
     out = [
         f"  device ID      {xm.master_did} (product {_or(xm.product_code)}{fw})",
         f"  baud rate      {_or(xm.baud)} (the XM's setting{line})",
         f"  bus power      {power}",
         f"  battery level  {_or(xm.battery_level)} (raw; the XM's scale is undocumented)",
         f"  sync mode      {sync}",
+        f"  error mode     {error_mode}",
         f"  sample period  {period}",
         "  left in        Config mode: measurement NOT started (tracker run starts it)",
         f"  MTx            {len(xm.mtx)} on the bus, in bus order (tracker run sets their output mode)",
