@@ -31,6 +31,7 @@ Derivation of g (s = time since switch-on, r = coil L/R, m = magnetometer tau; x
 
 from __future__ import annotations
 
+from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import IntFlag
@@ -695,12 +696,13 @@ class PulseDemodulator:
         sample index ``hi``."""
         o = self.options
         lo = min(p.start_index for p in events + missing) - o.baseline_pre_s * o.rate_hz - 1
-        idx = np.asarray(self._idx, dtype=np.int64)
-        sel = (idx >= lo) & (idx <= hi)
+        # the indices only increase (add_sample): the window is one slice, and only it is converted
+        # (the buffer holds about two cycles more than the window)
+        a, b = bisect_left(self._idx, lo), bisect_right(self._idx, hi)
         return demodulate_cycle(
-            idx[sel],
-            np.asarray(self._gyr, dtype=float).reshape(-1, 3)[sel],
-            np.asarray(self._mag, dtype=float).reshape(-1, 3)[sel],
+            np.asarray(self._idx[a:b], dtype=np.int64),
+            np.asarray(self._gyr[a:b], dtype=float).reshape(-1, 3),
+            np.asarray(self._mag[a:b], dtype=float).reshape(-1, 3),
             events,
             o,
             missing,
@@ -744,8 +746,6 @@ class PulseDemodulator:
         if self._pending:
             lo = min(lo, min(p.start_index for ev in self._pending.values() for p in ev)
                      - o.baseline_pre_s * o.rate_hz - 2)
-        cut = 0
-        while cut < len(self._idx) and self._idx[cut] < lo:
-            cut += 1
+        cut = bisect_left(self._idx, lo)
         if cut:
             del self._idx[:cut], self._gyr[:cut], self._mag[:cut]
