@@ -188,10 +188,16 @@ def test_simulated_stream_from_the_command_line(capsys):
 def test_bench_decode_part_writes_its_figures(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert cli_main(["bench", "--only", "decode", "--quick", "--json", str(out)]) == 0
-    figures = json.loads(out.read_text())["decode"]
+    results = json.loads(out.read_text())
+    figures = results["decode"]
     assert figures["mtx"] == 7 and figures["frame_bytes"] == 259
     assert figures["decode_MBps"] > 0 and figures["decode_frames_per_s"] > 0
-    assert "decode_MBps" in capsys.readouterr().out
+    # the machine described, and its speed measured before and after the parts
+    m = results["machine"]
+    assert m["machine_cores"] >= 1 and m["machine_python"] and m["machine_numpy"]
+    assert m["reference_ms_before"] > 0 and m["reference_ms_after"] > 0 and figures["reference_ms"] > 0
+    table = capsys.readouterr().out
+    assert "decode_MBps" in table and "reference_ms_before" in table
     assert cli_main(["bench", "--only", "nope"]) == 2
 
 

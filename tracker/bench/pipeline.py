@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -34,29 +33,6 @@ DESCRIPTION = "pipeline per IMU sample per remote sensor (decode, orientation, p
 SCENARIO = "arm_walking"
 METHODS_MEASURED = ("paper", "tight", "tight-walk", "tight-walk-tilt", "tight-early", "tight-still")
 STAGES = ("decode", "orientation", "predict", "update", "demod", "pose", "other", "publish")
-
-
-def machine() -> dict[str, str | int]:
-    """What the figures were measured on."""
-    import numpy as np
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import os
-
-    return {
-        "machine_cpu": cpu,
-        "machine_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "machine_python": platform.python_version(),
-        "machine_numpy": np.__version__,
-    }
 
 
 def simulated_records(scenario: str = SCENARIO, seed: int = 0):
@@ -273,7 +249,6 @@ def run(quick: bool = False) -> dict[str, float | int | str]:
         publisher.close()
     figures["pipeline_us_per_sample"] = figures[f"pipeline_us_per_sample_{DEFAULT_METHOD}"]
     figures["pipeline_method"] = DEFAULT_METHOD
-    figures.update(machine())
     return figures
 
 

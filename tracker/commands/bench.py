@@ -20,7 +20,7 @@ def add_arguments(parser) -> None:
 
 
 def main(args) -> int:
-    from tracker.bench import parts
+    from tracker.bench import machine, parts, reference_ms
 
     available = parts()
     wanted = [p for item in (args.only or []) for p in item.split(",") if p] or list(available)
@@ -33,9 +33,15 @@ def main(args) -> int:
     if problem is not None:
         print(f"tracker bench: --json: {problem}", file=sys.stderr)
         return 2
-    results: dict[str, dict] = {}
+    # the machine's speed (tracker.bench.reference_ms) before the run, before each part and after
+    # it: the machines here switched between speeds 1.45x apart within seconds (2026-12-25), so a
+    # part's figures are read against the reference next to them, and a run whose references differ
+    # ran on a changing machine (its parts' repeats then spread too)
+    results: dict[str, dict] = {"machine": {**machine(), "reference_ms_before": reference_ms()}}
     for name in wanted:
-        results[name] = available[name].run(quick=args.quick)
+        ref = reference_ms()
+        results[name] = {"reference_ms": ref, **available[name].run(quick=args.quick)}
+    results["machine"]["reference_ms_after"] = reference_ms()
     rows = [(part, key, value) for part, figures in results.items() for key, value in figures.items()]
     w0 = max(len("part"), *(len(r[0]) for r in rows))
     w1 = max(len("figure"), *(len(r[1]) for r in rows))
