@@ -292,6 +292,34 @@ def test_dropped_and_duplicated_samples_and_a_counter_wrap_in_the_daemon(tmp_pat
         assert seg[i + 1].flags & PoseFlags.GAP
 
 
+def test_an_xm_that_refuses_error_mode_1_streams_on_through_its_missed_instants(tmp_path, capfd):
+    """An XM left in error mode 2 whose firmware refuses SetErrorMode: each instant it misses sends an
+    Error 30. The daemon says so in its log once, counts the gaps, and streams on: before 2026-12-25
+    every such Error ended the XM session (a restart of the bus per missed instant)."""
+    from firmware_protocol.xbus import MID
+
+    svc = Service(sim_config(tmp_path))
+
+    async def main():
+        task = asyncio.get_running_loop().create_task(svc.run())
+        await wait_for(lambda: svc.rig is not None, 10, "the rig")
+        xm = svc.rig.xm  # before the driver's start-up
+        xm.error_mode = 2
+        xm.faults.refused_mids = {MID.XM_ERROR_MODE}
+        xm.faults.missed = {200, 201, 400}
+        await wait_for(lambda: svc.counters.samples > 500, 20, "samples past the missed instants")
+        st = svc.status()
+        return await stop(svc, task), st, xm
+
+    rc, st, xm = asyncio.run(main())
+    c = st.counters
+    assert rc == 0 and xm.stats.missed == 3 and xm.stats.errors_sent >= 4  # the refusal, three Errors
+    assert c["xm_reconnects"] == 0 and c["gap_samples"] == 3 and c["gap_events"] == 2
+    assert c["pipeline_errors"] == 0 and st.devices["xm"] == "streaming"
+    logged = capfd.readouterr()
+    assert (logged.out + logged.err).count("the XM refused SetErrorMode 1") == 1
+
+
 @pytest.mark.parametrize("method", ["paper", "tight"])
 def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwards(method, monkeypatch):
     """Sample removal (gaps of 1..50), duplicates and a stale sample, fed to the pipeline: the filter's
