@@ -1,3 +1,4 @@
+import json
 import os
 from pathlib import Path
 
@@ -21,6 +22,19 @@ def broad_dir() -> Path:
     if not (BROAD_DIR / "data_mat").is_dir():
         pytest.skip(f"BROAD data not found at {BROAD_DIR}")
     return BROAD_DIR
+
+
+@pytest.fixture(scope="session")
+def t1_replayed(tmp_path_factory) -> tuple[Path, list[dict]]:
+    """A simulated ``t1_rotation`` recording and its poses as ``tracker replay`` writes them (JSON
+    lines), for the tests of the other output formats."""
+    from tracker.cli import main
+
+    d = tmp_path_factory.mktemp("t1")
+    rec, jsonl = d / "t1.mcap", d / "t1.jsonl"
+    assert main(["simulate", "--scenario", "t1_rotation", "--out", str(rec)]) == 0
+    assert main(["replay", str(rec), "--out", str(jsonl), "--quiet"]) == 0
+    return rec, [json.loads(line) for line in jsonl.read_text().splitlines()]
 
 
 @pytest.fixture(autouse=True)

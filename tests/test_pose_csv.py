@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 
 import numpy as np
@@ -66,15 +65,12 @@ def test_the_format_follows_the_flag_then_the_suffix():
     assert output_format(Path("a.csv"), "jsonl") == "jsonl"
 
 
-def test_replay_to_csv_gives_the_json_lines_poses(tmp_path, capsys):
+def test_replay_to_csv_gives_the_json_lines_poses(tmp_path, t1_replayed):
     from tracker.cli import main as cli_main
 
-    rec, out = tmp_path / "t1.mcap", tmp_path / "t1.csv"
-    assert cli_main(["simulate", "--scenario", "t1_rotation", "--out", str(rec)]) == 0
-    capsys.readouterr()
+    rec, poses = t1_replayed
+    out = tmp_path / "t1.csv"
     assert cli_main(["replay", str(rec), "--out", str(out), "--quiet"]) == 0
-    assert cli_main(["replay", str(rec), "--quiet"]) == 0  # JSON lines on stdout
-    poses = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     with out.open(newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(poses) > 2000

@@ -1,4 +1,5 @@
-"""`tracker replay RECORDING`: the poses of a recording, one JSON object per line (or CSV rows).
+"""`tracker replay RECORDING`: the poses of a recording, one JSON object per line (or CSV rows, or
+an OpenSim .sto of the orientations for OpenSense).
 
 The recording's own pipeline options (a daemon recording stores them) give the live run's poses
 bit for bit; ``--method`` re-runs the same bytes through another fusion method.
@@ -15,6 +16,7 @@ from drivers.recording import RecordingReader
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS
 from tracker.pose_csv import PoseCsvWriter
+from tracker.pose_sto import PoseStoWriter
 from tracker.replay import (
     DECODER_STATE_CHANNEL,
     INPUT_CHANNELS,
@@ -27,7 +29,8 @@ from tracker.smoothing import smoothed_poses
 
 NAME = "replay"
 HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each (or CSV)"
-FORMATS = ("jsonl", "csv")
+FORMATS = ("jsonl", "csv", "sto")
+SUFFIX_FORMATS = {".csv": "csv", ".sto": "sto"}
 
 
 def add_arguments(p) -> None:
@@ -35,9 +38,10 @@ def add_arguments(p) -> None:
                    help="an MCAP recording; a rotated one's parts in order (run.mcap run.part2.mcap ...)")
     p.add_argument("--out", type=Path, default=None, help="write the poses here (default: stdout)")
     p.add_argument("--format", choices=FORMATS, default=None,
-                   help="jsonl (the zenoh payloads, one per line) or csv (tracker.pose_csv: a header, one "
-                        "row per pose, the covariance as six standard deviations); default: csv for an "
-                        "--out ending in .csv, else jsonl")
+                   help="jsonl (the zenoh payloads, one per line), csv (tracker.pose_csv: a header, one "
+                        "row per pose, the covariance as six standard deviations) or sto (tracker.pose_sto: "
+                        "OpenSim's quaternion table for OpenSense, a row per sample, a column per MTx); "
+                        "default: by --out's suffix (.csv, .sto), else jsonl")
     p.add_argument("--method", choices=sorted(METHODS), default=None,
                    help="fusion method, as tracker eval defines it, on the recording's configuration "
                         "(default: the one the recording was made with, else the default)")
@@ -47,10 +51,10 @@ def add_arguments(p) -> None:
 
 
 def output_format(out: Path | None, asked: str | None) -> str:
-    """The --format asked for, else what --out's suffix says (.csv), else jsonl."""
+    """The --format asked for, else what --out's suffix says (.csv, .sto), else jsonl."""
     if asked is not None:
         return asked
-    return "csv" if out is not None and out.suffix.lower() == ".csv" else "jsonl"
+    return SUFFIX_FORMATS.get(out.suffix.lower(), "jsonl") if out is not None else "jsonl"
 
 
 def _parts(paths: list[Path]) -> list[RecordingReader]:
@@ -116,8 +120,19 @@ def main(args) -> int:
     except OSError as e:
         print(f"tracker replay: --out {args.out}: cannot write: {e.strerror or e}", file=sys.stderr)
         return 2
-    text = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True) if fmt == "csv" else None
-    csv_out = PoseCsvWriter(text) if text is not None else None
+    text = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True) if fmt != "jsonl" else None
+    table = None
+    if fmt == "csv":
+        table = PoseCsvWriter(text)
+    elif fmt == "sto":
+        try:
+            table = PoseStoWriter(text, list(pipeline.segment_names.values()), pipeline.options.rate_hz)
+        except ValueError as e:
+            text.detach()
+            if args.out:
+                out.close()
+            print(f"tracker replay: --format sto: {e}", file=sys.stderr)
+            return 2
     n = 0
     try:
         records = itertools.chain.from_iterable(r.messages(*INPUT_CHANNELS) for r in readers)
@@ -126,8 +141,8 @@ def main(args) -> int:
         else:
             poses = run_records(records, pipeline)
         for pose in poses:
-            if csv_out is not None:
-                csv_out.write(pose)
+            if table is not None:
+                table.write(pose)
             else:
                 out.write(encode_pose_json(pose) + b"\n")
             n += 1
@@ -135,6 +150,8 @@ def main(args) -> int:
                 done = min(1.0, pipeline.samples / max(total, 1))
                 bar = "#" * int(30 * done)
                 print(f"\r[{bar:<30s}] {100 * done:5.1f} %  {n} poses", end="", file=sys.stderr, flush=True)
+        if isinstance(table, PoseStoWriter):
+            table.close()
     finally:
         if text is not None:
             text.detach()  # the stream stays ours to close (stdout: to keep)
@@ -148,6 +165,9 @@ def main(args) -> int:
         if reader.truncated:
             print(f"tracker replay: {reader.path} ends early after {len(reader)} messages ({reader.error}); "
                   f"the poses go up to there", file=sys.stderr)
+    if isinstance(table, PoseStoWriter) and table.rows_skipped:
+        print(f"tracker replay: {table.rows_skipped} sample(s) left out of the .sto (a segment without a "
+              f"pose there: not started yet, or its MTx lost); {table.rows} rows written", file=sys.stderr)
     if not args.quiet:
         stats = {name: vars(s) | {"last_fix": None} for name, s in pipeline.segment_stats().items()}
         print(f"tracker replay: {n} poses from {pipeline.samples} samples; {stats}", file=sys.stderr)
