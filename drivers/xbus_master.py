@@ -9,8 +9,9 @@ GoToMeasurement.
 Error mode 1 (missed sampling instants counted in the sample counter, no Error sent): the XM keeps
 the mode another tool set, and in mode 2 it sends an Error for every missed instant, in mode 3 it
 also stops measuring, so one timer overflow would end the stream; in mode 0 the counter hides the
-loss and every later sample is stamped early. An XM that refuses the mode (Error 4) is used as it is;
-a timer-overflow Error while measuring (codes 27, 28, 30) is then counted and the stream goes on.
+loss and every later sample is stamped early. An XM that refuses the mode (Error 4, or no reply) is
+used as it is; a timer-overflow Error while measuring (codes 27, 28, 30) is then counted and the
+stream goes on.
 
 Sample indices: the first sample's 16-bit counter starts the index; every later sample advances it by
 the counter difference modulo 65536, so the index runs on past 65535. A difference d > 1 means d - 1
@@ -287,12 +288,15 @@ class XbusMaster:
         return self.info
 
     async def _set_error_mode(self) -> int | None:
-        """SetErrorMode 1 of the XM (the module docstring says why); None if it refuses (Error 4)."""
+        """SetErrorMode 1 of the XM (the module docstring says why); None if it refuses (Error 4) or,
+        answering everything else, ignores it: the bus is then used in whatever mode it has."""
         try:
             await self._request("SetErrorMode (XM)", BID_MASTER, MID.XM_ERROR_MODE, u16(ERROR_MODE_COUNT))
         except XbusDeviceError as e:
             if e.code != 4:
                 raise
+            return None
+        except XbusTimeout:
             return None
         return ERROR_MODE_COUNT
 

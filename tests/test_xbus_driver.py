@@ -119,10 +119,14 @@ def test_dropped_and_corrupted_samples_are_reported_as_exact_gaps():
         assert np.array_equal(s.acc_mps2, expected(s.index)[0])
 
 
-def _missed_run(left_mode: int, refused: bool, last_index: int = 599, data_timeout_s: float = 1.0):
+def _missed_run(left_mode: int, refused: bool, last_index: int = 599, data_timeout_s: float = 1.0,
+                silent: bool = False):
     """An XM whose error mode another tool left at ``left_mode`` misses instants 100, 101 and 400
-    (timer overflows); ``refused``: its firmware answers SetErrorMode with Error 4."""
-    faults = SimFaults(missed={100, 101, 400}, refused_mids={MID.XM_ERROR_MODE} if refused else set())
+    (timer overflows); ``refused``: its firmware answers SetErrorMode with Error 4 (``silent``: not
+    at all)."""
+    mids = {MID.XM_ERROR_MODE} if refused else set()
+    faults = SimFaults(missed={100, 101, 400}, refused_mids=set() if silent else mids,
+                       silent_mids=mids if silent else set())
 
     async def main():
         async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=600, faults=faults) as sim:
@@ -164,6 +168,10 @@ def test_an_xm_that_refuses_the_error_mode_is_used_as_it_is():
     info, samples, end, c, sim = _missed_run(3, refused=True, data_timeout_s=0.3)
     assert isinstance(end, XbusTimeout) and "no MTData for 0.3 s" in str(end)
     assert samples[-1].index == 99 and sim.state_at_end == "config" and c["missed_instants"] == 1
+    # an XM that ignores the message (no reply) is used as it is too
+    info, samples, end, c, sim = _missed_run(2, refused=True, silent=True)
+    assert info.error_mode is None and end is None and c["missed_instants"] == 3
+    assert {s.index: s.gap for s in samples if s.gap} == {102: 2, 401: 1}
     # mode 0: the counter does not count them, so the driver cannot see the loss (every sample after
     # one is stamped an instant early): what setting mode 1 avoids
     info, samples, end, c, sim = _missed_run(0, refused=True, last_index=596)
