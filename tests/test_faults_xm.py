@@ -317,7 +317,7 @@ def test_an_xm_that_refuses_error_mode_1_streams_on_through_its_missed_instants(
     assert c["xm_reconnects"] == 0 and c["gap_samples"] == 3 and c["gap_events"] == 2
     assert c["pipeline_errors"] == 0 and st.devices["xm"] == "streaming"
     logged = capfd.readouterr()
-    assert (logged.out + logged.err).count("the XM refused SetErrorMode 1") == 1
+    assert (logged.out + logged.err).count("the XM did not take SetErrorMode 1") == 1
 
 
 @pytest.mark.parametrize("method", ["paper", "tight"])

@@ -936,7 +936,7 @@ class Service:
             )
         if info.error_mode is None:
             self.log.warning(
-                "the XM refused SetErrorMode 1",
+                "the XM did not take SetErrorMode 1 (refused or unanswered)",
                 detail="a missed sampling instant then sends an Error (counted, the stream goes on) "
                 "or ends the measurement (the data timeout restarts the bus)",
             )
