@@ -28,7 +28,8 @@ from tracker.replay import (
 from tracker.smoothing import smoothed_poses
 
 NAME = "replay"
-HELP = "replay a recording (tracker simulate or the daemon's) into poses, one JSON line each (or CSV)"
+HELP = ("replay a recording (tracker simulate or the daemon's) into poses, one JSON line each (or CSV, or "
+        "an OpenSim .sto of the orientations)")
 FORMATS = ("jsonl", "csv", "sto")
 SUFFIX_FORMATS = {".csv": "csv", ".sto": "sto"}
 
