@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import random
 import shutil
@@ -179,6 +180,8 @@ class SimulatedXbusMaster:
         self.state = _OFF
         self.bus: list[SimMTx] = []  # BID k is bus[k - 1]; empty until InitBus
         self.bus_power = True
+        self.mtx_start_s = 0.0  # after SetBusPower 1, InitBus finds no MTx for this long (they start)
+        self._powered_at = -math.inf
         self.error_mode = 1
         self.sync_mode = 0
         self.pending_baud_code: int | None = None
@@ -451,7 +454,8 @@ class SimulatedXbusMaster:
         if mid == MID.INIT_BUS and n == 0:
             if not self.bus_power:
                 return self._error(FF, 1)
-            self.bus = [d for d in self.devices if d.present]
+            starting = time.monotonic() - self._powered_at < self.mtx_start_s
+            self.bus = [] if starting else [d for d in self.devices if d.present]
             if not self.bus:
                 return self._error(FF, 16)
             return self._reply(FF, MID.INIT_BUS_RESULTS, build_init_bus_results([d.did for d in self.bus]))
@@ -459,9 +463,11 @@ class SimulatedXbusMaster:
             if n == 0:
                 return self._reply(FF, MID.BUS_POWER_ACK, u16(int(self.bus_power)))
             if n == 2 and data in (b"\x00\x00", b"\x00\x01"):
-                self.bus_power = data == b"\x00\x01"
+                was, self.bus_power = self.bus_power, data == b"\x00\x01"
                 if not self.bus_power:
                     self.bus = []
+                elif not was:
+                    self._powered_at = time.monotonic()
                 return self._reply(FF, MID.BUS_POWER_ACK)
             return self._error(FF, 33 if n == 2 else 4)
         if mid == MID.REQ_DATA_LENGTH and n == 0:

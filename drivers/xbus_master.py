@@ -2,9 +2,9 @@
 
 Start-up follows reference/xbus.md, the sequence that works on real hardware:
 GoToConfig (scanning the stream past MTData for the ack, with retries and a random back-off),
-InitBus, ReqConfiguration, SetPeriod, SetErrorMode 1 of the XM, per MTx SetOutputMode +
-SetOutputSettings (timestamp bits cleared: the XM adds one shared counter), ReqConfiguration again,
-GoToMeasurement.
+InitBus (SetBusPower 1 first if the XM says its bus power is off), ReqConfiguration, SetPeriod,
+SetErrorMode 1 of the XM, per MTx SetOutputMode + SetOutputSettings (timestamp bits cleared: the XM
+adds one shared counter), ReqConfiguration again, GoToMeasurement.
 
 Error mode 1 (missed sampling instants counted in the sample counter, no Error sent): the XM keeps
 the mode another tool set, and in mode 2 it sends an Error for every missed instant, in mode 3 it
@@ -68,6 +68,10 @@ class XbusDeviceError(XbusError):
 # Error codes the XM sends while measuring when it missed a sampling instant (error mode 2 or 3)
 TIMER_OVERFLOW_CODES = frozenset({27, 28, 30})
 ERROR_MODE_COUNT = 1  # missed instants counted in the sample counter, no Error frame
+_BUS_POWER_OFF = 1  # Error code: no bus communication (bus power off)
+_SCAN_FAILURES = frozenset({16, 17, 18})  # InitBus's bus scan failures
+_SCANS_AFTER_POWER_ON = 4  # InitBus tries once the bus power was switched on
+_MTX_START_S = 0.5  # wait before each of them: the MTx start up once powered (not documented; 2 s in all)
 
 
 class XbusTimeout(XbusError, TimeoutError):
@@ -86,6 +90,7 @@ class BusInfo:
     rate_hz: float
     layout: XMLayout
     error_mode: int | None = ERROR_MODE_COUNT  # None: the XM refused SetErrorMode (mode unknown)
+    bus_power_switched_on: bool = False  # the XM's bus power was off at start-up
 
 
 @dataclass(slots=True)
@@ -256,13 +261,7 @@ class XbusMaster:
         """Configure the bus and start measuring; returns what was found."""
         await self.goto_config()
         self._assembler = None  # MTData still arriving in some earlier layout is not judged by it
-        f = await self._request("InitBus", BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
-        try:
-            dids = parse_init_bus_results(f.data)
-        except ValueError as e:
-            raise XbusError(f"InitBus: {e}") from None
-        if not dids:
-            raise XbusError("InitBus: no MTx found on the bus (are they plugged in and is bus power on?)")
+        dids, power_switched_on = await self.init_bus()
         await self._configuration("ReqConfiguration")
         await self._request("SetPeriod", BID_MASTER, MID.PERIOD, u16(self.period))
         error_mode = await self._set_error_mode()
@@ -283,9 +282,38 @@ class XbusMaster:
         # is decoded (``accept``) by this layout, not refused by the previous run's
         self._assembler = SampleAssembler(layout, tuple(dids), self.rate_hz, self._sample_counters)
         await self._request("GoToMeasurement", BID_MASTER, MID.GOTO_MEASUREMENT)
-        self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout, error_mode)
+        self.info = BusInfo(cfg.master_did, tuple(dids), cfg, self.rate_hz, layout, error_mode,
+                            power_switched_on)
         self.state = _MEASUREMENT
         return self.info
+
+    async def init_bus(self) -> tuple[tuple[int, ...], bool]:
+        """InitBus (in Config) -> (the DIDs, whether the bus power had to be switched on). An XM whose
+        bus power is off (Error 1: switched off by another tool, or to spare its battery) gets
+        SetBusPower 1, and the bus is scanned again once the MTx have started (a scan that finds none
+        yet is repeated). Raises XbusDeviceError, XbusTimeout, XbusError (no MTx)."""
+        step, switched = "InitBus", False
+        for scan in range(1 + _SCANS_AFTER_POWER_ON):
+            try:
+                f = await self._request(step, BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
+            except XbusDeviceError as e:
+                if e.code == _BUS_POWER_OFF and not switched:
+                    await self._request("SetBusPower", BID_MASTER, MID.BUS_POWER, u16(1))
+                    step, switched = "InitBus (bus power switched on)", True
+                elif not (switched and e.code in _SCAN_FAILURES and scan < _SCANS_AFTER_POWER_ON):
+                    raise
+                await asyncio.sleep(_MTX_START_S)
+                continue
+            try:
+                dids = parse_init_bus_results(f.data)
+            except ValueError as e:
+                raise XbusError(f"{step}: {e}") from None
+            if dids:
+                return dids, switched
+            if not switched or scan == _SCANS_AFTER_POWER_ON:
+                break
+            await asyncio.sleep(_MTX_START_S)
+        raise XbusError(f"{step}: no MTx found on the bus (are they plugged in and is bus power on?)")
 
     async def _set_error_mode(self) -> int | None:
         """SetErrorMode 1 of the XM (the module docstring says why); None if it refuses (Error 4) or,

@@ -324,6 +324,16 @@ def test_a_measuring_xm_is_left_in_config_and_an_armed_board_stopped(rig: Rig, c
 
 
 
+def test_bus_power_left_off_is_switched_on_to_scan_the_bus(rig: Rig, capsys):
+    rig.soon(setattr, rig.rig.xm, "bus_power", False)
+    rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)
+    assert rc == 0, err
+    assert "bus power was off: switched on to scan the bus" in out and "bus power      on" in out
+    for bid, did in enumerate(DIDS, start=1):
+        assert f"    {bid:<4} {did}" in out
+    assert rig.rig.xm.bus_power
+
+
 def test_an_error_mode_another_tool_left_is_shown_and_left_alone(rig: Rig, capsys):
     rig.soon(setattr, rig.rig.xm, "error_mode", 3)
     rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)

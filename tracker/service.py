@@ -934,6 +934,8 @@ class Service:
                 missing=missing or None,
                 expected_mtx=cfg.expected_mtx,
             )
+        if info.bus_power_switched_on:
+            self.log.warning("the XM's bus power was off: switched on", mtx=len(info.dids))
         if info.error_mode is None:
             self.log.warning(
                 "the XM did not take SetErrorMode 1 (refused or unanswered)",

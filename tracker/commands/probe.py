@@ -255,7 +255,6 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
         code_to_baud,
         parse_device_id,
         parse_fw_rev,
-        parse_init_bus_results,
         parse_product_code,
         parse_u16,
     )
@@ -361,17 +360,15 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
                                                         optional=True))
 
         try:
-            raw = await ask(xm, "InitBus", FF, MID.INIT_BUS)
-        except ProbeFailed as exc:
-            if report.bus_power is False:
-                raise ProbeFailed(f"{exc} (the XM reports bus power off)") from None
-            raise
-        try:
-            dids = parse_init_bus_results(raw or b"")
-        except ValueError as exc:
-            raise ProbeFailed(f"{url}: InitBus: {exc}") from None
-        if not dids:
-            raise ProbeFailed(f"{url}: InitBus found no MTx on the bus: are they plugged in, bus power on?")
+            dids, switched_on = await xm.init_bus()
+        except XbusTimeout as exc:
+            raise no_reply(exc.step, xm) from None
+        except XbusError as exc:
+            raise ProbeFailed(f"{url}: {exc}") from None
+        if switched_on:
+            report.bus_power = True
+            report.notes.append("the XM's bus power was off: switched on to scan the bus (tracker run does "
+                                "the same)")
         cfg = await configuration(xm)
         if cfg.dids != tuple(dids):
             report.notes.append(f"ReqConfiguration lists {[_hex8(d) for d in cfg.dids]}, InitBus "
