@@ -34,7 +34,9 @@ def fault_detail(kind: CoilFaultKind, coil: int | None, value: int) -> str:
         CoilFaultKind.OVER_TEMPERATURE: f"{value / 100:.1f} degC",
         CoilFaultKind.BATTERY_LOW: f"{value / 1000:.2f} V",
         CoilFaultKind.BROWN_OUT: f"{value / 1000:.2f} V at reset; configuration lost, re-arm needed",
-        CoilFaultKind.SYNC_LOST: f"{value} sync edges missed; coils off",
+        CoilFaultKind.SYNC_LOST: f"{value} sync edges missed; coils off (the board counts the XM's "
+                                 "sync-out: check its cable, and the XM's sync mode, which tracker probe "
+                                 "shows)",
         CoilFaultKind.KEEPALIVE_TIMEOUT: f"{value} ms without a command; coils off",
     }[kind]
     return f"{where}: {unit}"

@@ -258,7 +258,7 @@ def test_lost_sync_stops_firing():
 
     rig = run(scenario())
     [f] = rig.of(CoilFault)
-    assert f.kind == CoilFaultKind.SYNC_LOST and "3 sync edges" in f.detail
+    assert f.kind == CoilFaultKind.SYNC_LOST and "3 sync edges" in f.detail and "sync mode" in f.detail
     assert len(rig.board.pulses) == 2 and rig.board.state == P.BoardState.READY
     # the Y pulse was cut at the third missed edge (N0 + 22)
     y = rig.board.pulses[1]
