@@ -69,6 +69,7 @@ class XbusDeviceError(XbusError):
 TIMER_OVERFLOW_CODES = frozenset({27, 28, 30})
 ERROR_MODE_COUNT = 1  # missed instants counted in the sample counter, no Error frame
 _BUS_POWER_OFF = 1  # Error code: no bus communication (bus power off)
+_NO_MTX = "no MTx found on the bus (are they plugged in and is bus power on?)"
 _SCAN_FAILURES = frozenset({16, 17, 18})  # InitBus's bus scan failures
 _SCANS_AFTER_POWER_ON = 4  # InitBus tries once the bus power was switched on
 _MTX_START_S = 0.5  # wait before each of them: the MTx start up once powered (not documented; 2 s in all)
@@ -292,28 +293,35 @@ class XbusMaster:
         bus power is off (Error 1: switched off by another tool, or to spare its battery) gets
         SetBusPower 1, and the bus is scanned again once the MTx have started (a scan that finds none
         yet is repeated). Raises XbusDeviceError, XbusTimeout, XbusError (no MTx)."""
-        step, switched = "InitBus", False
-        for scan in range(1 + _SCANS_AFTER_POWER_ON):
-            try:
-                f = await self._request(step, BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
-            except XbusDeviceError as e:
-                if e.code == _BUS_POWER_OFF and not switched:
-                    await self._request("SetBusPower", BID_MASTER, MID.BUS_POWER, u16(1))
-                    step, switched = "InitBus (bus power switched on)", True
-                elif not (switched and e.code in _SCAN_FAILURES and scan < _SCANS_AFTER_POWER_ON):
-                    raise
+        try:
+            dids = await self._scan("InitBus")
+        except XbusDeviceError as e:
+            if e.code != _BUS_POWER_OFF:
+                raise
+            await self._request("SetBusPower", BID_MASTER, MID.BUS_POWER, u16(1))
+            step = "InitBus (bus power switched on)"
+            for scan in range(1, _SCANS_AFTER_POWER_ON + 1):
                 await asyncio.sleep(_MTX_START_S)
-                continue
-            try:
-                dids = parse_init_bus_results(f.data)
-            except ValueError as e:
-                raise XbusError(f"{step}: {e}") from None
-            if dids:
-                return dids, switched
-            if not switched or scan == _SCANS_AFTER_POWER_ON:
-                break
-            await asyncio.sleep(_MTX_START_S)
-        raise XbusError(f"{step}: no MTx found on the bus (are they plugged in and is bus power on?)")
+                try:
+                    dids = await self._scan(step)
+                except XbusDeviceError as e:
+                    if e.code not in _SCAN_FAILURES or scan == _SCANS_AFTER_POWER_ON:
+                        raise
+                    continue
+                if dids:
+                    return dids, True
+            raise XbusError(f"{step}: {_NO_MTX}") from None
+        if not dids:
+            raise XbusError(f"InitBus: {_NO_MTX}")
+        return dids, False
+
+    async def _scan(self, step: str) -> tuple[int, ...]:
+        """One InitBus: the DIDs it found (possibly none)."""
+        f = await self._request(step, BID_MASTER, MID.INIT_BUS, timeout_s=self.init_bus_timeout_s)
+        try:
+            return parse_init_bus_results(f.data)
+        except ValueError as e:
+            raise XbusError(f"{step}: {e}") from None
 
     async def _set_error_mode(self) -> int | None:
         """SetErrorMode 1 of the XM (the module docstring says why); None if it refuses (Error 4) or,
@@ -410,13 +418,11 @@ class XbusMaster:
             elif frame.mid == MID.ERROR:
                 self._counters.device_errors += 1
                 code, bid = _error_of(frame)
-                if code in TIMER_OVERFLOW_CODES:
-                    # an instant missed (error mode 2; in mode 3 the XM stops too, and the data
-                    # timeout then says so): the counter's jump shows the gap in the next sample
-                    self._counters.missed_instants += 1
-                    others += 1
-                    continue
-                raise XbusDeviceError(code, bid, "measurement")
+                if code not in TIMER_OVERFLOW_CODES:
+                    raise XbusDeviceError(code, bid, "measurement")
+                # an instant missed (error mode 2; in mode 3 the XM stops too, and the data timeout
+                # then says so): the counter's jump shows the gap in the next sample
+                self._counters.missed_instants += 1
             elif frame.mid == MID.WAKEUP:
                 self.state = _CONFIG
                 raise XbusError("measurement: the XM sent WakeUp (it was reset or lost power)")
