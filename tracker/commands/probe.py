@@ -7,12 +7,14 @@ themselves, prints what they say and a ready-to-paste ``[devices]`` / ``[devices
 ``[coil]`` snippet, and with ``--config`` compares the bus with a configuration file.
 
 What it sends. The XM: GoToConfig, ReqDID, ReqProductCode, ReqFWRev, ReqBaudrate, BusPower
-(request), ReqBatteryLevel, SyncMode (request), InitBus, ReqConfiguration, and per MTx ReqProductCode
-and ReqFWRev; it never sends GoToMeasurement nor a Set*, so the XM is left in Config with its
-settings untouched (``tracker run`` sets the period and the output modes itself). Except when asked:
-``--set-baud N`` sends SetBaudrate and Reset (the XM keeps the rate), reopens the line at N and probes
-there, since more than two MTx at 120 Hz need more than the factory 115200 and MT Manager, which
-otherwise sets it, runs on Windows. The coil board:
+(request), ReqBatteryLevel, SyncMode (request), ErrorMode (request), InitBus, ReqConfiguration, and
+per MTx ReqProductCode and ReqFWRev; it never sends GoToMeasurement, and a Set* only as follows, so
+the XM is left in Config with its settings untouched (``tracker run`` sets the period, the error mode
+and the output modes itself). An XM whose bus power is off gets SetBusPower 1 (InitBus cannot scan
+the bus otherwise; ``tracker run`` does the same). When asked: ``--set-baud N`` sends SetBaudrate and
+Reset (the XM keeps the rate), reopens the line at N and probes there, since more than two MTx at
+120 Hz need more than the factory 115200 and MT Manager, which otherwise sets it, runs on Windows.
+The coil board:
 HELLO and GET_STATUS; STOP only when it finds the board armed or firing (coils off); never CONFIGURE
 or ARM. Each request gets ``--timeout`` seconds in all (three tries), opening a device too, so an
 absent device ends the probe, never hangs it. Optional details (product codes, firmware, battery
@@ -332,8 +334,11 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
                                                                         MID.REQ_PRODUCT_CODE, optional=True))
         fw = parsed(parse_fw_rev, await ask(xm, "ReqFWRev", FF, MID.REQ_FW_REV, optional=True))
         report.firmware = _version(fw) if fw else None
-        code = await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True)
-        report.baud = parsed(lambda d: code_to_baud(d[0]) if len(d) == 1 else None, code)
+
+        def baud_of(data: bytes) -> int | None:
+            return code_to_baud(data[0]) if len(data) == 1 else None
+
+        report.baud = parsed(baud_of, await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True))
         if set_baud is not None and set_baud != (report.baud or report.line_baud):
             before = report.baud or report.line_baud
             try:
@@ -346,8 +351,7 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
                 raise ProbeFailed(f"{url}: --set-baud: {exc}") from None
             url = report.url = xm.transport.url
             report.line_baud, report.baud_changed_from = set_baud, before
-            code = await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True)
-            report.baud = parsed(lambda d: code_to_baud(d[0]) if len(d) == 1 else None, code)
+            report.baud = parsed(baud_of, await ask(xm, "ReqBaudrate", FF, MID.BAUDRATE, optional=True))
             report.notes.append(f"the XM's rate was changed from {before} to {set_baud} baud (--set-baud; "
                                 f"it keeps it): open it at {set_baud} from now on")
         power = parsed(parse_u16, await ask(xm, "ReqBusPower", FF, MID.BUS_POWER, optional=True))
