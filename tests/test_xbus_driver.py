@@ -180,10 +180,10 @@ def test_an_xm_that_refuses_the_error_mode_is_used_as_it_is():
 
 
 def test_bus_power_left_off_is_switched_on_and_the_bus_scanned_once_the_mtx_have_started():
-    async def main(start_s: float, refused: set):
+    async def main(power: bool, start_s: float = 0.0, refused: frozenset = frozenset()):
         async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=50,
-                                       faults=SimFaults(refused_mids=refused)) as sim:
-            sim.bus_power, sim.mtx_start_s = False, start_s  # switched off by another tool
+                                       faults=SimFaults(refused_mids=set(refused))) as sim:
+            sim.bus_power, sim.mtx_start_s = power, start_s  # off: switched off by another tool
             xm = await _connect(sim)
             try:
                 info = await xm.start()
@@ -192,22 +192,15 @@ def test_bus_power_left_off_is_switched_on_and_the_bus_scanned_once_the_mtx_have
                 await xm.close()
 
     # the MTx answer a scan 0.8 s after power-on: the first scan after it finds none, the next all
-    info, samples, power = run(main(0.8, set()))
+    info, samples, power = run(main(False, 0.8))
     assert power and info.bus_power_switched_on and info.dids == DIDS
     assert [s.index for s in samples] == list(range(50))
     # an XM that will not switch it on: the error names the step and the code
     with pytest.raises(XbusDeviceError) as e:
-        run(main(0.0, {MID.BUS_POWER}))
+        run(main(False, refused=frozenset({MID.BUS_POWER})))
     assert e.value.step == "SetBusPower" and e.value.code == 4
     # a bus that is on needs no switching
-    async def on():
-        async with SimulatedXbusMaster(DIDS, source, realtime=False, max_samples=5) as sim:
-            xm = await _connect(sim)
-            info = await xm.start()
-            await xm.close()
-            return info
-
-    assert not run(on()).bus_power_switched_on
+    assert not run(main(True))[0].bus_power_switched_on
 
 
 def test_garbage_between_frames_loses_nothing_valid():
