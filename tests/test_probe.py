@@ -323,7 +323,6 @@ def test_a_measuring_xm_is_left_in_config_and_an_armed_board_stopped(rig: Rig, c
     assert rig.rig.xm.state == "config" and rig.rig.board.state == P.BoardState.READY
 
 
-
 def test_bus_power_left_off_is_switched_on_to_scan_the_bus(rig: Rig, capsys):
     rig.soon(setattr, rig.rig.xm, "bus_power", False)
     rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)
