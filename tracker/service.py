@@ -74,6 +74,11 @@ OPEN_COIL_RETEST_S = 30.0  # an open coil's fault is cleared this often, to see 
 MAX_RESTARTS = 5  # task deaths within RESTART_WINDOW_S before the service gives up
 RESTART_WINDOW_S = 60.0
 STOP_BUDGET_S = 1.5  # for coils off + XM to Config; the rest (recording, zenoh) follows
+# zenoh sends declarations (a liveliness token's withdrawal) at its Control priority, data (the last
+# status) at Data: in the transmit queues the token's delete can overtake a status put just before it,
+# when zenoh's transmit thread has not run in between (seen once, on a loaded machine: 87 us late).
+# The stop leaves the last status this long to leave before the tokens go.
+FINAL_STATUS_GRACE_S = 0.05
 BACKOFF_S = (0.25, 0.5, 1.0, 2.0, 4.0, 5.0)
 ALIGNMENT_CYCLES = 3  # pulse cycles of source magnetometer data the offset check looks at
 HEAP_FREEZE_AFTER_S = 2.0  # of streaming: the start-up's objects are in by then (Service._freeze_heap)
@@ -776,6 +781,7 @@ class Service:
     async def _shutdown(self) -> None:
         """Coils off and XM to Config (bounded), then recording, zenoh and the simulated rig."""
         self._stop.set()
+        status_put = time.monotonic()
         if self.publisher is not None:
             # subscribers see "stopping" before the liveliness tokens go (the status loop is cancelled
             # below, and its last status said "streaming")
@@ -803,6 +809,7 @@ class Service:
                     self.log.error("task failed while stopping", task=t.get_name(), error=repr(t.exception()))
         self.stop_recording("closed at stop")
         if self.publisher is not None:
+            await asyncio.sleep(max(0.0, status_put + FINAL_STATUS_GRACE_S - time.monotonic()))
             try:
                 self.publisher.close()  # liveliness withdrawn, publishers undeclared, session closed
             except Exception as exc:
