@@ -78,3 +78,32 @@ def test_replay_to_sto_gives_the_json_lines_orientations(tmp_path, t1_replayed):
         assert float(r[0]) == p["time_s"]
         assert [float(c) for c in r[1].split(",")] == p["quat_global_source"]
         assert [float(c) for c in r[2].split(",")] == p["quat_global_sensor"]
+
+
+def test_a_configured_segment_off_the_bus_gets_no_column_and_the_rows_are_kept(tmp_path, t1_replayed,
+                                                                               monkeypatch, capsys):
+    """A segment configured but absent from the recording's bus never has a pose: as a column it kept
+    every row out of the .sto (until 2026-12-25); now it is left out, and said so."""
+    import tracker.commands.replay as replay_cmd
+    from drivers.recording import RecordingReader
+    from tracker.cli import main as cli_main
+
+    rec, poses = t1_replayed
+    real = replay_cmd.pipeline_for_recording
+
+    def with_a_ghost(reader, **kw):
+        pipeline = real(reader, **kw)
+        pipeline.segment_names[0x00399999] = "ghost_imu"  # configured, never on this bus
+        return pipeline
+
+    monkeypatch.setattr(replay_cmd, "pipeline_for_recording", with_a_ghost)
+    out = tmp_path / "t1.sto"
+    assert cli_main(["replay", str(rec), "--out", str(out), "--quiet"]) == 0
+    _, names, rows = _read(out.read_text())
+    assert names == ["time", "source", poses[0]["segment"]]
+    assert len(rows) == len(poses)
+    assert "no .sto column for ghost_imu" in capsys.readouterr().err
+
+    segments = real(RecordingReader(rec)).segment_names
+    assert replay_cmd.sto_columns([RecordingReader(rec)], {**segments, 0x00399999: "ghost_imu"}) == (
+        list(segments.values()), ["ghost_imu"])

@@ -3,7 +3,8 @@
 OpenSense (OpenSim's IMU inverse kinematics) reads one orientation per IMU per row: a header ending in
 ``endheader``, a ``time`` column, then one column per IMU whose cell is the quaternion ``w,x,y,z``
 (sensor to world). Here the columns are ``source`` (the source MTx, on the pelvis: OpenSense's usual
-base IMU) and the segments, named as configured; OpenSense maps a column to a body by the name
+base IMU) and the segments, named as configured (``tracker replay`` leaves out those whose MTx is not
+on the recording's bus); OpenSense maps a column to a body by the name
 ``<body>_imu``, so name the segments so (``humerus_r_imu``) or rename the columns.
 
 The world is the tracker's global frame (X north, Y west, Z up); OpenSim's is Y up, which the IMU

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from drivers.recording import RecordingReader
+from drivers.samples import BusSample
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS
 from tracker.pose_csv import PoseCsvWriter
@@ -91,6 +92,19 @@ def _starts_with_decoder_state(reader: RecordingReader) -> bool:
     return first is not None and first[0] == DECODER_STATE_CHANNEL
 
 
+def sto_columns(readers: list[RecordingReader], segment_names: dict[int, str]) -> tuple[list[str], list[str]]:
+    """(columns, absent): the configured segments whose MTx is on the recording's bus (the DIDs of its
+    first sample), and those that are not. An absent segment never has a pose, so as a column it
+    would keep every row out of the .sto (OpenSense takes no empty cell). A recording without a
+    sample keeps every configured segment."""
+    items = pipeline_inputs(itertools.chain.from_iterable(r.messages(XM_CHANNEL) for r in readers))
+    first = next((item for item in items if isinstance(item, BusSample)), None)
+    if first is None:
+        return list(segment_names.values()), []
+    present = [name for did, name in segment_names.items() if did in first.dids]
+    return present, [name for did, name in segment_names.items() if did not in first.dids]
+
+
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return a.exists() and b.exists() and a.samefile(b)
@@ -126,8 +140,12 @@ def main(args) -> int:
     if fmt == "csv":
         table = PoseCsvWriter(text)
     elif fmt == "sto":
+        columns, absent = sto_columns(readers, pipeline.segment_names)
+        if absent:
+            print(f"tracker replay: no .sto column for {', '.join(absent)}: configured, but its MTx is not "
+                  f"on the recording's bus", file=sys.stderr)
         try:
-            table = PoseStoWriter(text, list(pipeline.segment_names.values()), pipeline.options.rate_hz)
+            table = PoseStoWriter(text, columns, pipeline.options.rate_hz)
         except ValueError as e:
             text.detach()
             if args.out:
