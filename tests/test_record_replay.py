@@ -308,6 +308,6 @@ def test_a_rotated_recording_replays_from_its_parts_in_order(tmp_path, capsys):
     assert cli_main(["replay", parts[0], "--out", str(tmp_path)]) == 2
     assert "a directory" in capsys.readouterr().err
     assert cli_main(["replay", parts[0], "--out", str(tmp_path / "no" / "x.csv")]) == 2
-    assert "no such directory" in capsys.readouterr().err
+    assert f"--out: directory {tmp_path / 'no'} does not exist" in capsys.readouterr().err
     assert cli_main(["replay", parts[0], "--out", "/proc/x.jsonl", "--quiet"]) == 2
-    assert "--out /proc/x.jsonl: cannot write" in capsys.readouterr().err
+    assert "--out: /proc/x.jsonl cannot be written" in capsys.readouterr().err

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from drivers.recording import RecordingReader
 from drivers.samples import BusSample
+from tracker.commands import output_file_problem
 from tracker.payloads import encode_pose_json
 from tracker.pipeline import METHODS
 from tracker.pose_csv import PoseCsvWriter
@@ -116,12 +117,11 @@ def main(args) -> int:
     try:
         readers = _parts(list(args.recording))
         if args.out is not None:
-            if args.out.is_dir():
-                raise ValueError(f"--out {args.out}: a directory; name a file")
-            if not args.out.parent.is_dir():
-                raise ValueError(f"--out {args.out}: no such directory {args.out.parent}")
             if any(_same_file(args.out, r.path) for r in readers):
                 raise ValueError(f"--out {args.out}: that is the recording being replayed")
+            problem = output_file_problem(args.out)
+            if problem is not None:
+                raise ValueError(f"--out: {problem}")
         pipeline = pipeline_for_recording(readers[0], method=args.method)
     except (ValueError, OSError) as e:
         print(f"tracker replay: {e}", file=sys.stderr)
