@@ -1,7 +1,9 @@
 """Byte transports opened from a URL, for asyncio, never blocking the event loop.
 
     serial:///dev/ttyUSB0?baud=460800&stopbits=2   pyserial; 2 stop bits by default (pre-2008 Xsens
-                                                   devices need them), RTS/DTR raised, low latency
+                                                   devices need them; a port that will not take
+                                                   them gets 1 and a note), RTS/DTR raised, low
+                                                   latency
     rfcomm://00:11:22:33:44:55?channel=1           Linux Bluetooth RFCOMM socket
     tcp://host:port                                e.g. a serial-to-network bridge
     pty:///dev/pts/3  or a bare path               a tty (the simulated devices) in raw mode
@@ -65,10 +67,11 @@ class FdTransport(Transport):
     ``owner`` is closed instead of the bare fd when given (a pyserial ``Serial``).
     """
 
-    def __init__(self, fd: int, url: str, owner=None) -> None:
+    def __init__(self, fd: int, url: str, owner=None, notes: tuple[str, ...] = ()) -> None:
         self.fd = fd
         self.url = url
         self._owner = owner
+        self.notes = notes  # what opening it found the owner should tell (a setting the port refused)
         self._closed = False
         self._waiting: set[tuple[asyncio.Future, Callable[[int], object]]] = set()
         os.set_blocking(fd, False)
@@ -291,6 +294,38 @@ async def _open_serial(url: str) -> Transport:
         raise TransportError(f"{url}: stopbits must be 1 or 2, got {stopbits}")
     if baud <= 0:
         raise TransportError(f"{url}: baud must be positive, got {baud}")
+    notes: tuple[str, ...] = ()
+    try:
+        ser = _serial_open(serial, url, path, baud, stopbits)
+    except _StopBitsRefused as e:
+        # xbus.md: some Bluetooth virtual ports refuse 2 stop bits; fall back to 1 there (an XM made
+        # before 2008 needs 2 on what it receives, so its commands may then go unanswered)
+        ser = _serial_open(serial, url, path, baud, 1)
+        notes = (f"the port refused 2 stop bits ({e}): opened with 1; an Xbus Master made before 2008 "
+                 f"may not take commands so (?stopbits=1 says 1 is meant)",)
+    if stopbits == 2 and not notes and not termios.tcgetattr(ser.fileno())[2] & termios.CSTOPB:
+        # Linux's tcsetattr succeeds if any change took: a port that ignores CSTOPB is found here
+        notes = ("the port kept 1 stop bit where 2 were set: an Xbus Master made before 2008 may not "
+                 "take commands so (?stopbits=1 says 1 is meant)",)
+    if opts.get("lowlatency", True):
+        # ASYNC_LOW_LATENCY: the kernel passes bytes on at once instead of batching them. Drivers that
+        # do not support it (ptys, many USB adapters) refuse; the FTDI latency_timer is set by udev.
+        try:
+            ser.set_low_latency_mode(True)
+        except (ValueError, OSError, AttributeError, NotImplementedError):
+            pass
+    _min_one_byte(ser.fileno())
+    return FdTransport(ser.fileno(), url, owner=ser, notes=notes)
+
+
+class _StopBitsRefused(Exception):
+    """pyserial could not configure the port with 2 stop bits (the message is pyserial's)."""
+
+
+def _serial_open(serial, url: str, path: str, baud: int, stopbits: int):
+    """An open pyserial ``Serial``: 8N1 or 8N2, no flow control, RTS/DTR raised. TransportError naming
+    the URL for a port that cannot be opened or configured; _StopBitsRefused for one whose tcsetattr
+    refused 8N2 (the caller may try 1 stop bit)."""
     try:
         ser = serial.Serial()
         ser.port = path
@@ -306,6 +341,11 @@ async def _open_serial(url: str) -> Transport:
         ser.rts = True
         ser.dtr = True
         ser.open()
+    except termios.error as e:  # tcsetattr refused the settings (pyserial passes it on as it is)
+        if stopbits == 2:
+            raise _StopBitsRefused(_termios_reason(e)) from e
+        raise TransportError(f"{url}: {path} refused its line settings ({baud} baud, 8N{stopbits}): "
+                             f"{_termios_reason(e)}") from e
     except serial.SerialException as e:
         inner = e.__cause__ if isinstance(e.__cause__, OSError) else None
         if inner is None and e.errno is not None:
@@ -315,15 +355,11 @@ async def _open_serial(url: str) -> Transport:
         raise TransportError(f"{url}: cannot open {path}: {e}") from e
     except ValueError as e:  # pyserial rejects an unsupported baud rate with ValueError
         raise TransportError(f"{url}: {e}") from e
-    if opts.get("lowlatency", True):
-        # ASYNC_LOW_LATENCY: the kernel passes bytes on at once instead of batching them. Drivers that
-        # do not support it (ptys, many USB adapters) refuse; the FTDI latency_timer is set by udev.
-        try:
-            ser.set_low_latency_mode(True)
-        except (ValueError, OSError, AttributeError, NotImplementedError):
-            pass
-    _min_one_byte(ser.fileno())
-    return FdTransport(ser.fileno(), url, owner=ser)
+    return ser
+
+
+def _termios_reason(e: termios.error) -> str:
+    return e.args[1] if len(e.args) > 1 else str(e)
 
 
 def _min_one_byte(fd: int) -> None:

@@ -320,6 +320,28 @@ def test_an_xm_that_refuses_error_mode_1_streams_on_through_its_missed_instants(
     assert (logged.out + logged.err).count("the XM did not take SetErrorMode 1") == 1
 
 
+def test_a_line_that_kept_1_stop_bit_is_logged_and_the_stream_goes_on(tmp_path, capfd, monkeypatch):
+    """A serial port that ignores 2 stop bits (drivers.transport; some Bluetooth virtual ports): the
+    daemon says so in its log, naming the URL, and streams (the simulated XM takes 1)."""
+    import termios
+
+    real = termios.tcsetattr
+    monkeypatch.setattr(termios, "tcsetattr",
+                        lambda fd, when, a: real(fd, when, [a[0], a[1], a[2] & ~termios.CSTOPB, *a[3:]]))
+    svc = Service(sim_config(tmp_path))
+
+    async def main():
+        task = await started(svc)
+        await wait_for(lambda: svc.counters.samples > 50, 20, "samples")
+        return await stop(svc, task)
+
+    rc = asyncio.run(main())
+    logged = capfd.readouterr()
+    lines = [line for line in (logged.out + logged.err).splitlines() if "device line" in line]
+    assert rc == 0 and len(lines) == 1, lines
+    assert "the port kept 1 stop bit where 2 were set" in lines[0] and "serial://" in lines[0]
+
+
 @pytest.mark.parametrize("method", ["paper", "tight"])
 def test_pipeline_predicts_across_gaps_by_the_right_number_of_steps_never_backwards(method, monkeypatch):
     """Sample removal (gaps of 1..50), duplicates and a stale sample, fed to the pipeline: the filter's

@@ -145,6 +145,20 @@ def test_report_and_snippet_name_the_rigs_devices_and_the_snippet_loads(rig: Rig
     assert rig.rig.board.state == P.BoardState.IDLE and rig.rig.board.config is None
 
 
+def test_a_line_that_kept_1_stop_bit_is_a_note_of_the_report(rig: Rig, capsys, monkeypatch):
+    """A port that ignores 2 stop bits (drivers.transport, as some Bluetooth virtual ports): the XM
+    still answers here (the simulated one takes 1), and the report says what may fail on an old XM."""
+    import termios
+
+    real = termios.tcsetattr
+    monkeypatch.setattr(termios, "tcsetattr",
+                        lambda fd, when, a: real(fd, when, [a[0], a[1], a[2] & ~termios.CSTOPB, *a[3:]]))
+    assert rig.rig.xm_url.startswith("serial://")
+    rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)
+    assert rc == 0, err
+    assert "note           the port kept 1 stop bit where 2 were set" in out
+
+
 def test_a_bus_the_xms_rate_cannot_carry_is_named_in_the_snippet(tmp_path: Path):
     """Four MTx at 120 Hz send 199 kbit/s: an XM at its factory 115200 cannot stream them, and tracker
     config refuses the pasted snippet; the snippet says so where the rate is, with the rate that does."""

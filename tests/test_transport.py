@@ -85,6 +85,51 @@ def test_serial_line_settings(pty_pair):
     asyncio.run(main())
 
 
+def _tcsetattr_that(monkeypatch, cstopb: str) -> None:
+    """A port driver's answer to 2 stop bits, on the real pty: "refuse" (tcsetattr fails with EINVAL,
+    as some Bluetooth virtual ports), "ignore" (it succeeds but keeps 1: Linux's tcsetattr succeeds if
+    any change took) or "all" (it refuses every setting)."""
+    real = termios.tcsetattr
+
+    def tcsetattr(fd, when, attrs):
+        if cstopb == "all" or (cstopb == "refuse" and attrs[2] & termios.CSTOPB):
+            raise termios.error(22, "Invalid argument")
+        if cstopb == "ignore":
+            attrs = [attrs[0], attrs[1], attrs[2] & ~termios.CSTOPB, *attrs[3:]]
+        return real(fd, when, attrs)
+
+    monkeypatch.setattr(termios, "tcsetattr", tcsetattr)
+
+
+@pytest.mark.parametrize("driver", ["refuse", "ignore"])
+def test_a_port_without_2_stop_bits_opens_with_1_and_says_so(pty_pair, monkeypatch, driver):
+    """xbus.md: some Bluetooth virtual ports refuse 2 stop bits; fall back to 1 there, and tell (an XM
+    made before 2008 needs 2 on what it receives). A URL that asks for 1 gets no note."""
+    m, name = pty_pair
+    _tcsetattr_that(monkeypatch, driver)
+
+    async def main():
+        t = await open_transport(f"serial://{name}?baud=460800")
+        assert not termios.tcgetattr(m)[2] & termios.CSTOPB and termios.tcgetattr(m)[5] == termios.B460800
+        assert len(t.notes) == 1 and "stop bit" in t.notes[0] and "?stopbits=1" in t.notes[0]
+        os.write(m, ALL_BYTES)
+        assert await _read_n(t, len(ALL_BYTES)) == ALL_BYTES  # raw as ever
+        await t.close()
+        t = await open_transport(f"serial://{name}?baud=460800&stopbits=1")
+        assert t.notes == ()
+        await t.close()
+
+    asyncio.run(main())
+
+
+def test_a_port_that_refuses_every_line_setting_is_a_transport_error(pty_pair, monkeypatch):
+    _, name = pty_pair
+    _tcsetattr_that(monkeypatch, "all")
+    with pytest.raises(TransportError, match=rf"{name} refused its line settings \(460800 baud, 8N1\): "
+                                             "Invalid argument"):
+        asyncio.run(open_transport(f"serial://{name}?baud=460800"))
+
+
 def test_hang_up_raises_transport_closed_and_read_never_blocks_the_loop(pty_pair):
     m, name = pty_pair
 

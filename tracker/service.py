@@ -500,6 +500,8 @@ class Service:
 
     async def _open_tapped(self, url: str, channels: tuple[str, str]) -> Tap:
         inner = await open_transport(url)
+        for note in getattr(inner, "notes", ()):  # a line setting the port refused (drivers.transport)
+            self.log.warning("device line", channel=channels[0], url=url, note=note)
         return Tap(inner, channels[0], channels[1], [self.on_chunk], on_error=self._listener_error)
 
     # =================================================================================================

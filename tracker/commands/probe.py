@@ -300,6 +300,7 @@ async def probe_xm(url: str, timeout_s: float, set_baud: int | None = None) -> X
                           "out of range? TCP bridge unreachable?)") from None
     except (TransportError, OSError) as exc:
         raise ProbeFailed(f"cannot open the XM: {exc}") from None
+    report.notes.extend(getattr(inner, "notes", ()))  # a line setting the port refused
     transport: Transport = Tap(inner, "xm", "host", [watch])
     xm = XbusMaster(transport, ack_timeout_s=timeout_s / TRIES, retries=TRIES,
                     init_bus_timeout_s=timeout_s / TRIES)
