@@ -267,6 +267,12 @@ def test_a_later_part_of_a_daemon_recording_replays_alone(tmp_path, capsys):
     assert len(alone) > 100 and {(d["segment"], d["index"]) for d in alone} <= set(live)
     gap_m = [np.linalg.norm(np.subtract(d["position_m"], live[(d["segment"], d["index"])])) for d in alone]
     assert np.median(gap_m[-120:]) < 0.02  # its last second: a fresh filter, converging onto the live one
+    # as OpenSim's table too: its bus (from the decoder state it begins with) has the segment's column
+    sto = tmp_path / "alone.sto"
+    assert cli_main(["replay", parts[1], "--out", str(sto), "--quiet"]) == 0
+    lines = sto.read_text().splitlines()
+    assert lines[lines.index("endheader") + 1] == f"time\tsource\t{alone[0]['segment']}"
+    assert len(lines) - lines.index("endheader") - 2 == len(alone)
 
 
 def test_a_rotated_recording_replays_from_its_parts_in_order(tmp_path, capsys):

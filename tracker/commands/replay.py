@@ -98,7 +98,9 @@ def sto_columns(readers: list[RecordingReader], segment_names: dict[int, str]) -
     first sample), and those that are not. An absent segment never has a pose, so as a column it
     would keep every row out of the .sto (OpenSense takes no empty cell). A recording without a
     sample keeps every configured segment."""
-    items = pipeline_inputs(itertools.chain.from_iterable(r.messages(XM_CHANNEL) for r in readers))
+    # the decoder state too: a later part replayed alone decodes its MTData with the layout it holds
+    records = itertools.chain.from_iterable(r.messages(DECODER_STATE_CHANNEL, XM_CHANNEL) for r in readers)
+    items = pipeline_inputs(records)
     first = next((item for item in items if isinstance(item, BusSample)), None)
     if first is None:
         return list(segment_names.values()), []
