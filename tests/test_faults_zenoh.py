@@ -83,6 +83,30 @@ def test_slow_and_vanishing_subscribers_never_stall_the_pipeline(tmp_path):
     assert svc.publisher is None and svc.counters.pipeline_errors == 0
 
 
+def test_the_last_status_is_put_a_grace_before_the_liveliness_tokens_go(tmp_path):
+    """zenoh sends a token's withdrawal at Control priority, ahead of a Data put still queued: the
+    stop leaves FINAL_STATUS_GRACE_S between its last status and closing the session (the e2e test
+    saw the delete 87 us before the last status once, on a loaded machine)."""
+    from tracker.service import FINAL_STATUS_GRACE_S
+
+    svc = Service(sim_config(tmp_path))
+    events: list[tuple[str, float, str]] = []
+
+    async def main():
+        task = await started(svc)
+        pub = svc.publisher
+        put, close = pub.publish_status, pub.close
+        pub.publish_status = lambda st: events.append(("status", time.monotonic(), st.state)) or put(st)
+        pub.close = lambda: events.append(("close", time.monotonic(), "")) or close()
+        return await stop(svc, task)
+
+    assert asyncio.run(main()) == 0
+    last = max(t for kind, t, state in events if kind == "status")
+    assert [state for kind, _, state in events if kind == "status"][-1] == "stopping"
+    closes = [t for kind, t, _ in events if kind == "close"]
+    assert len(closes) == 1 and closes[0] - last >= FINAL_STATUS_GRACE_S
+
+
 def test_puts_and_queries_into_the_daemons_keys_change_nothing(tmp_path):
     """The daemon declares no subscriber: a put anywhere under its prefix has no effect; its queryables
     answer the same with or without a payload."""
