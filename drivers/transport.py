@@ -282,6 +282,10 @@ def _missing(url: str, path: str, e: OSError) -> TransportError:
 _SERIAL_OPTIONS = {"baud": int, "stopbits": int, "lowlatency": _bool}
 
 
+# what a note of a line opened with 1 stop bit adds (xbus.md: pre-2008 devices need 2 on what they receive)
+_ONE_STOP_BIT = "an Xbus Master made before 2008 may not take commands so (?stopbits=1 says 1 is meant)"
+
+
 async def _open_serial(url: str) -> Transport:
     import serial  # pyserial
 
@@ -301,12 +305,10 @@ async def _open_serial(url: str) -> Transport:
         # xbus.md: some Bluetooth virtual ports refuse 2 stop bits; fall back to 1 there (an XM made
         # before 2008 needs 2 on what it receives, so its commands may then go unanswered)
         ser = _serial_open(serial, url, path, baud, 1)
-        notes = (f"the port refused 2 stop bits ({e}): opened with 1; an Xbus Master made before 2008 "
-                 f"may not take commands so (?stopbits=1 says 1 is meant)",)
+        notes = (f"the port refused 2 stop bits ({e}): opened with 1; {_ONE_STOP_BIT}",)
     if stopbits == 2 and not notes and not termios.tcgetattr(ser.fileno())[2] & termios.CSTOPB:
         # Linux's tcsetattr succeeds if any change took: a port that ignores CSTOPB is found here
-        notes = ("the port kept 1 stop bit where 2 were set: an Xbus Master made before 2008 may not "
-                 "take commands so (?stopbits=1 says 1 is meant)",)
+        notes = (f"the port kept 1 stop bit where 2 were set: {_ONE_STOP_BIT}",)
     if opts.get("lowlatency", True):
         # ASYNC_LOW_LATENCY: the kernel passes bytes on at once instead of batching them. Drivers that
         # do not support it (ptys, many USB adapters) refuse; the FTDI latency_timer is set by udev.
