@@ -7,6 +7,7 @@ import asyncio
 import dataclasses
 import os
 import socket
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -155,3 +156,20 @@ class NotifySink:
         self._done.set()
         self._thread.join()
         self._sock.close()
+
+
+def port_driver_that(monkeypatch, cstopb: str) -> None:
+    """A serial port driver's answer to 2 stop bits, on a real pty (``termios.tcsetattr`` wrapped, for
+    pyserial and everyone else in the process): "refuse" (tcsetattr fails with EINVAL, as some
+    Bluetooth virtual ports), "ignore" (it succeeds but keeps 1: Linux's tcsetattr succeeds if any
+    change took) or "all" (it refuses every setting)."""
+    real = termios.tcsetattr
+
+    def tcsetattr(fd, when, attrs):
+        if cstopb == "all" or (cstopb == "refuse" and attrs[2] & termios.CSTOPB):
+            raise termios.error(22, "Invalid argument")
+        if cstopb == "ignore":
+            attrs = [attrs[0], attrs[1], attrs[2] & ~termios.CSTOPB, *attrs[3:]]
+        return real(fd, when, attrs)
+
+    monkeypatch.setattr(termios, "tcsetattr", tcsetattr)

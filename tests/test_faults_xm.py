@@ -18,6 +18,7 @@ from faults_support import (
     NotifySink,
     Timed,
     open_fds,
+    port_driver_that,
     rss_mb,
     sim_config,
     started,
@@ -323,11 +324,7 @@ def test_an_xm_that_refuses_error_mode_1_streams_on_through_its_missed_instants(
 def test_a_line_that_kept_1_stop_bit_is_logged_and_the_stream_goes_on(tmp_path, capfd, monkeypatch):
     """A serial port that ignores 2 stop bits (drivers.transport; some Bluetooth virtual ports): the
     daemon says so in its log, naming the URL, and streams (the simulated XM takes 1)."""
-    import termios
-
-    real = termios.tcsetattr
-    monkeypatch.setattr(termios, "tcsetattr",
-                        lambda fd, when, a: real(fd, when, [a[0], a[1], a[2] & ~termios.CSTOPB, *a[3:]]))
+    port_driver_that(monkeypatch, "ignore")
     svc = Service(sim_config(tmp_path))
 
     async def main():

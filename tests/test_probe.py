@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from faults_support import port_driver_that
 
 from drivers.coil_driver import configure_message
 from drivers.transport import open_transport
@@ -148,11 +149,7 @@ def test_report_and_snippet_name_the_rigs_devices_and_the_snippet_loads(rig: Rig
 def test_a_line_that_kept_1_stop_bit_is_a_note_of_the_report(rig: Rig, capsys, monkeypatch):
     """A port that ignores 2 stop bits (drivers.transport, as some Bluetooth virtual ports): the XM
     still answers here (the simulated one takes 1), and the report says what may fail on an old XM."""
-    import termios
-
-    real = termios.tcsetattr
-    monkeypatch.setattr(termios, "tcsetattr",
-                        lambda fd, when, a: real(fd, when, [a[0], a[1], a[2] & ~termios.CSTOPB, *a[3:]]))
+    port_driver_that(monkeypatch, "ignore")
     assert rig.rig.xm_url.startswith("serial://")
     rc, out, err = probe(capsys, "--xm", rig.rig.xm_url)
     assert rc == 0, err

@@ -6,6 +6,7 @@ import termios
 import tty
 
 import pytest
+from faults_support import port_driver_that
 
 from drivers.transport import (
     Transport,
@@ -85,28 +86,12 @@ def test_serial_line_settings(pty_pair):
     asyncio.run(main())
 
 
-def _tcsetattr_that(monkeypatch, cstopb: str) -> None:
-    """A port driver's answer to 2 stop bits, on the real pty: "refuse" (tcsetattr fails with EINVAL,
-    as some Bluetooth virtual ports), "ignore" (it succeeds but keeps 1: Linux's tcsetattr succeeds if
-    any change took) or "all" (it refuses every setting)."""
-    real = termios.tcsetattr
-
-    def tcsetattr(fd, when, attrs):
-        if cstopb == "all" or (cstopb == "refuse" and attrs[2] & termios.CSTOPB):
-            raise termios.error(22, "Invalid argument")
-        if cstopb == "ignore":
-            attrs = [attrs[0], attrs[1], attrs[2] & ~termios.CSTOPB, *attrs[3:]]
-        return real(fd, when, attrs)
-
-    monkeypatch.setattr(termios, "tcsetattr", tcsetattr)
-
-
 @pytest.mark.parametrize("driver", ["refuse", "ignore"])
 def test_a_port_without_2_stop_bits_opens_with_1_and_says_so(pty_pair, monkeypatch, driver):
     """xbus.md: some Bluetooth virtual ports refuse 2 stop bits; fall back to 1 there, and tell (an XM
     made before 2008 needs 2 on what it receives). A URL that asks for 1 gets no note."""
     m, name = pty_pair
-    _tcsetattr_that(monkeypatch, driver)
+    port_driver_that(monkeypatch, driver)
 
     async def main():
         t = await open_transport(f"serial://{name}?baud=460800")
@@ -124,7 +109,7 @@ def test_a_port_without_2_stop_bits_opens_with_1_and_says_so(pty_pair, monkeypat
 
 def test_a_port_that_refuses_every_line_setting_is_a_transport_error(pty_pair, monkeypatch):
     _, name = pty_pair
-    _tcsetattr_that(monkeypatch, "all")
+    port_driver_that(monkeypatch, "all")
     with pytest.raises(TransportError, match=rf"{name} refused its line settings \(460800 baud, 8N1\): "
                                              "Invalid argument"):
         asyncio.run(open_transport(f"serial://{name}?baud=460800"))
